@@ -1,0 +1,130 @@
+"""Tests of the guided field and the guidance weight (eq. fbfm-guided-field, App. C)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fbfm_jax import guidance
+from fbfm_jax.masks import JointChunk
+from tests.helpers import flat, joint_field, mlp_field, tree_equal
+
+
+@pytest.fixture(scope="module")
+def field():
+    return mlp_field(jax.random.PRNGKey(0), 12)
+
+
+def _problem(seed=1, dim=12):
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(seed), 3)
+    x = jax.random.normal(k1, (dim,))
+    y = jax.random.normal(k2, (dim,))
+    w = (jax.random.uniform(k3, (dim,)) > 0.5).astype(jnp.float32)
+    return x, y, w
+
+
+def test_guidance_weight_matches_formula_and_clip():
+    beta = 10.0
+    for tau in [0.05, 0.1, 0.3, 0.5, 0.7, 0.9, 0.97]:
+        r2 = (1 - tau) ** 2 / (tau**2 + (1 - tau) ** 2)
+        expected = min(beta, (1 - tau) / (tau * r2))
+        np.testing.assert_allclose(guidance.guidance_weight(tau, beta), expected, rtol=1e-6)
+    taus = jnp.linspace(0.0, 1.0, 1001)
+    lam = guidance.guidance_weight(taus, beta)
+    assert bool(jnp.all(jnp.isfinite(lam)))
+    assert float(lam.max()) <= beta
+    assert float(guidance.guidance_weight(0.0, beta)) == beta
+    assert float(guidance.guidance_weight(1.0, 3.0)) == 3.0
+    # Away from the clip the weight is at least 2 (its minimum, at tau = 1/2).
+    np.testing.assert_allclose(guidance.guidance_weight(0.5, 100.0), 2.0, rtol=1e-6)
+    np.testing.assert_array_equal(guidance.constant_weight(taus, 2.5), jnp.full_like(taus, 2.5))
+    # Gradients stay finite at the endpoints (no NaN from the masked branch).
+    g = jax.grad(lambda t: guidance.guidance_weight(t, 10.0))(0.0)
+    assert bool(jnp.isfinite(g))
+
+
+def test_zero_weight_is_bitwise_unguided(field):
+    x, y, _ = _problem()
+    for tau in [0.0, 0.3, 0.9]:
+        v_guided, aux = guidance.guided_velocity(field, x, tau, y, jnp.zeros_like(x))
+        assert tree_equal(v_guided, field(x, tau))
+        assert float(jnp.abs(aux.g).max()) == 0.0
+        jitted = jax.jit(lambda x_, t_: guidance.guided_velocity(field, x_, t_, y, 0.0)[0])
+        assert tree_equal(jitted(x, tau), jax.jit(field)(x, tau))
+
+
+def test_correction_equals_jacrev(field):
+    x, y, w = _problem()
+    tau, p = 0.35, 0.7
+    _, aux = guidance.guided_velocity(field, x, tau, y, w, precond=p)
+    jac = jax.jacrev(lambda x_: x_ + (1 - tau) * field(x_, tau))(x)
+    e = p * w * (y - (x + (1 - tau) * field(x, tau)))
+    np.testing.assert_allclose(aux.e, e, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(aux.g, jac.T @ e, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(aux.x1_hat, x + (1 - tau) * field(x, tau), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(aux.lam, guidance.guidance_weight(tau, 10.0), rtol=1e-6)
+
+
+def test_correction_equals_jacrev_on_joint_pytree():
+    n, dz, h, da = 3, 2, 8, 2
+    field = joint_field(jax.random.PRNGKey(4), n, dz, h, da)
+    x = JointChunk(jax.random.normal(jax.random.PRNGKey(5), (n, dz)), jax.random.normal(jax.random.PRNGKey(6), (h, da)))
+    y = JointChunk(jnp.ones((n, dz)), -jnp.ones((h, da)))
+    w = JointChunk(jnp.array([1.0, 0.5, 0.0])[:, None], (jnp.arange(h) < 4).astype(jnp.float32)[:, None])
+    p = JointChunk(jnp.float32(0.2), jnp.float32(1.0))
+    tau = 0.6
+    _, aux = guidance.guided_velocity(field, x, tau, y, w, precond=p)
+
+    def endpoint(f):
+        xx = JointChunk(f[: n * dz].reshape(n, dz), f[n * dz :].reshape(h, da))
+        return f + (1 - tau) * flat(field(xx, tau))
+
+    jac = jax.jacrev(endpoint)(flat(x))
+    np.testing.assert_allclose(flat(aux.g), jac.T @ flat(aux.e), rtol=1e-4, atol=1e-5)
+
+
+def test_sigma_convention_gives_same_field(field):
+    x, y, w = _problem(seed=7)
+
+    def field_sigma(x_, sigma):
+        return -field(x_, 1.0 - sigma)
+
+    for tau in [0.1, 0.5, 0.8]:
+        v, aux = guidance.guided_velocity(field, x, tau, y, w, precond=0.3)
+        vt, aux_s = guidance.guided_velocity_sigma(field_sigma, x, 1.0 - tau, y, w, precond=0.3)
+        np.testing.assert_allclose(vt, -v, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(aux_s.x1_hat, aux.x1_hat, rtol=1e-5, atol=1e-6)
+
+
+def test_nan_in_unobserved_target_is_ignored(field):
+    x, y, w = _problem(seed=2)
+    y_nan = jnp.where(w > 0, y, jnp.nan)
+    v1, _ = guidance.guided_velocity(field, x, 0.4, y, w)
+    v2, _ = guidance.guided_velocity(field, x, 0.4, y_nan, w)
+    assert tree_equal(v1, v2)
+
+
+def test_nan_in_observed_target_is_visible(field):
+    x, y, w = _problem(seed=2)
+    y_bad = y.at[int(jnp.argmax(w))].set(jnp.nan)
+    v, _ = guidance.guided_velocity(field, x, 0.4, y_bad, w)
+    # Reported, not hidden: the sampler's safeguard rejects such an update (test_samplers).
+    assert not bool(jnp.all(jnp.isfinite(v)))
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(beta=0.0), "beta must be > 0"),
+        (dict(beta=-1.0), "beta must be > 0"),
+        (dict(weight=jnp.full((12,), 1.5)), r"weight must lie in \[0.0, 1.0\]"),
+        (dict(weight=jnp.ones((5,))), "weight.*does not broadcast"),
+        (dict(target=jnp.ones((6,))), "target must have shape"),
+    ],
+)
+def test_bad_input_raises(field, kwargs, match):
+    x, y, w = _problem()
+    args = dict(target=y, weight=w, beta=10.0)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        guidance.guided_velocity(field, x, 0.5, args["target"], args["weight"], beta=args["beta"])
