@@ -1,18 +1,64 @@
-"""Entry point of the `fbfm` console script."""
+"""Entry point of the `fbfm` console script.
+
+Each command's flags are generated from its frozen config dataclass by tyro,
+so a flag and a config field never disagree:
+
+    fbfm eval     closed-loop comparison of NONE / RTC / BID / FBFM on shipped checkpoints
+    fbfm train    flow-matching training of a WAM on demonstrations
+    fbfm data     scripted-expert demonstrations with noise injection
+    fbfm render   animated rollouts of a task
+    fbfm sweep    vmapped gain sweeps in one compile
+    fbfm predict  state-prediction coverage ablation of the world model
+"""
 
 from __future__ import annotations
 
+import os
 import sys
+
+USAGE = __doc__.split("\n\n")[1]
+
+
+def _commands():
+    # Imported lazily so that `fbfm --help` and `import fbfm_jax` stay light.
+    from fbfm_jax.apps import eval as eval_app
+
+    table = {"eval": (eval_app.EvalConfig, eval_app.main)}
+    try:
+        from fbfm_jax.apps import train_app
+
+        table.update(train_app.COMMANDS)
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        from fbfm_jax.apps import diagnostics_app
+
+        table.update(diagnostics_app.COMMANDS)
+    except ImportError:  # pragma: no cover
+        pass
+    return table
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if not argv or argv[0] not in ("eval",):
-        print("usage: fbfm eval", file=sys.stderr)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: fbfm <command> [flags]   (fbfm <command> --help for the flags)\n" + USAGE)
+        return 0 if argv else 2
+    commands = _commands()
+    name = argv[0]
+    if name not in commands:
+        print(f"fbfm: error: unknown command {name!r}; choose from {', '.join(commands)}", file=sys.stderr)
         return 2
-    from fbfm_jax.apps import core_demo
+    import tyro
 
-    return core_demo.main(argv[1:])
+    config_cls, run = commands[name]
+    try:
+        cfg = tyro.cli(config_cls, args=argv[1:], prog=f"fbfm {name}")
+        return int(run(cfg) or 0)
+    except ValueError as exc:
+        print(f"fbfm {name}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -1,0 +1,231 @@
+"""`fbfm eval`: closed-loop comparison of the methods on the shipped checkpoints.
+
+Every (task, architecture) cell runs its methods in one batch from the same
+initial states and noise keys (paired by construction); each chunk of
+episodes is one compiled call whose metrics are written as soon as they
+exist, so re-running with the same `--name` resumes finished chunks. The job
+ends with a table, `results/<name>.json` and `.csv` (config, commit, device,
+seed, wall and compile time) and a plot of success by method.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import time
+import zlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fbfm_jax import stats
+from fbfm_jax.apps import methods as M
+from fbfm_jax.apps import provenance, reporting, sharding, wiring
+
+DEFAULT_TASKS = ("push", "ball_stop")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Flags of `fbfm eval` (defaults: the CPU-sized job; see the README for the full grid)."""
+
+    tasks: tuple[str, ...] = DEFAULT_TASKS
+    archs: tuple[str, ...] = ("joint",)
+    methods: tuple[str, ...] = ("sync", "none", "rtc", "fbfm")
+    episodes: int = 32  # paired episodes per task, model and method
+    delay: int = 8  # committed actions executed while the next chunk is generated
+    execution: int = 0  # execution horizon s (0: s = delay, as in the paper)
+    disturb: str = "default"  # "default" (the task's), "off", or "key=value,..." task-config overrides
+    kp: float = 1.0  # proportional state gain
+    p_z: str = "1"  # state balance: "1", "rms", "l1" or a number
+    p_a: float = 1.0
+    beta: float = 10.0
+    num_steps: int = 10  # solver steps (stage-wise: state flow)
+    action_steps: int = 10  # stage-wise action-flow steps
+    solver: str = "euler"  # euler | ab2
+    clock: str = "lockstep"  # lockstep | uniform
+    native_every: int = 1  # evaluate the model every n-th solver step (Jacobian reuse in between)
+    bid_samples: int = 8
+    seed: int = 0
+    batch: int = 0  # episodes per compiled call (0: all at once); sets the resume granularity
+    name: str = "eval"
+    out: str = "results"
+    checkpoints: str = str(wiring.DEFAULT_CHECKPOINTS)
+    progress: bool = True
+
+    def __post_init__(self):
+        M.check_methods(self.methods)
+        from sim import registry
+
+        bad = [t for t in self.tasks if t not in registry.ALL]
+        if bad or not self.tasks:
+            raise ValueError(f"tasks must be a non-empty subset of {tuple(registry.ALL)}; got {self.tasks}")
+        if not self.archs or any(a not in ("joint", "stagewise") for a in self.archs):
+            raise ValueError(f"archs must be a non-empty subset of ('joint', 'stagewise'); got {self.archs}")
+        for name in ("episodes", "num_steps", "action_steps", "native_every", "bid_samples"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
+        if self.delay < 0 or self.execution < 0 or self.batch < 0:
+            raise ValueError(f"delay, execution and batch must be >= 0; got {self.delay}, {self.execution}, {self.batch}")
+        for name in ("kp", "p_a", "beta"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0; got {getattr(self, name)}")
+
+    @property
+    def s(self) -> int:
+        return self.execution or max(self.delay, 1)
+
+
+def env_overrides(disturb: str) -> dict:
+    """Task-config overrides of the `--disturb` flag."""
+    if disturb == "default":
+        return {}
+    if disturb == "off":
+        return {"disturb_prob": 0.0}
+    out = {}
+    for item in disturb.split(","):
+        if "=" not in item:
+            raise ValueError(f"disturb must be 'default', 'off' or 'key=value,...'; got {disturb!r}")
+        k, v = item.split("=", 1)
+        out[k.strip()] = float(v)
+    return out
+
+
+def episode_keys(seed: int, task: str, n: int) -> jax.Array:
+    """Keys shared by every method and architecture of a task: paired initial states and noise."""
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), zlib.crc32(task.encode()) & 0x7FFFFFFF)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
+
+
+def _groups(methods) -> list[tuple[str, ...]]:
+    """Methods sharing one compiled program (BID needs its own static sample count)."""
+    main = tuple(m for m in methods if not M.METHODS[m][3])
+    bid = tuple(m for m in methods if M.METHODS[m][3])
+    return [g for g in (main, bid) if g]
+
+
+def _chunks(cfg: EvalConfig):
+    size = cfg.batch or cfg.episodes
+    return [(i, min(size, cfg.episodes - i)) for i in range(0, cfg.episodes, size)]
+
+
+def run_cell(cfg: EvalConfig, task: str, arch: str, cell_dir: pathlib.Path, bar=None, mesh=None) -> dict:
+    """Runs (or resumes) one (task, arch) cell; returns {method: {metric: [episodes]}}, timings."""
+    cell = wiring.load_cell(task, arch, checkpoints=cfg.checkpoints, env_overrides=env_overrides(cfg.disturb),
+                            num_steps=cfg.num_steps, action_steps=cfg.action_steps, solver=cfg.solver,
+                            clock=cfg.clock, native_every=cfg.native_every, min_execution=cfg.s)
+    ck = cell.ckpt.config
+    p_z = M.resolve_p_z(cfg.p_z, cfg.delay, ck.horizon, ck.state_stride, ck.d_z, ck.d_a)
+    kw = dict(delay=cfg.delay, execution=cfg.s, kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta)
+    keys_all = episode_keys(cfg.seed, task, cfg.episodes)
+    mesh = mesh or sharding.mesh()
+    per_method: dict[str, dict[str, list]] = {m: {} for m in cfg.methods}
+    timing = {"compile_s": 0.0, "run_s": 0.0}
+    for group in _groups(cfg.methods):
+        spec = cell.spec if group[0] != "bid" else dataclasses.replace(cell.spec, bid_samples=cfg.bid_samples)
+        compiled = None
+        for start, size in _chunks(cfg):
+            path = cell_dir / f"{task}_{arch}_{'-'.join(group)}_{start:06d}.npz"
+            if not path.is_file():
+                params = M.batch(group, size, ck.horizon, **kw)
+                keys = jnp.tile(keys_all[start : start + size], (len(group), 1))
+                (params, keys), n = sharding.pad((params, keys), mesh.size)
+                if compiled is None or compiled[1] != n:
+                    t0 = time.time()
+                    fn = sharding.jit_sharded(wiring.program(cell, spec), mesh)
+                    compiled = (fn.lower(cell.ckpt.params, params, keys).compile(), n)
+                    timing["compile_s"] += time.time() - t0
+                t0 = time.time()
+                metrics = jax.device_get(compiled[0](cell.ckpt.params, params, keys))
+                timing["run_s"] += time.time() - t0
+                arrays = {f: np.asarray(v)[:n] for f, v in metrics._asdict().items()}
+                _atomic_npz(path, arrays)
+            loaded = np.load(path)
+            for gi, m in enumerate(group):
+                for f in loaded.files:
+                    per_method[m].setdefault(f, []).append(loaded[f][gi * size : (gi + 1) * size])
+            if bar is not None:
+                bar.update(size * len(group))
+    results = {m: {f: np.concatenate(v) for f, v in d.items()} for m, d in per_method.items()}
+    return {"results": results, "timing": timing, "p_z": p_z, "spec": dataclasses.asdict(cell.spec)}
+
+
+def _atomic_npz(path: pathlib.Path, arrays: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.replace(path)
+
+
+def summarize(task: str, arch: str, results: dict) -> list[dict]:
+    """Rows of the results table: rate, Wilson interval and paired tests per method."""
+    rows = []
+    for m, r in results.items():
+        rs = stats.rate_summary(r["success"])
+        row = {"task": task, "arch": arch, "method": m, "successes": rs.successes, "episodes": rs.n,
+               "success": rs.rate, "ci_low": rs.low, "ci_high": rs.high,
+               "mean_length": float(np.mean(r["length"])),
+               "max_action_norm": float(np.max(r["max_action_norm"])),
+               "state_error": float(np.mean(r["state_error"])),
+               "prefix_error": float(np.mean(r["prefix_error"])),
+               "correction_z": float(np.mean(r["correction_z"])),
+               "correction_a": float(np.mean(r["correction_a"])),
+               "rejected_updates": int(np.sum(r["rejected_updates"])),
+               "feedback_rejected": int(np.sum(r["feedback_rejected"])),
+               "promotion_mismatches": int(np.sum(r["promotion_mismatches"]))}
+        for ref in ("rtc", "none"):
+            if m.startswith("fbfm") and ref in results:
+                ps = stats.paired_summary(results[ref]["success"], r["success"])
+                row[f"vs_{ref}_p"] = ps.p_value
+                row[f"vs_{ref}_wins"] = ps.b_only
+                row[f"vs_{ref}_losses"] = ps.a_only
+        rows.append(row)
+    return rows
+
+
+def run(cfg: EvalConfig) -> dict:
+    """The whole evaluation; returns the record also written to results/<name>.json."""
+    out = pathlib.Path(cfg.out)
+    cell_dir = out / cfg.name
+    cell_dir.mkdir(parents=True, exist_ok=True)
+    _check_resume(cell_dir, cfg)
+    t_start = time.time()
+    total = len(cfg.tasks) * len(cfg.archs) * len(cfg.methods) * cfg.episodes
+    bar = reporting.progress(total, "eval episodes", cfg.progress)
+    rows, cells = [], {}
+    for task in cfg.tasks:
+        for arch in cfg.archs:
+            cell = run_cell(cfg, task, arch, cell_dir, bar)
+            rows += summarize(task, arch, cell["results"])
+            cells[f"{task}/{arch}"] = {"timing": cell["timing"], "p_z": cell["p_z"], "spec": cell["spec"]}
+    if bar is not None:
+        bar.close()
+    record = {"config": dataclasses.asdict(cfg), "provenance": provenance.record(), "seed": cfg.seed,
+              "wall_s": time.time() - t_start, "cells": cells, "rows": rows,
+              "methods": {m: M.DESCRIPTIONS[m] for m in cfg.methods}}
+    reporting.write_json(out / f"{cfg.name}.json", record)
+    reporting.write_csv(out / f"{cfg.name}.csv", rows)
+    reporting.plot_success(out / f"{cfg.name}.png", rows, title=f"fbfm eval ({record['provenance']['device']})")
+    return record
+
+
+def _check_resume(cell_dir: pathlib.Path, cfg: EvalConfig) -> None:
+    """Chunks in `cell_dir` are reused only by an identical configuration (the progress bar aside)."""
+    fp = cell_dir / "config.json"
+    key = json.loads(json.dumps({k: v for k, v in dataclasses.asdict(cfg).items() if k != "progress"}))
+    if fp.is_file() and json.loads(fp.read_text()) != key:
+        raise ValueError(f"{cell_dir} holds results of a different configuration; pass another --name "
+                         f"or delete that directory")
+    fp.write_text(json.dumps(key, indent=2, sort_keys=True))
+
+
+def main(cfg: EvalConfig) -> int:
+    record = run(cfg)
+    print(reporting.table(record["rows"]))
+    print(f"\nwrote {cfg.out}/{cfg.name}.json, .csv, .png  ({record['wall_s']:.0f} s, "
+          f"{record['provenance']['device']}, commit {record['provenance']['commit']})")
+    if cfg.tasks == DEFAULT_TASKS and cfg.archs == ("joint",):
+        print("full grid: fbfm eval --tasks push ball_stop push_sequence --archs joint stagewise "
+              "--methods sync none rtc rtc_exp bid fbfm --episodes 1000 --batch 500 --name full")
+    return 0

@@ -1,0 +1,38 @@
+"""Where a number came from: commit, device, versions, date, command."""
+
+from __future__ import annotations
+
+import datetime
+import pathlib
+import platform
+import subprocess
+import sys
+
+import jax
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+
+
+def commit() -> str:
+    """`git rev-parse --short HEAD`, with "-dirty" when the tree has changes; "unknown" outside git."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return head + ("-dirty" if dirty else "")
+    except Exception:
+        return "unknown"
+
+
+def record(command: str | None = None) -> dict:
+    """Provenance fields to store beside every result."""
+    dev = jax.devices()[0]
+    return {
+        "commit": commit(),
+        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "device": f"{dev.platform}:{getattr(dev, 'device_kind', '?')} x{jax.device_count()}",
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "command": command or " ".join(["fbfm"] + sys.argv[1:]),
+    }

@@ -1,0 +1,69 @@
+"""Model configurations: frozen dataclasses, stored inside every checkpoint."""
+
+from __future__ import annotations
+
+import dataclasses
+
+ARCHS = ("joint", "stagewise", "world")
+
+
+@dataclasses.dataclass(frozen=True)
+class WAMConfig:
+    """Shape and size of a world-action model.
+
+    The chunk covers `horizon` actions and `horizon // state_stride` future state
+    slots (slot i predicts z_{t + (i + 1) * state_stride}); the history holds
+    `n_hist` real latents spaced `hist_stride` control steps apart, ending at z_t.
+    """
+
+    arch: str  # "joint" (DreamZero-like), "stagewise" (LingBot-VA-like) or "world" (states only)
+    d_z: int  # latent size
+    d_a: int  # action size (0 for "world")
+    d_c: int  # task-condition size (0: no task token)
+    horizon: int = 16
+    state_stride: int = 4
+    n_hist: int = 3
+    hist_stride: int = 4
+    width: int = 96
+    depth: int = 4
+    heads: int = 4
+    mlp_ratio: float = 4.0
+    action_depth: int = 3  # stage-wise action network depth (the state network uses `depth`)
+    dtype: str = "float32"  # compute dtype ("bfloat16" for the precision benchmark); params stay float32
+
+    def __post_init__(self):
+        if self.arch not in ARCHS:
+            raise ValueError(f"arch must be one of {ARCHS}; got {self.arch!r}")
+        for name in ("d_z", "horizon", "state_stride", "n_hist", "hist_stride", "width", "depth", "heads",
+                     "action_depth"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
+        if self.d_a < (0 if self.arch == "world" else 1) or self.d_c < 0:
+            raise ValueError(f"d_a must be >= 1 (0 for arch 'world') and d_c >= 0; got d_a={self.d_a}, d_c={self.d_c}")
+        if self.arch == "world" and self.d_a != 0:
+            raise ValueError(f"arch 'world' generates no actions: d_a must be 0; got {self.d_a}")
+        if self.horizon % self.state_stride:
+            raise ValueError(f"state_stride must divide horizon={self.horizon}; got {self.state_stride}")
+        if self.width % self.heads:
+            raise ValueError(f"heads must divide width={self.width}; got {self.heads}")
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"dtype must be 'float32' or 'bfloat16'; got {self.dtype!r}")
+
+    @property
+    def n_slots(self) -> int:
+        return self.horizon // self.state_stride
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "WAMConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown WAMConfig fields {sorted(unknown)}; valid: {sorted(names)}")
+        return cls(**d)
+
+
+# Larger networks for the GPU; the defaults above run on a 2-core CPU.
+GPU_SCALE = dict(width=256, depth=6, heads=8, action_depth=4)

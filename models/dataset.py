@@ -1,0 +1,75 @@
+"""Training windows cut from demonstrations, sampled on the device.
+
+A window at time t of an episode holds the history latents z_{t - j hs}
+(left-padded with z_0, as the rollout pads), the task condition, the future
+state slots z_{t + (i + 1) stride} and the expert's action labels a_t ..
+a_{t + H - 1}. All episodes stay on the device in normalised units and a batch
+is a gather inside the jitted training step: no host round trip per step.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from models.config import WAMConfig
+from models.normalize import Normalizer
+
+
+class Demos(NamedTuple):
+    """Normalised episodes on the device."""
+
+    z: jax.Array  # [E, T + 1, d_z]
+    a: jax.Array  # [E, T, d_a]
+    c: jax.Array  # [E, d_c]
+
+
+class Batch(NamedTuple):
+    """A batch of training windows (normalised)."""
+
+    history: jax.Array  # [B, n_hist, d_z]
+    task: jax.Array  # [B, d_c]
+    z: jax.Array  # [B, n_slots, d_z]
+    a: jax.Array  # [B, H, d_a]
+
+
+def to_demos(z: np.ndarray, a: np.ndarray, c: np.ndarray, norm: Normalizer) -> Demos:
+    """Normalises raw latents z [E, T+1, d_z], labels a [E, T, d_a], conditions c [E, d_c]."""
+    if z.ndim != 3 or a.ndim != 3 or c.ndim != 2 or z.shape[1] != a.shape[1] + 1 or len({len(z), len(a), len(c)}) != 1:
+        raise ValueError(
+            f"demonstrations must be z [E, T+1, d_z], a [E, T, d_a], c [E, d_c]; got {z.shape}, {a.shape}, {c.shape}"
+        )
+    return Demos(norm.z(jnp.asarray(z, jnp.float32)), norm.a(jnp.asarray(a, jnp.float32)),
+                 norm.c(jnp.asarray(c, jnp.float32)))
+
+
+def window(demos: Demos, cfg: WAMConfig, e, t) -> Batch:
+    """The (unbatched) window of episode e at time t."""
+    hist_t = jnp.maximum(t - cfg.hist_stride * (cfg.n_hist - 1 - jnp.arange(cfg.n_hist)), 0)
+    slot_t = t + cfg.state_stride * (1 + jnp.arange(cfg.n_slots))
+    ze = demos.z[e]
+    a = jax.lax.dynamic_slice_in_dim(demos.a[e], t, cfg.horizon, axis=0) if cfg.d_a else demos.a[e, : cfg.horizon]
+    return Batch(history=ze[hist_t], task=demos.c[e], z=ze[slot_t], a=a)
+
+
+def sample(demos: Demos, cfg: WAMConfig, key: jax.Array, batch_size: int) -> Batch:
+    """A uniformly random batch of windows (jittable)."""
+    n_ep, n_t = demos.z.shape[0], demos.z.shape[1] - 1
+    if n_t < cfg.horizon:
+        raise ValueError(f"episodes of {n_t} steps are shorter than the model horizon {cfg.horizon}")
+    ke, kt = jax.random.split(key)
+    e = jax.random.randint(ke, (batch_size,), 0, n_ep)
+    t = jax.random.randint(kt, (batch_size,), 0, n_t - cfg.horizon + 1)
+    return jax.vmap(lambda e_, t_: window(demos, cfg, e_, t_))(e, t)
+
+
+def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Disjoint train / validation episode indices (validation = held-out demos)."""
+    if not 0 < val_fraction < 1:
+        raise ValueError(f"val_fraction must lie in (0, 1); got {val_fraction}")
+    perm = np.random.default_rng(seed).permutation(n)
+    n_val = max(1, int(round(n * val_fraction)))
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])

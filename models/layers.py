@@ -1,0 +1,93 @@
+"""Transformer building blocks (flax.nnx): flow-time embedding and adaLN-Zero blocks.
+
+Attention is bidirectional over all tokens of a chunk (history, task, state
+slots, actions). Flow time conditions every block through adaptive layer norm
+with zero-initialised gates (DiT's adaLN-Zero), so a freshly initialised
+network is the identity on its token stream.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+
+def time_features(tau: jax.Array, dim: int) -> jax.Array:
+    """Sinusoidal features of flow time tau in [0, 1] ([..., dim])."""
+    half = dim // 2
+    # tau is scaled to [0, 1000] as in DiT; periods span 2 pi to 2 pi 10^4.
+    freqs = jnp.exp(-math.log(10000.0) * jnp.arange(half) / half)
+    angles = (1000.0 * jnp.asarray(tau, jnp.float32))[..., None] * freqs
+    return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
+
+
+class TimeEmbedding(nnx.Module):
+    """tau -> conditioning vector c (MLP over sinusoidal features)."""
+
+    def __init__(self, width: int, *, rngs: nnx.Rngs):
+        self.width = width
+        self.fc1 = nnx.Linear(width, width, rngs=rngs)
+        self.fc2 = nnx.Linear(width, width, rngs=rngs)
+
+    def __call__(self, tau: jax.Array) -> jax.Array:
+        return self.fc2(jax.nn.silu(self.fc1(time_features(tau, self.width))))
+
+
+def _modulate(x, shift, scale):
+    return x * (1.0 + scale[..., None, :]) + shift[..., None, :]
+
+
+class DiTBlock(nnx.Module):
+    """Pre-norm transformer block with adaLN-Zero conditioning on c."""
+
+    def __init__(self, width: int, heads: int, mlp_ratio: float, *, rngs: nnx.Rngs, dtype=jnp.float32):
+        self.heads, self.dtype = heads, dtype
+        self.norm1 = nnx.LayerNorm(width, use_bias=False, use_scale=False, rngs=rngs)
+        self.norm2 = nnx.LayerNorm(width, use_bias=False, use_scale=False, rngs=rngs)
+        self.qkv = nnx.Linear(width, 3 * width, rngs=rngs, dtype=dtype)
+        self.proj = nnx.Linear(width, width, rngs=rngs, dtype=dtype)
+        hidden = int(width * mlp_ratio)
+        self.fc1 = nnx.Linear(width, hidden, rngs=rngs, dtype=dtype)
+        self.fc2 = nnx.Linear(hidden, width, rngs=rngs, dtype=dtype)
+        self.ada = nnx.Linear(width, 6 * width, rngs=rngs, kernel_init=nnx.initializers.zeros_init())
+
+    def _attention(self, x):
+        *lead, n, w = x.shape
+        qkv = self.qkv(x).reshape(*lead, n, 3, self.heads, w // self.heads)
+        q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
+        logits = jnp.einsum("...qhd,...khd->...hqk", q, k) / math.sqrt(w // self.heads)
+        attn = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
+        out = jnp.einsum("...hqk,...khd->...qhd", attn, v).reshape(*lead, n, w)
+        return self.proj(out)
+
+    def __call__(self, x: jax.Array, c: jax.Array) -> jax.Array:
+        s1, b1, g1, s2, b2, g2 = jnp.split(self.ada(jax.nn.silu(c)), 6, axis=-1)
+        h = _modulate(self.norm1(x), s1, b1).astype(self.dtype)
+        x = x + g1[..., None, :] * self._attention(h).astype(x.dtype)
+        h = _modulate(self.norm2(x), s2, b2).astype(self.dtype)
+        x = x + g2[..., None, :] * self.fc2(jax.nn.gelu(self.fc1(h))).astype(x.dtype)
+        return x
+
+
+class Backbone(nnx.Module):
+    """Positional embedding, `depth` DiT blocks and a modulated final norm."""
+
+    def __init__(self, width: int, depth: int, heads: int, mlp_ratio: float, n_tokens: int, *,
+                 rngs: nnx.Rngs, dtype=jnp.float32):
+        self.pos = nnx.Param(0.02 * jax.random.normal(rngs.params(), (n_tokens, width)))
+        self.time = TimeEmbedding(width, rngs=rngs)
+        self.blocks = nnx.List([DiTBlock(width, heads, mlp_ratio, rngs=rngs, dtype=dtype) for _ in range(depth)])
+        self.norm = nnx.LayerNorm(width, use_bias=False, use_scale=False, rngs=rngs)
+        self.final = nnx.Linear(width, 2 * width, rngs=rngs, kernel_init=nnx.initializers.zeros_init())
+
+    def __call__(self, tokens: jax.Array, tau: jax.Array) -> jax.Array:
+        """tokens [..., n, width], tau [...] -> [..., n, width]."""
+        c = self.time(jnp.broadcast_to(tau, tokens.shape[:-2]))
+        x = tokens + self.pos[...]
+        for block in self.blocks:
+            x = block(x, c)
+        shift, scale = jnp.split(self.final(jax.nn.silu(c)), 2, axis=-1)
+        return _modulate(self.norm(x), shift, scale)

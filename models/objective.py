@@ -1,0 +1,61 @@
+"""The flow-matching objective on the linear path (eq. flow-matching-objective).
+
+X^tau = (1 - tau) eps + tau X (tau = 0 noise, tau = 1 data) and the target
+velocity X - eps; tau is sampled uniformly or logit-normally. The stage-wise
+action flow is trained on the clean future states as its context, perturbed
+by a little noise so that it tolerates generated (and feedback-refreshed)
+states at inference.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from models.dataset import Batch
+
+TAU_SAMPLING = ("uniform", "logit_normal")
+
+
+def sample_tau(key: jax.Array, shape, how: str) -> jax.Array:
+    """Flow times for training: U(0, 1) or sigmoid(N(0, 1))."""
+    if how == "uniform":
+        return jax.random.uniform(key, shape)
+    if how == "logit_normal":
+        return jax.nn.sigmoid(jax.random.normal(key, shape))
+    raise ValueError(f"tau_sampling must be one of {TAU_SAMPLING}; got {how!r}")
+
+
+def _path(key, x1, tau):
+    eps = jax.random.normal(key, x1.shape)
+    t = tau.reshape(tau.shape + (1,) * (x1.ndim - tau.ndim))
+    return (1.0 - t) * eps + t * x1, x1 - eps
+
+
+def _mse(v, u):
+    return jnp.mean(jnp.square(v.astype(jnp.float32) - u))
+
+
+def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "uniform",
+         context_noise: float = 0.05) -> jax.Array:
+    """Mean-squared velocity error of `model` on `batch` (scalar)."""
+    k_tau, k_z, k_a, k_ctx = jax.random.split(key, 4)
+    tau = sample_tau(k_tau, batch.z.shape[:1], tau_sampling)
+    z_t, u_z = _path(k_z, batch.z, tau)
+    if arch == "world":
+        return _mse(model(z_t, tau, batch.history, batch.task), u_z)
+    a_t, u_a = _path(k_a, batch.a, tau)
+    if arch == "joint":
+        v_z, v_a = model(z_t, a_t, tau, batch.history, batch.task)
+        n_z, n_a = u_z[0].size, u_a[0].size
+        # Per-coordinate mean over the whole joint chunk.
+        return (_mse(v_z, u_z) * n_z + _mse(v_a, u_a) * n_a) / (n_z + n_a)
+    if arch == "stagewise":
+        ctx = batch.z + context_noise * jax.random.normal(k_ctx, batch.z.shape)
+        # Independent flow times for the two flows: they are separate models.
+        tau_a = sample_tau(jax.random.fold_in(k_tau, 1), batch.z.shape[:1], tau_sampling)
+        a_t, u_a = _path(k_a, batch.a, tau_a)
+        return _mse(model.state(z_t, tau, batch.history, batch.task), u_z) + _mse(
+            model.action(a_t, tau_a, batch.history, batch.task, ctx), u_a
+        )
+    raise ValueError(f"arch must be one of ('joint', 'stagewise', 'world'); got {arch!r}")

@@ -1,0 +1,65 @@
+"""From a checkpoint to the plain callables that `fbfm_jax` consumes.
+
+Cross the NNX boundary once: inside a jitted function call
+`policy(ckpt.graphdef, params, ckpt.normalizer)` with `params` a traced
+argument; it merges the model and returns a `fbfm_jax.rollout` policy whose
+fields work in the model's normalised coordinates, plus the maps between
+environment units and model units (the task condition is normalised here,
+actions are decoded back to environment units).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from fbfm_jax.masks import JointChunk
+from fbfm_jax.rollout import Condition, JointPolicy, StagewisePolicy
+from models.normalize import Normalizer
+
+
+def _task(norm: Normalizer, cond: Condition) -> jax.Array:
+    return norm.c(cond.task)
+
+
+def policy(graphdef, params: nnx.State, norm: Normalizer):
+    """A JointPolicy or StagewisePolicy for a joint or stage-wise checkpoint."""
+    model = nnx.merge(graphdef, params)
+    cfg = model.cfg
+    decode = norm.a_inv
+    if cfg.arch == "joint":
+        def field(x: JointChunk, tau, cond: Condition) -> JointChunk:
+            v_z, v_a = model(x.z, x.a, tau, cond.history, _task(norm, cond))
+            return JointChunk(v_z, v_a)
+
+        return JointPolicy(field=field, decode_action=decode, action_size=cfg.d_a)
+    if cfg.arch == "stagewise":
+        def state_field(z, tau, cond: Condition):
+            return model.state(z, tau, cond.history, _task(norm, cond))
+
+        def action_field(a, tau, cond: Condition, context):
+            return model.action(a, tau, cond.history, _task(norm, cond), context)
+
+        return StagewisePolicy(state_field=state_field, action_field=action_field, decode_action=decode,
+                               action_size=cfg.d_a)
+    raise ValueError(f"a policy needs a joint or stage-wise checkpoint; got arch {cfg.arch!r}")
+
+
+def world_field(graphdef, params: nnx.State, norm: Normalizer) -> Callable:
+    """The state-only world model as `field(z, tau, cond) -> v` (normalised coordinates)."""
+    model = nnx.merge(graphdef, params)
+    if model.cfg.arch != "world":
+        raise ValueError(f"world_field needs a world-model checkpoint; got arch {model.cfg.arch!r}")
+
+    def field(z, tau, cond: Condition):
+        return model(z, tau, cond.history, _task(norm, cond))
+
+    return field
+
+
+def latent_fn(encode: Callable, norm: Normalizer) -> Callable:
+    """obs -> the model's latent: the task's encoder followed by the checkpoint's normalisation."""
+    return lambda obs: norm.z(jnp.asarray(encode(obs), jnp.float32))

@@ -1,0 +1,245 @@
+"""Flow-matching training with optax: AdamW, warm-up + cosine decay, clipping, EMA.
+
+`train(TrainConfig(...))` cuts windows from demonstrations, fits the quantile
+normalisation on the training episodes, and runs a jitted `lax.scan` of
+`steps_per_call` optimiser steps per host call (batches are gathered on the
+device). It shows a progress bar (loss, steps/s, ETA), evaluates a fixed
+validation batch of held-out episodes, writes the loss curve as CSV and PNG,
+saves a resumable training state as it goes, and finally the EMA weights as a
+checkpoint.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx, serialization
+
+from models import checkpoint, dataset, objective, wam
+from models.config import GPU_SCALE, WAMConfig
+from models.normalize import fit
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Training run (also the `fbfm train` flags)."""
+
+    task: str = "push"
+    arch: str = "joint"  # joint | stagewise | world
+    steps: int = 20000
+    out: str = "runs/push_joint"
+    data: str = ""  # demonstration directory ("" = data/<task>, generated if missing)
+    episodes: int = 2000  # demonstrations to generate when `data` has none
+    batch_size: int = 256
+    lr: float = 3e-4
+    warmup: int = 500
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    tau_sampling: str = "uniform"  # uniform | logit_normal
+    context_noise: float = 0.05  # stage-wise action-context noise (normalised units)
+    val_fraction: float = 0.1
+    val_every: int = 1000
+    steps_per_call: int = 50
+    seed: int = 0
+    scale: str = "cpu"  # cpu (default sizes) | gpu (models.config.GPU_SCALE)
+    horizon: int = 0  # 0: the architecture's default (16; world model 120)
+    width: int = 0  # 0: the scale's default
+    depth: int = 0
+    progress: bool = True
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "val_every", "steps_per_call", "episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
+        if self.scale not in ("cpu", "gpu"):
+            raise ValueError(f"scale must be 'cpu' or 'gpu'; got {self.scale!r}")
+        if not (self.lr > 0 and 0 <= self.ema_decay < 1 and self.grad_clip > 0):
+            raise ValueError("lr and grad_clip must be > 0 and ema_decay in [0, 1)")
+        objective.sample_tau(jax.random.PRNGKey(0), (1,), self.tau_sampling)  # validates the name
+
+
+def model_config(cfg: TrainConfig, d_z: int, d_a: int, d_c: int) -> WAMConfig:
+    """The model config a training run builds (world models: 30 slots at stride 4)."""
+    size = dict(GPU_SCALE) if cfg.scale == "gpu" else {}
+    if cfg.width:
+        size["width"] = cfg.width
+    if cfg.depth:
+        size["depth"] = cfg.depth
+    horizon = cfg.horizon or (120 if cfg.arch == "world" else 16)
+    return WAMConfig(arch=cfg.arch, d_z=d_z, d_a=0 if cfg.arch == "world" else d_a, d_c=d_c, horizon=horizon, **size)
+
+
+def optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
+    schedule = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, min(cfg.warmup, cfg.steps - 1) or 1, cfg.steps,
+                                                  end_value=0.05 * cfg.lr)
+    return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adamw(schedule, weight_decay=cfg.weight_decay))
+
+
+def _atomic_write(path: pathlib.Path, blob: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "wb") as f:
+        f.write(blob)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _save_state(path: pathlib.Path, state, step: int, fingerprint: str, history: list) -> None:
+    leaves = [np.asarray(x) for x in jax.tree.leaves(state)]
+    blob = serialization.msgpack_serialize({"leaves": leaves, "step": step, "fingerprint": fingerprint,
+                                            "history": json.dumps(history)})
+    _atomic_write(path, blob)
+
+
+def _load_state(path: pathlib.Path, template, fingerprint: str):
+    if not path.is_file():
+        return None
+    payload = serialization.msgpack_restore(path.read_bytes())
+    if payload["fingerprint"] != fingerprint:
+        raise ValueError(f"{path} belongs to a different training config; use another --out or delete it")
+    treedef = jax.tree.structure(template)
+    leaves = [jnp.asarray(x) for x in payload["leaves"]]
+    if len(leaves) != treedef.num_leaves:
+        raise ValueError(f"{path} does not match the model; delete it to restart")
+    return jax.tree.unflatten(treedef, leaves), int(payload["step"]), json.loads(payload["history"])
+
+
+def make_step_fn(cfg: TrainConfig, mcfg: WAMConfig, graphdef, tx, demos: dataset.Demos):
+    """`steps_per_call` optimiser steps in one jitted scan: (state, key) -> (state, losses)."""
+
+    def loss_fn(params, batch, key):
+        return objective.loss(nnx.merge(graphdef, params), mcfg.arch, batch, key, cfg.tau_sampling, cfg.context_noise)
+
+    def one(state, key):
+        params, ema, opt_state = state
+        kb, kl = jax.random.split(key)
+        batch = dataset.sample(demos, mcfg, kb, cfg.batch_size)
+        loss, grads = jax.value_and_grad(loss_fn)(params, batch, kl)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        ema = optax.incremental_update(params, ema, 1.0 - cfg.ema_decay)
+        return (params, ema, opt_state), loss
+
+    @jax.jit
+    def run(state, key):
+        return jax.lax.scan(one, state, jax.random.split(key, cfg.steps_per_call))
+
+    return run, jax.jit(loss_fn)
+
+
+def _load_demos(cfg: TrainConfig):
+    """Demonstrations of the task (generated on first use) as raw arrays + the task's encoder."""
+    from sim import data as sim_data
+    from sim import registry
+
+    env = registry.load(cfg.task)
+    root = pathlib.Path(cfg.data or f"data/{cfg.task}")
+    if not (root / "meta.json").is_file():
+        sim_data.generate(sim_data.DataConfig(task=cfg.task, episodes=cfg.episodes, out=str(root), seed=cfg.seed),
+                          progress=cfg.progress)
+    demo = sim_data.load(str(root))
+    z = np.asarray(jax.jit(jax.vmap(jax.vmap(env.encode)))(jnp.asarray(demo["obs"])))
+    return env, z, np.asarray(demo["label"]), np.asarray(demo["condition"]), demo
+
+
+def train(cfg: TrainConfig) -> dict:
+    """Runs (or resumes) a training run; returns its record (also in out/train.json)."""
+    out = pathlib.Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    env, z, a, c, demo = _load_demos(cfg)
+    train_idx, val_idx = dataset.split_episodes(len(z), cfg.val_fraction, cfg.seed)
+    norm = fit(z[train_idx], a[train_idx], c[train_idx])
+    mcfg = model_config(cfg, z.shape[-1], a.shape[-1], c.shape[-1])
+    demos = dataset.to_demos(z[train_idx], a[train_idx], c[train_idx], norm)
+    val = dataset.to_demos(z[val_idx], a[val_idx], c[val_idx], norm)
+    graphdef, params = nnx.split(wam.build(mcfg, cfg.seed), nnx.Param)
+    params = nnx.to_pure_dict(params)
+    tx = optimizer(cfg)
+    state = (params, params, tx.init(params))
+    fingerprint = json.dumps([dataclasses.asdict(cfg) | {"progress": None}, mcfg.to_dict()], sort_keys=True)
+    resumed = _load_state(out / "train_state.msgpack", state, fingerprint)
+    step, history = (0, []) if resumed is None else resumed[1:]
+    if resumed is not None:
+        state = resumed[0]
+    run, eval_loss = make_step_fn(cfg, mcfg, graphdef, tx, demos)
+    val_batch = dataset.sample(val, mcfg, jax.random.PRNGKey(10_000 + cfg.seed), 1024)
+    val_key = jax.random.PRNGKey(20_000 + cfg.seed)
+    key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), step)
+    calls = math.ceil((cfg.steps - step) / cfg.steps_per_call)
+    bar = _bar(cfg, step)
+    t_start, steps_done, recent = time.time(), 0, []
+    for _ in range(calls):
+        key, sub = jax.random.split(key)
+        state, losses = run(state, sub)
+        recent.append(float(jnp.mean(losses)))
+        step += cfg.steps_per_call
+        steps_done += cfg.steps_per_call
+        if bar is not None:
+            bar.update(cfg.steps_per_call)
+            bar.set_postfix(loss=f"{recent[-1]:.4f}")
+        if step % cfg.val_every < cfg.steps_per_call or step >= cfg.steps:
+            v = float(eval_loss(state[1], val_batch, val_key))
+            history.append({"step": step, "train_loss": float(np.mean(recent)), "val_loss": v,
+                            "wall_s": time.time() - t_start})
+            recent = []
+            _save_state(out / "train_state.msgpack", state, step, fingerprint, history)
+            _write_curve(out, history)
+    if bar is not None:
+        bar.close()
+    wall = time.time() - t_start
+    record = {
+        "task": cfg.task, "arch": cfg.arch, "steps": step, "train_config": dataclasses.asdict(cfg),
+        "model_config": mcfg.to_dict(), "params": wam.param_count(nnx.merge(graphdef, state[1])),
+        "episodes_train": int(len(train_idx)), "episodes_val": int(len(val_idx)),
+        "data": {"dir": str(cfg.data or f"data/{cfg.task}"), "meta": demo.get("meta", {})},
+        "final_train_loss": history[-1]["train_loss"] if history else None,
+        "final_val_loss": history[-1]["val_loss"] if history else None,
+        "wall_s_this_session": wall, "steps_per_s": steps_done / wall if wall > 0 else None,
+        "device": jax.devices()[0].device_kind, "jax": jax.__version__,
+    }
+    checkpoint.save(out / "model.ckpt", mcfg, state[1], norm, record)
+    (out / "train.json").write_text(json.dumps(record, indent=2, default=str))
+    return record
+
+
+def _bar(cfg: TrainConfig, start: int):
+    if not cfg.progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=cfg.steps, initial=start, desc=f"train {cfg.task}/{cfg.arch}", unit="step", dynamic_ncols=True)
+
+
+def _write_curve(out: pathlib.Path, history: list) -> None:
+    with open(out / "loss.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["step", "train_loss", "val_loss", "wall_s"])
+        w.writeheader()
+        w.writerows(history)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    steps = [h["step"] for h in history]
+    ax.plot(steps, [h["train_loss"] for h in history], label="train")
+    ax.plot(steps, [h["val_loss"] for h in history], label="validation (held-out demos)")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("flow-matching loss")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "loss.png", dpi=120)
+    plt.close(fig)

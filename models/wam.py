@@ -1,0 +1,138 @@
+"""World-action models in flax.nnx: joint, stage-wise and state-only.
+
+Token layout of one chunk (bidirectional attention over all of them):
+
+    [history z_{t - (n_hist - 1) hs}, ..., z_t] [task c_T] [state slots Z] [actions A]
+
+Each token type has its own input projection; learned positions tell slots and
+steps apart; flow time conditions every block by adaLN-Zero.
+
+* `JointWAM`: one velocity field over [Z; A] (eq. joint-generation-model).
+* `StageWiseWAM`: a state flow v^Z(Z, tau; H) and an action flow
+  v^A(A, tau; H, C^Z) whose context C^Z = Phi_Z(Z_check) embeds (refreshed)
+  clean future states as extra tokens (eqs. stage-wise-factorization,
+  state-context-refresh).
+* `StateWorldModel`: the state flow alone, over a longer horizon.
+
+All models work in normalised coordinates and accept any leading batch shape.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from models.config import WAMConfig
+from models.layers import Backbone
+
+
+def _dtype(cfg: WAMConfig):
+    return jnp.bfloat16 if cfg.dtype == "bfloat16" else jnp.float32
+
+
+def _head(width: int, out: int, rngs: nnx.Rngs) -> nnx.Linear:
+    # Zero-initialised output: the untrained field is v = 0, a stable start for flow matching.
+    return nnx.Linear(width, out, rngs=rngs, kernel_init=nnx.initializers.zeros_init())
+
+
+class _Prefix(nnx.Module):
+    """History and task tokens shared by every model."""
+
+    def __init__(self, cfg: WAMConfig, *, rngs: nnx.Rngs):
+        self.hist_in = nnx.Linear(cfg.d_z, cfg.width, rngs=rngs)
+        self.task_in = nnx.Linear(cfg.d_c, cfg.width, rngs=rngs) if cfg.d_c else None
+        self.n_tokens = cfg.n_hist + (1 if cfg.d_c else 0)
+
+    def __call__(self, history: jax.Array, task: jax.Array) -> list[jax.Array]:
+        tokens = [self.hist_in(history)]
+        if self.task_in is not None:
+            tokens.append(self.task_in(task)[..., None, :])
+        return tokens
+
+
+def _broadcast(tokens: list[jax.Array]) -> jax.Array:
+    lead = jnp.broadcast_shapes(*(t.shape[:-2] for t in tokens))
+    return jnp.concatenate([jnp.broadcast_to(t, lead + t.shape[-2:]) for t in tokens], axis=-2)
+
+
+class JointWAM(nnx.Module):
+    """One velocity field over the joint chunk [Z; A] (DreamZero-like)."""
+
+    def __init__(self, cfg: WAMConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        self.prefix = _Prefix(cfg, rngs=rngs)
+        self.z_in = nnx.Linear(cfg.d_z, cfg.width, rngs=rngs)
+        self.a_in = nnx.Linear(cfg.d_a, cfg.width, rngs=rngs)
+        n = self.prefix.n_tokens + cfg.n_slots + cfg.horizon
+        self.backbone = Backbone(cfg.width, cfg.depth, cfg.heads, cfg.mlp_ratio, n, rngs=rngs, dtype=_dtype(cfg))
+        self.z_out = _head(cfg.width, cfg.d_z, rngs)
+        self.a_out = _head(cfg.width, cfg.d_a, rngs)
+
+    def __call__(self, z, a, tau, history, task):
+        """z [..., n_slots, d_z], a [..., H, d_a], tau [...] -> (v_z, v_a)."""
+        p = self.prefix.n_tokens
+        h = self.backbone(_broadcast(self.prefix(history, task) + [self.z_in(z), self.a_in(a)]), tau)
+        s = self.cfg.n_slots
+        return self.z_out(h[..., p : p + s, :]), self.a_out(h[..., p + s :, :])
+
+
+class StateFlow(nnx.Module):
+    """v^Z(Z, tau; H): the state flow of a stage-wise WAM, and the state-only world model."""
+
+    def __init__(self, cfg: WAMConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        self.prefix = _Prefix(cfg, rngs=rngs)
+        self.z_in = nnx.Linear(cfg.d_z, cfg.width, rngs=rngs)
+        n = self.prefix.n_tokens + cfg.n_slots
+        self.backbone = Backbone(cfg.width, cfg.depth, cfg.heads, cfg.mlp_ratio, n, rngs=rngs, dtype=_dtype(cfg))
+        self.z_out = _head(cfg.width, cfg.d_z, rngs)
+
+    def __call__(self, z, tau, history, task):
+        """z [..., n_slots, d_z] -> v_z."""
+        h = self.backbone(_broadcast(self.prefix(history, task) + [self.z_in(z)]), tau)
+        return self.z_out(h[..., self.prefix.n_tokens :, :])
+
+
+class ActionFlow(nnx.Module):
+    """v^A(A, tau; H, C^Z): actions given history and the clean state context Phi_Z(Z_check)."""
+
+    def __init__(self, cfg: WAMConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        self.prefix = _Prefix(cfg, rngs=rngs)
+        self.ctx_in = nnx.Linear(cfg.d_z, cfg.width, rngs=rngs)  # Phi_Z: clean states -> context tokens
+        self.a_in = nnx.Linear(cfg.d_a, cfg.width, rngs=rngs)
+        n = self.prefix.n_tokens + cfg.n_slots + cfg.horizon
+        self.backbone = Backbone(cfg.width, cfg.action_depth, cfg.heads, cfg.mlp_ratio, n, rngs=rngs,
+                                 dtype=_dtype(cfg))
+        self.a_out = _head(cfg.width, cfg.d_a, rngs)
+
+    def __call__(self, a, tau, history, task, context):
+        """a [..., H, d_a], context [..., n_slots, d_z] -> v_a."""
+        tokens = self.prefix(history, task) + [self.ctx_in(context), self.a_in(a)]
+        h = self.backbone(_broadcast(tokens), tau)
+        return self.a_out(h[..., self.prefix.n_tokens + self.cfg.n_slots :, :])
+
+
+class StageWiseWAM(nnx.Module):
+    """A state flow, then an action flow on the generated (refreshed) states (LingBot-VA-like)."""
+
+    def __init__(self, cfg: WAMConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        self.state = StateFlow(cfg, rngs=rngs)
+        self.action = ActionFlow(cfg, rngs=rngs)
+
+
+class StateWorldModel(StateFlow):
+    """State-only world model (no actions), for the prediction diagnostic."""
+
+
+def build(cfg: WAMConfig, seed: int = 0) -> nnx.Module:
+    """A freshly initialised model of `cfg.arch`."""
+    rngs = nnx.Rngs(params=seed)
+    return {"joint": JointWAM, "stagewise": StageWiseWAM, "world": StateWorldModel}[cfg.arch](cfg, rngs=rngs)
+
+
+def param_count(model: nnx.Module) -> int:
+    """Number of trainable scalars."""
+    return sum(int(x.size) for x in jax.tree.leaves(nnx.state(model, nnx.Param)))

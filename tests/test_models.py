@@ -1,0 +1,185 @@
+"""Tests of the WAMs, the flow-matching training step and checkpoints (synthetic data, CPU-sized)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from models import checkpoint, dataset, normalize, policy, train, wam
+from models.config import WAMConfig
+from fbfm_jax.masks import JointChunk
+from fbfm_jax.rollout import Condition
+
+TINY = dict(d_z=4, d_a=2, d_c=2, horizon=8, state_stride=4, n_hist=2, hist_stride=2, width=32, depth=1, heads=2,
+            action_depth=1)
+
+
+def _synthetic(n_ep=64, steps=40, seed=0):
+    """A damped linear system driven by a noisy linear feedback law towards a goal."""
+    rng = np.random.default_rng(seed)
+    goal = rng.uniform(-1, 1, (n_ep, 2))
+    z = np.zeros((n_ep, steps + 1, 4), np.float32)
+    a = np.zeros((n_ep, steps, 2), np.float32)
+    z[:, 0, :2] = rng.uniform(-1, 1, (n_ep, 2))
+    for t in range(steps):
+        pos, vel = z[:, t, :2], z[:, t, 2:]
+        a[:, t] = np.clip(2.0 * (goal - pos) - 1.0 * vel, -1, 1)
+        vel = 0.8 * vel + 0.2 * (a[:, t] + 0.1 * rng.normal(size=(n_ep, 2)))
+        z[:, t + 1] = np.concatenate([pos + 0.1 * vel, vel], -1)
+    return z, a, goal.astype(np.float32)
+
+
+def _randomize_heads(model, seed=0):
+    """Replace the zero-initialised output heads by random weights (structure tests)."""
+    graphdef, params = nnx.split(model, nnx.Param)
+    pure = nnx.to_pure_dict(params)
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(pure)
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
+    new = [0.3 * jax.random.normal(k, v.shape) if "out" in jax.tree_util.keystr(p) or "ada" in jax.tree_util.keystr(p)
+           or "final" in jax.tree_util.keystr(p) else v for k, (p, v) in zip(keys, leaves)]
+    return nnx.merge(graphdef, jax.tree_util.tree_unflatten(treedef, new))
+
+
+@pytest.fixture(scope="module")
+def trained_joint():
+    z, a, c = _synthetic()
+    norm = normalize.fit(z, a, c)
+    cfg = WAMConfig(arch="joint", **TINY)
+    tcfg = train.TrainConfig(steps=300, batch_size=64, lr=2e-3, warmup=20, steps_per_call=50, ema_decay=0.9,
+                             progress=False)
+    graphdef, params = nnx.split(wam.build(cfg), nnx.Param)
+    params = nnx.to_pure_dict(params)
+    tx = train.optimizer(tcfg)
+    run, eval_loss = train.make_step_fn(tcfg, cfg, graphdef, tx, dataset.to_demos(z, a, c, norm))
+    state = (params, params, tx.init(params))
+    losses = []
+    for i in range(tcfg.steps // tcfg.steps_per_call):
+        state, l = run(state, jax.random.PRNGKey(i))
+        losses.append(np.asarray(l))
+    return cfg, graphdef, state[1], norm, np.concatenate(losses)
+
+
+def test_loss_decreases_within_a_few_hundred_steps(trained_joint):
+    losses = trained_joint[-1]
+    assert losses.shape == (300,)
+    assert losses[-50:].mean() < 0.5 * losses[:50].mean()
+
+
+def test_checkpoint_round_trip_is_bitwise(trained_joint, tmp_path):
+    cfg, graphdef, params, norm, _ = trained_joint
+    path = tmp_path / "m.ckpt"
+    checkpoint.save(path, cfg, params, norm, {"task": "synthetic", "arch": "joint"})
+    ck = checkpoint.load(path, task="synthetic", arch="joint")
+    assert ck.config == cfg
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(ck.params)):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(norm, ck.normalizer):
+        np.testing.assert_array_equal(a, b)
+    p1, p2 = policy.policy(graphdef, params, norm), policy.policy(ck.graphdef, ck.params, ck.normalizer)
+    x = JointChunk(jnp.ones((2, 4)), -jnp.ones((8, 2)))
+    cond = Condition(history=jnp.zeros((2, 4)), task=jnp.array([0.3, -0.2]))
+    for a, b in zip(jax.tree.leaves(p1.field(x, 0.4, cond)), jax.tree.leaves(p2.field(x, 0.4, cond))):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_bad_checkpoints_raise_clear_errors(trained_joint, tmp_path):
+    cfg, _, params, norm, _ = trained_joint
+    path = tmp_path / "m.ckpt"
+    checkpoint.save(path, cfg, params, norm, {"task": "push", "arch": "joint"})
+    with pytest.raises(ValueError, match="trained on task 'push', not 'ball_stop'"):
+        checkpoint.load(path, task="ball_stop")
+    with pytest.raises(ValueError, match="architecture 'joint', not 'stagewise'"):
+        checkpoint.load(path, arch="stagewise")
+    blob = path.read_bytes()
+    (tmp_path / "cut.ckpt").write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(ValueError, match="truncated or corrupt"):
+        checkpoint.load(tmp_path / "cut.ckpt")
+    flipped = bytearray(blob)
+    flipped[-200] ^= 0xFF  # inside the parameter bytes
+    (tmp_path / "flip.ckpt").write_bytes(bytes(flipped))
+    with pytest.raises(ValueError, match="corrupt"):
+        checkpoint.load(tmp_path / "flip.ckpt")
+    # A config that does not match the stored shapes.
+    wider = dataclasses.replace(cfg, width=48, heads=2)
+    other = nnx.split(wam.build(wider), nnx.Param)[1]
+    checkpoint.save(tmp_path / "w.ckpt", cfg, other, norm, {"task": "push"})
+    with pytest.raises(ValueError, match="parameter .* has shape"):
+        checkpoint.load(tmp_path / "w.ckpt")
+    with pytest.raises(ValueError, match="does not exist"):
+        checkpoint.load(tmp_path / "missing.ckpt")
+
+
+def test_atomic_save_leaves_no_partial_file(trained_joint, tmp_path, monkeypatch):
+    cfg, _, params, norm, _ = trained_joint
+    path = tmp_path / "m.ckpt"
+    checkpoint.save(path, cfg, params, norm, {"task": "t"})
+    before = path.read_bytes()
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(checkpoint.os, "replace", boom)
+    with pytest.raises(OSError):
+        checkpoint.save(path, cfg, params, norm, {"task": "other"})
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["m.ckpt"]
+
+
+def test_stagewise_action_field_depends_on_state_context():
+    model = _randomize_heads(wam.build(WAMConfig(arch="stagewise", **TINY)))
+    a = jnp.ones((8, 2))
+    hist, task = jnp.zeros((2, 4)), jnp.zeros(2)
+    ctx = jax.random.normal(jax.random.PRNGKey(1), (2, 4))
+    v1 = model.action(a, 0.5, hist, task, ctx)
+    v2 = model.action(a, 0.5, hist, task, ctx.at[1].add(1.0))
+    assert float(jnp.abs(v1 - v2).max()) > 1e-3
+
+
+def test_joint_jacobian_has_state_to_action_block(trained_joint):
+    cfg, graphdef, params, norm, _ = trained_joint
+    model = nnx.merge(graphdef, params)
+    hist, task = jnp.zeros((2, 4)), jnp.zeros(2)
+    z, a = jax.random.normal(jax.random.PRNGKey(2), (2, 4)), jax.random.normal(jax.random.PRNGKey(3), (8, 2))
+    # d v_A / d Z: how a state-slot change moves the action velocity (J_ZA^T's transpose).
+    j_za = jax.jacrev(lambda z_: model(z_, a, 0.5, hist, task)[1])(z)
+    assert float(jnp.abs(j_za).max()) > 1e-4
+
+
+def test_models_accept_batches_and_single_samples():
+    for arch in ("joint", "stagewise", "world"):
+        kw = dict(TINY) | ({"d_a": 0} if arch == "world" else {})
+        model = _randomize_heads(wam.build(WAMConfig(arch=arch, **kw)))
+        z, hist, task = jnp.ones((3, 2, 4)), jnp.zeros((3, 2, 4)), jnp.zeros((3, 2))
+        if arch == "joint":
+            out = model(z, jnp.ones((3, 8, 2)), jnp.full(3, 0.5), hist, task)[1]
+            single = model(z[0], jnp.ones((8, 2)), 0.5, hist[0], task[0])[1]
+        elif arch == "stagewise":
+            out = model.state(z, jnp.full(3, 0.5), hist, task)
+            single = model.state(z[0], 0.5, hist[0], task[0])
+        else:
+            out, single = model(z, jnp.full(3, 0.5), hist, task), model(z[0], 0.5, hist[0], task[0])
+        np.testing.assert_allclose(out[0], single, rtol=1e-5, atol=1e-6)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="arch must be one of"):
+        WAMConfig(arch="diffusion", d_z=2, d_a=1, d_c=0)
+    with pytest.raises(ValueError, match="state_stride must divide horizon"):
+        WAMConfig(arch="joint", d_z=2, d_a=1, d_c=0, horizon=10, state_stride=4)
+    with pytest.raises(ValueError, match="d_a must be 0"):
+        WAMConfig(arch="world", d_z=2, d_a=1, d_c=0)
+    with pytest.raises(ValueError, match="tau_sampling must be one of"):
+        train.TrainConfig(tau_sampling="beta")
+
+
+def test_normalizer_round_trip_and_quantiles():
+    x = np.random.default_rng(0).normal(size=(10000, 3)).astype(np.float32)
+    x[:, 2] = 0.0  # a constant coordinate keeps a unit span
+    n = normalize.fit(x, x[:, :2], x[:, :1])
+    xn = np.asarray(n.z(x))
+    np.testing.assert_allclose(np.percentile(xn[:, :2], [1, 99], axis=0), [[-1, -1], [1, 1]], atol=1e-3)
+    np.testing.assert_allclose(n.z_inv(n.z(x)), x, atol=1e-5)
+    assert np.all(np.isfinite(xn))
