@@ -42,6 +42,7 @@ __all__ = [
     "sample_stagewise",
     "sample_unguided",
     "split_clock",
+    "sample_states",
     "execute",
     "ExecState",
     "refreshed_context",
@@ -410,15 +411,7 @@ def sample_stagewise(
     """
     _check_chunk(JointChunk(z0, a0), constraints)
     gates = masks.mode_gates(params.mode)
-    state_stage = _Stage(
-        field=lambda z, tau, snap: state_field(z, tau),
-        constraint=lambda snap: (
-            snap.target,
-            (fb.slot_weights(snap, params.confidence) * gates.state)[:, None],
-            params.kp * params.p_z,
-        ),
-        split=lambda t: (t, None),
-    )
+    state_stage = _state_stage(state_field, params, gates.state)
     run, ex0 = _start(constraints, world, world_state, overlap_actions, window)
     z_hat, ex, diag_z = _guided_scan(state_stage, solver, z0, state_schedule, params.beta, reuse, run, ex0)
 
@@ -434,6 +427,56 @@ def sample_stagewise(
     ex = run.release(ex, action_schedule.released[-1])
     diags = jax.tree.map(lambda p, q: jnp.concatenate([p, q]), diag_z, diag_a)
     return SampleResult(x=JointChunk(z=z_hat, a=a_hat), exec=ex, diagnostics=diags, context=context(ex.feedback))
+
+
+def _state_stage(state_field: Callable, params: GuidanceParams, gate) -> _Stage:
+    """The state flow: guided by the dynamic state mask and the state preconditioner kp * p_z."""
+    return _Stage(
+        field=lambda z, tau, snap: state_field(z, tau),
+        constraint=lambda snap: (
+            snap.target, (fb.slot_weights(snap, params.confidence) * gate)[:, None], params.kp * params.p_z
+        ),
+        split=lambda t: (t, None),
+    )
+
+
+def sample_states(
+    state_field: Callable,
+    z0: jax.Array,
+    feedback: fb.FeedbackState,
+    offsets: jax.Array,
+    params: GuidanceParams,
+    schedule: Schedule,
+    *,
+    solver=Euler(),
+    world: World | None = None,
+    world_state: PyTree = None,
+    window: int = 1,
+    reuse: bool = False,
+) -> SampleResult:
+    """State-only FBFM (a world model, no actions): the state flow with dynamic feedback.
+
+    With `replay_world()` and a precomputed latent sequence this is the
+    prediction-only use: measurements are released by `schedule.released` and
+    constrain the slots they realize (Section 5.4, App. E). FBFM mode enables the
+    state mask; NONE and RTC leave the prediction open loop.
+
+    Args:
+      state_field: `state_field(z [n_slots, d_z], tau) -> v`.
+      z0: [n_slots, d_z] noise.
+      feedback: launch feedback; offsets: [n_slots] slot realization counts.
+    Returns:
+      SampleResult with x the generated [n_slots, d_z] states.
+    """
+    validation.check_same_shape("feedback.target", feedback.target.shape, z0.shape, "[n_slots, d_z] of z0")
+    validation.check_same_shape("offsets", offsets.shape, z0.shape[:1], "[n_slots]")
+    stage = _state_stage(state_field, params, masks.mode_gates(params.mode).state)
+    # No actions: the world ignores the (empty) action it is handed.
+    run = _Run(world, jnp.zeros((1, 0), z0.dtype), offsets, window)
+    ex0 = ExecState(world_state, feedback, jnp.zeros((), jnp.int32))
+    z, ex, diags = _guided_scan(stage, solver, z0, schedule, params.beta, reuse, run, ex0)
+    ex = run.release(ex, schedule.released[-1])
+    return SampleResult(x=z, exec=ex, diagnostics=diags, context=None)
 
 
 def split_clock(released: jax.Array, num_state_evals: int) -> tuple[jax.Array, jax.Array]:

@@ -73,3 +73,67 @@ def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, 
     perm = np.random.default_rng(seed).permutation(n)
     n_val = max(1, int(round(n * val_fraction)))
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+LATENTS_FORMAT = "fbfm-jax-latent-demos-v1"
+
+
+def save_latents(path, z: np.ndarray, label: np.ndarray, condition: np.ndarray, meta: dict) -> None:
+    """Demonstrations already encoded (z = task encoder of the observations), one .npz file.
+
+    Training from this file needs neither the simulator nor its encoder, so it
+    runs on machines without mujoco (and would take a learned encoder's latents).
+    """
+    import json
+    import os
+    import pathlib
+
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, z=np.asarray(z, np.float32), label=np.asarray(label, np.float32),
+                        condition=np.asarray(condition, np.float32), format=LATENTS_FORMAT,
+                        meta=json.dumps(meta, default=str))
+    os.replace(tmp, path)
+
+
+def load_latents(path) -> dict:
+    """Reads `save_latents` output: z, label, condition arrays and meta."""
+    import json
+
+    with np.load(path, allow_pickle=False) as f:
+        if str(f["format"]) != LATENTS_FORMAT:
+            raise ValueError(f"{path} is not a latent-demonstration file ({LATENTS_FORMAT})")
+        return {"z": f["z"], "label": f["label"], "condition": f["condition"], "meta": json.loads(str(f["meta"]))}
+
+
+def export_latents(task: str, data_dir: str, out: str) -> dict:
+    """Encodes a `sim.data` dataset with the task's encoder into a latent-demonstration file."""
+    import jax
+
+    from sim import data as sim_data
+    from sim import registry
+
+    env = registry.load(task)
+    demo = sim_data.load(data_dir)
+    if demo["meta"].get("task") != task:
+        raise ValueError(f"{data_dir} holds task {demo['meta'].get('task')!r}, not {task!r}")
+    z = np.asarray(jax.jit(env.encode)(demo["obs"]))
+    save_latents(out, z, demo["label"], demo["condition"], {"task": task, "source": str(data_dir), **demo["meta"]})
+    return {"task": task, "episodes": int(z.shape[0]), "steps": int(z.shape[1] - 1), "out": out}
+
+
+def main(argv=None) -> None:
+    """`python -m models.dataset --task push --data data/push --out data/push.latents.npz`."""
+    import argparse
+
+    p = argparse.ArgumentParser(description=export_latents.__doc__)
+    p.add_argument("--task", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True)
+    a = p.parse_args(argv)
+    print(export_latents(a.task, a.data, a.out))
+
+
+if __name__ == "__main__":
+    main()

@@ -54,7 +54,7 @@ class TrainConfig:
     steps_per_call: int = 50
     seed: int = 0
     scale: str = "cpu"  # cpu (default sizes) | gpu (models.config.GPU_SCALE)
-    horizon: int = 0  # 0: the architecture's default (16; world model 120)
+    horizon: int = 0  # 0: the architecture's default (24 actions; world model 120)
     width: int = 0  # 0: the scale's default
     depth: int = 0
     progress: bool = True
@@ -77,7 +77,7 @@ def model_config(cfg: TrainConfig, d_z: int, d_a: int, d_c: int) -> WAMConfig:
         size["width"] = cfg.width
     if cfg.depth:
         size["depth"] = cfg.depth
-    horizon = cfg.horizon or (120 if cfg.arch == "world" else 16)
+    horizon = cfg.horizon or (120 if cfg.arch == "world" else 24)
     return WAMConfig(arch=cfg.arch, d_z=d_z, d_a=0 if cfg.arch == "world" else d_a, d_c=d_c, horizon=horizon, **size)
 
 
@@ -93,6 +93,7 @@ def _atomic_write(path: pathlib.Path, blob: bytes) -> None:
         f.write(blob)
         f.flush()
         os.fsync(f.fileno())
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
 
 
@@ -140,7 +141,16 @@ def make_step_fn(cfg: TrainConfig, mcfg: WAMConfig, graphdef, tx, demos: dataset
 
 
 def _load_demos(cfg: TrainConfig):
-    """Demonstrations of the task (generated on first use) as raw arrays + the task's encoder."""
+    """Latents z [E, T+1, d_z], labels [E, T, d_a], conditions [E, d_c] and the data's meta.
+
+    `cfg.data` is a `sim.data` directory (encoded here with the task's encoder;
+    generated on first use) or a latent-demonstration `.npz` (no simulator needed).
+    """
+    if cfg.data.endswith(".npz"):
+        lat = dataset.load_latents(cfg.data)
+        if lat["meta"].get("task") != cfg.task:
+            raise ValueError(f"{cfg.data} holds task {lat['meta'].get('task')!r}, not {cfg.task!r}")
+        return lat["z"], lat["label"], lat["condition"], lat["meta"]
     from sim import data as sim_data
     from sim import registry
 
@@ -150,15 +160,15 @@ def _load_demos(cfg: TrainConfig):
         sim_data.generate(sim_data.DataConfig(task=cfg.task, episodes=cfg.episodes, out=str(root), seed=cfg.seed),
                           progress=cfg.progress)
     demo = sim_data.load(str(root))
-    z = np.asarray(jax.jit(jax.vmap(jax.vmap(env.encode)))(jnp.asarray(demo["obs"])))
-    return env, z, np.asarray(demo["label"]), np.asarray(demo["condition"]), demo
+    z = np.asarray(jax.jit(env.encode)(jnp.asarray(demo["obs"])))
+    return z, np.asarray(demo["label"]), np.asarray(demo["condition"]), demo["meta"]
 
 
 def train(cfg: TrainConfig) -> dict:
     """Runs (or resumes) a training run; returns its record (also in out/train.json)."""
     out = pathlib.Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    env, z, a, c, demo = _load_demos(cfg)
+    z, a, c, data_meta = _load_demos(cfg)
     train_idx, val_idx = dataset.split_episodes(len(z), cfg.val_fraction, cfg.seed)
     norm = fit(z[train_idx], a[train_idx], c[train_idx])
     mcfg = model_config(cfg, z.shape[-1], a.shape[-1], c.shape[-1])
@@ -179,11 +189,13 @@ def train(cfg: TrainConfig) -> dict:
     key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), step)
     calls = math.ceil((cfg.steps - step) / cfg.steps_per_call)
     bar = _bar(cfg, step)
-    t_start, steps_done, recent = time.time(), 0, []
+    t_start, steps_done, recent, t_warm = time.time(), 0, [], None
     for _ in range(calls):
         key, sub = jax.random.split(key)
         state, losses = run(state, sub)
         recent.append(float(jnp.mean(losses)))
+        if t_warm is None:  # the first call includes compilation
+            t_warm, warm_steps = time.time(), cfg.steps_per_call
         step += cfg.steps_per_call
         steps_done += cfg.steps_per_call
         if bar is not None:
@@ -203,10 +215,13 @@ def train(cfg: TrainConfig) -> dict:
         "task": cfg.task, "arch": cfg.arch, "steps": step, "train_config": dataclasses.asdict(cfg),
         "model_config": mcfg.to_dict(), "params": wam.param_count(nnx.merge(graphdef, state[1])),
         "episodes_train": int(len(train_idx)), "episodes_val": int(len(val_idx)),
-        "data": {"dir": str(cfg.data or f"data/{cfg.task}"), "meta": demo.get("meta", {})},
+        "data": {"source": str(cfg.data or f"data/{cfg.task}"), "episodes": int(len(z)),
+                 "steps_per_episode": int(z.shape[1] - 1), "meta": data_meta},
         "final_train_loss": history[-1]["train_loss"] if history else None,
         "final_val_loss": history[-1]["val_loss"] if history else None,
-        "wall_s_this_session": wall, "steps_per_s": steps_done / wall if wall > 0 else None,
+        "wall_s_this_session": wall, "compile_and_first_call_s": (t_warm or t_start) - t_start,
+        "steps_per_s": (steps_done - warm_steps) / (time.time() - t_warm) if t_warm and steps_done > warm_steps
+        else None,
         "device": jax.devices()[0].device_kind, "jax": jax.__version__,
     }
     checkpoint.save(out / "model.ckpt", mcfg, state[1], norm, record)

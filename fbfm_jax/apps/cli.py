@@ -9,6 +9,7 @@ so a flag and a config field never disagree:
     fbfm render   animated rollouts of a task
     fbfm sweep    vmapped gain sweeps in one compile
     fbfm predict  state-prediction coverage ablation of the world model
+    fbfm mechanism  the context-switch and cross-modal correction analysis
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from __future__ import annotations
 import os
 import sys
 
-USAGE = __doc__.split("\n\n")[1]
+USAGE = __doc__.split("\n\n")[2]
 
 
 def _commands():
@@ -54,8 +55,11 @@ def main(argv: list[str] | None = None) -> int:
 
     config_cls, run = commands[name]
     try:
+        # tyro reports a config's own ValueError (its __post_init__ checks) and exits with 2.
         cfg = tyro.cli(config_cls, args=argv[1:], prog=f"fbfm {name}")
         return int(run(cfg) or 0)
+    except SystemExit as exc:
+        return int(exc.code or 0) if isinstance(exc.code, int) else 2
     except ValueError as exc:
         print(f"fbfm {name}: error: {exc}", file=sys.stderr)
         return 2

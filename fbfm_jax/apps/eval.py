@@ -28,13 +28,9 @@ DEFAULT_TASKS = ("push", "ball_stop")
 
 
 @dataclasses.dataclass(frozen=True)
-class EvalConfig:
-    """Flags of `fbfm eval` (defaults: the CPU-sized job; see the README for the full grid)."""
+class RunFlags:
+    """Flags shared by `fbfm eval` and `fbfm sweep`: protocol, guidance, solver, output."""
 
-    tasks: tuple[str, ...] = DEFAULT_TASKS
-    archs: tuple[str, ...] = ("joint",)
-    methods: tuple[str, ...] = ("sync", "none", "rtc", "fbfm")
-    episodes: int = 32  # paired episodes per task, model and method
     delay: int = 8  # committed actions executed while the next chunk is generated
     execution: int = 0  # execution horizon s (0: s = delay, as in the paper)
     disturb: str = "default"  # "default" (the task's), "off", or "key=value,..." task-config overrides
@@ -47,35 +43,61 @@ class EvalConfig:
     solver: str = "euler"  # euler | ab2
     clock: str = "lockstep"  # lockstep | uniform
     native_every: int = 1  # evaluate the model every n-th solver step (Jacobian reuse in between)
-    bid_samples: int = 8
+    dtype: str = "float32"  # model compute: float32 | bfloat16 (guidance scalars stay float32)
     seed: int = 0
-    batch: int = 0  # episodes per compiled call (0: all at once); sets the resume granularity
     name: str = "eval"
     out: str = "results"
     checkpoints: str = str(wiring.DEFAULT_CHECKPOINTS)
     progress: bool = True
 
     def __post_init__(self):
-        M.check_methods(self.methods)
-        from sim import registry
-
-        bad = [t for t in self.tasks if t not in registry.ALL]
-        if bad or not self.tasks:
-            raise ValueError(f"tasks must be a non-empty subset of {tuple(registry.ALL)}; got {self.tasks}")
-        if not self.archs or any(a not in ("joint", "stagewise") for a in self.archs):
-            raise ValueError(f"archs must be a non-empty subset of ('joint', 'stagewise'); got {self.archs}")
-        for name in ("episodes", "num_steps", "action_steps", "native_every", "bid_samples"):
+        for name in ("num_steps", "action_steps", "native_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
-        if self.delay < 0 or self.execution < 0 or self.batch < 0:
-            raise ValueError(f"delay, execution and batch must be >= 0; got {self.delay}, {self.execution}, {self.batch}")
+        if self.delay < 0 or self.execution < 0:
+            raise ValueError(f"delay and execution must be >= 0; got {self.delay}, {self.execution}")
         for name in ("kp", "p_a", "beta"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0; got {getattr(self, name)}")
+        if self.solver not in ("euler", "ab2") or self.clock not in ("lockstep", "uniform"):
+            raise ValueError(f"solver must be euler|ab2 and clock lockstep|uniform; got {self.solver}, {self.clock}")
+        env_overrides(self.disturb)
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"dtype must be float32 or bfloat16; got {self.dtype!r}")
 
     @property
     def s(self) -> int:
         return self.execution or max(self.delay, 1)
+
+
+def check_tasks(tasks) -> None:
+    from sim import registry
+
+    bad = [t for t in tasks if t not in registry.ALL]
+    if bad or not tasks:
+        raise ValueError(f"tasks must be a non-empty subset of {tuple(registry.ALL)}; got {tuple(tasks)}")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig(RunFlags):
+    """Flags of `fbfm eval` (defaults: the CPU-sized job; see the README for the full grid)."""
+
+    tasks: tuple[str, ...] = DEFAULT_TASKS
+    archs: tuple[str, ...] = ("joint",)
+    methods: tuple[str, ...] = ("sync", "none", "rtc", "fbfm")
+    episodes: int = 32  # paired episodes per task, model and method
+    bid_samples: int = 8
+    batch: int = 0  # episodes per compiled call (0: all at once); sets the resume granularity
+
+    def __post_init__(self):
+        super().__post_init__()
+        M.check_methods(self.methods)
+        check_tasks(self.tasks)
+        if not self.archs or any(a not in ("joint", "stagewise") for a in self.archs):
+            raise ValueError(f"archs must be a non-empty subset of ('joint', 'stagewise'); got {self.archs}")
+        if self.episodes < 1 or self.bid_samples < 1 or self.batch < 0:
+            raise ValueError(f"episodes and bid_samples must be >= 1 and batch >= 0; got "
+                             f"{self.episodes}, {self.bid_samples}, {self.batch}")
 
 
 def env_overrides(disturb: str) -> dict:
@@ -111,43 +133,68 @@ def _chunks(cfg: EvalConfig):
     return [(i, min(size, cfg.episodes - i)) for i in range(0, cfg.episodes, size)]
 
 
+class Runner:
+    """Compiles a cell's program once per batch shape and runs batches of rows x episodes."""
+
+    def __init__(self, cell: wiring.Cell, spec=None, mesh=None):
+        self.cell, self.spec = cell, spec or cell.spec
+        self.mesh = mesh or sharding.mesh()
+        self._compiled: dict[int, object] = {}
+        self.compile_s = self.run_s = 0.0
+        self.compiles = 0
+
+    def __call__(self, rows: list, keys: jax.Array) -> list[dict]:
+        """Metrics of each row (a RolloutParams) on every key: a list of {metric: [episodes]}."""
+        size = keys.shape[0]
+        params = jax.tree.map(lambda *x: jnp.repeat(jnp.stack(x), size, axis=0), *rows)
+        (params, keys_b), n = sharding.pad((params, jnp.tile(keys, (len(rows), 1))), self.mesh.size)
+        padded = keys_b.shape[0]
+        if padded not in self._compiled:
+            t0 = time.time()
+            fn = sharding.jit_sharded(wiring.program(self.cell, self.spec), self.mesh)
+            self._compiled[padded] = fn.lower(self.cell.ckpt.params, params, keys_b).compile()
+            self.compile_s += time.time() - t0
+            self.compiles += 1
+        t0 = time.time()
+        out = jax.device_get(self._compiled[padded](self.cell.ckpt.params, params, keys_b))
+        self.run_s += time.time() - t0
+        arrays = {f: np.asarray(v)[:n] for f, v in out._asdict().items()}
+        return [{f: v[i * size : (i + 1) * size] for f, v in arrays.items()} for i in range(len(rows))]
+
+
+def load_eval_cell(cfg, task: str, arch: str) -> wiring.Cell:
+    """The cell of `task`/`arch` with the solver and clock flags of an eval-like config."""
+    return wiring.load_cell(task, arch, checkpoints=cfg.checkpoints, env_overrides=env_overrides(cfg.disturb),
+                            num_steps=cfg.num_steps, action_steps=cfg.action_steps, solver=cfg.solver,
+                            clock=cfg.clock, native_every=cfg.native_every, min_execution=cfg.s, dtype=cfg.dtype)
+
+
 def run_cell(cfg: EvalConfig, task: str, arch: str, cell_dir: pathlib.Path, bar=None, mesh=None) -> dict:
     """Runs (or resumes) one (task, arch) cell; returns {method: {metric: [episodes]}}, timings."""
-    cell = wiring.load_cell(task, arch, checkpoints=cfg.checkpoints, env_overrides=env_overrides(cfg.disturb),
-                            num_steps=cfg.num_steps, action_steps=cfg.action_steps, solver=cfg.solver,
-                            clock=cfg.clock, native_every=cfg.native_every, min_execution=cfg.s)
+    cell = load_eval_cell(cfg, task, arch)
     ck = cell.ckpt.config
     p_z = M.resolve_p_z(cfg.p_z, cfg.delay, ck.horizon, ck.state_stride, ck.d_z, ck.d_a)
     kw = dict(delay=cfg.delay, execution=cfg.s, kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta)
     keys_all = episode_keys(cfg.seed, task, cfg.episodes)
-    mesh = mesh or sharding.mesh()
     per_method: dict[str, dict[str, list]] = {m: {} for m in cfg.methods}
     timing = {"compile_s": 0.0, "run_s": 0.0}
     for group in _groups(cfg.methods):
         spec = cell.spec if group[0] != "bid" else dataclasses.replace(cell.spec, bid_samples=cfg.bid_samples)
-        compiled = None
+        runner = Runner(cell, spec, mesh)
         for start, size in _chunks(cfg):
             path = cell_dir / f"{task}_{arch}_{'-'.join(group)}_{start:06d}.npz"
             if not path.is_file():
-                params = M.batch(group, size, ck.horizon, **kw)
-                keys = jnp.tile(keys_all[start : start + size], (len(group), 1))
-                (params, keys), n = sharding.pad((params, keys), mesh.size)
-                if compiled is None or compiled[1] != n:
-                    t0 = time.time()
-                    fn = sharding.jit_sharded(wiring.program(cell, spec), mesh)
-                    compiled = (fn.lower(cell.ckpt.params, params, keys).compile(), n)
-                    timing["compile_s"] += time.time() - t0
-                t0 = time.time()
-                metrics = jax.device_get(compiled[0](cell.ckpt.params, params, keys))
-                timing["run_s"] += time.time() - t0
-                arrays = {f: np.asarray(v)[:n] for f, v in metrics._asdict().items()}
-                _atomic_npz(path, arrays)
+                rows = [M.method_params(m, ck.horizon, **kw) for m in group]
+                outs = runner(rows, keys_all[start : start + size])
+                _atomic_npz(path, {f"{m}/{f}": v for m, o in zip(group, outs) for f, v in o.items()})
             loaded = np.load(path)
-            for gi, m in enumerate(group):
-                for f in loaded.files:
-                    per_method[m].setdefault(f, []).append(loaded[f][gi * size : (gi + 1) * size])
+            for key in loaded.files:
+                m, f = key.split("/")
+                per_method[m].setdefault(f, []).append(loaded[key])
             if bar is not None:
                 bar.update(size * len(group))
+        timing["compile_s"] += runner.compile_s
+        timing["run_s"] += runner.run_s
     results = {m: {f: np.concatenate(v) for f, v in d.items()} for m, d in per_method.items()}
     return {"results": results, "timing": timing, "p_z": p_z, "spec": dataclasses.asdict(cell.spec)}
 

@@ -9,9 +9,6 @@ committed prefix.
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
-
 from fbfm_jax import masks, precondition, rollout
 
 # name -> (mode, prefix schedule, synchronous, BID)
@@ -68,10 +65,3 @@ def method_params(name: str, horizon: int, *, delay: int, execution: int, kp: fl
     mode, schedule, synchronous, _ = METHODS[name]
     return rollout.rollout_params(horizon, mode=mode, delay=0 if synchronous else delay, execution=execution,
                                   schedule=schedule, kp=kp, p_z=p_z, p_a=p_a, beta=beta)
-
-
-def batch(names, episodes: int, horizon: int, **kwargs) -> rollout.RolloutParams:
-    """Params [len(names) * episodes]: method-major, each method repeated over the episodes."""
-    rows = [method_params(n, horizon, **kwargs) for n in names]
-    stacked = jax.tree.map(lambda *x: jnp.stack(x), *rows)
-    return jax.tree.map(lambda x: jnp.repeat(x, episodes, axis=0), stacked)

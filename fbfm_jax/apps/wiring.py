@@ -48,7 +48,7 @@ def env_fns(env, latent: Callable) -> rollout.EnvFns:
 
 
 def load_cell(task: str, arch: str, *, checkpoints: str | pathlib.Path = DEFAULT_CHECKPOINTS,
-              env_overrides: dict | None = None, **spec_overrides) -> Cell:
+              env_overrides: dict | None = None, dtype: str = "float32", **spec_overrides) -> Cell:
     """Loads the task and its checkpoint and derives the rollout spec.
 
     Args:
@@ -56,6 +56,7 @@ def load_cell(task: str, arch: str, *, checkpoints: str | pathlib.Path = DEFAULT
       arch: "joint" or "stagewise".
       checkpoints: directory holding `<task>_<arch>.ckpt`.
       env_overrides: task config overrides (e.g. disturbance settings).
+      dtype: model compute dtype ("float32" or "bfloat16"; parameters stay float32).
       spec_overrides: RolloutSpec fields (num_steps, solver, clock, min_execution, ...).
     """
     from models import checkpoint, policy
@@ -66,6 +67,13 @@ def load_cell(task: str, arch: str, *, checkpoints: str | pathlib.Path = DEFAULT
         raise ValueError(f"no checkpoint for task {task!r} and arch {arch!r} at {path}; "
                          f"train one with: fbfm train --task {task} --arch {arch} --out runs/{task}_{arch}")
     ckpt = checkpoint.load(path, task=task, arch=arch)
+    if dtype != ckpt.config.dtype:
+        from flax import nnx
+
+        from models import wam
+
+        config = dataclasses.replace(ckpt.config, dtype=dtype)
+        ckpt = ckpt._replace(config=config, graphdef=nnx.split(wam.build(config), nnx.Param)[0])
     env = registry.load(task, env_overrides or None)
     cfg = ckpt.config
     fields = dict(arch=arch, horizon=cfg.horizon, state_stride=cfg.state_stride, n_hist=cfg.n_hist,

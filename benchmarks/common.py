@@ -1,0 +1,75 @@
+"""Timing helpers and the default models of the benchmarks."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def timeit(fn, *args, repeats: int = 20, warmup: int = 2) -> dict:
+    """Median wall time of `fn(*args)` (blocked until ready), after warm-up calls."""
+    for _ in range(warmup):
+        jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return {"median_s": statistics.median(times), "min_s": min(times), "repeats": repeats}
+
+
+def compile_timed(fn, *args):
+    """AOT-compiles `fn` for `args`; returns (compiled, seconds)."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    return compiled, time.perf_counter() - t0
+
+
+def default_model(task: str, arch: str, dtype: str = "float32"):
+    """The shipped checkpoint of (task, arch) if present, else a fresh model of the default config.
+
+    Returns (graphdef, params, normalizer, config, source).
+    """
+    from flax import nnx
+
+    from models import checkpoint, wam
+    from models.normalize import Normalizer
+
+    path = ROOT / "checkpoints" / f"{task}_{arch}.ckpt"
+    if path.is_file():
+        ck = checkpoint.load(path)
+        cfg = dataclasses.replace(ck.config, dtype=dtype)
+        graphdef = nnx.split(wam.build(cfg), nnx.Param)[0]
+        return graphdef, ck.params, ck.normalizer, cfg, str(path.relative_to(ROOT))
+    from models.config import WAMConfig
+    from sim import registry
+
+    env = registry.load(task)
+    cfg = WAMConfig(arch=arch, d_z=env.latent_size, d_a=env.action_size, d_c=env.condition_size, horizon=24,
+                    dtype=dtype)
+    graphdef, params = nnx.split(wam.build(cfg), nnx.Param)
+    z, a, c = jnp.zeros(cfg.d_z), jnp.zeros(cfg.d_a), jnp.zeros(cfg.d_c)
+    return graphdef, nnx.to_pure_dict(params), Normalizer(z - 1, z + 1, a - 1, a + 1, c - 1, c + 1), cfg, "fresh init"
+
+
+def peak_memory() -> int | None:
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
+def write(path: pathlib.Path, record: dict) -> None:
+    from fbfm_jax.apps import provenance
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    record = {"provenance": provenance.record(), **record}
+    path.write_text(json.dumps(record, indent=2, default=lambda x: np.asarray(x).tolist()) + "\n")
+    print(f"wrote {path}")

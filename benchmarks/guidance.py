@@ -1,0 +1,259 @@
+"""Guidance cost: overhead over the unguided field, the RTC-reference structure, chunk latency, bf16.
+
+    python -m benchmarks.guidance --out benchmarks/results/guidance_<device>.json
+
+1. Time per solver evaluation of the default joint and stage-wise models,
+   unguided vs FBFM-guided (one `jax.vjp` of the endpoint over the batched
+   field), at several batch sizes; the floor of guided / unguided is about 2.
+2. The same guided step written as RTC's reference code writes it: a
+   per-sample `jax.vmap` around `jax.vjp`, delay, schedule and mode as static
+   Python values (one compile per setting). Speed at a fixed batch and the
+   compile count and wall time of a sweep over 5 delays x 3 modes, against our
+   traced version (one compile).
+3. Latency of one whole FBFM chunk at batch 1 (all solver evaluations,
+   feedback installation included).
+4. bf16 model compute with float32 guidance scalars: speed and the change of
+   the guided sample against float32.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from benchmarks.common import compile_timed, default_model, peak_memory, timeit, write
+from fbfm_jax import clock, feedback, guidance, masks, rollout, samplers, solvers
+from fbfm_jax.masks import JointChunk
+
+K = 10  # solver evaluations per chunk
+
+
+def _inputs(cfg, batch: int, key):
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    x = JointChunk(jax.random.normal(k1, (batch, cfg.n_slots, cfg.d_z)), jax.random.normal(k2, (batch, cfg.horizon, cfg.d_a)))
+    cond = rollout.Condition(jax.random.normal(k3, (batch, cfg.n_hist, cfg.d_z)), jax.random.normal(k4, (batch, cfg.d_c)))
+    target = JointChunk(jnp.ones_like(x.z), jnp.zeros_like(x.a))
+    return x, cond, target
+
+
+def _fields(graphdef, params, cfg):
+    """Batched native fields of the model: the joint field or the stage-wise action field."""
+    model = nnx.merge(graphdef, params)
+    if cfg.arch == "joint":
+        def field(x, tau, cond):
+            return JointChunk(*model(x.z, x.a, tau, cond.history, cond.task))
+        return field
+    # Stage-wise: time the action flow (the state flow has the joint field's token count minus the actions).
+    def action_field(x, tau, cond):
+        return JointChunk(jnp.zeros_like(x.z), model.action(x.a, tau, cond.history, cond.task, x.z))
+    return action_field
+
+
+def overhead(graphdef, params, cfg, batches, repeats) -> list[dict]:
+    taus = solvers.flow_times(K)
+    rows = []
+    for b in batches:
+        x, cond, target = _inputs(cfg, b, jax.random.PRNGKey(b))
+        weight = masks.joint_weights(jnp.array([1.0] * 2 + [0.0] * (cfg.n_slots - 2)),
+                                     masks.prefix_weights(8, 8, cfg.horizon, "zeros"), cfg.d_z, cfg.d_a)
+
+        def unguided(params, x, cond):
+            field = _fields(graphdef, params, cfg)
+
+            def step(x, k):
+                v = field(x, taus[k], cond)
+                return jax.tree.map(lambda a, u: a + (taus[k + 1] - taus[k]) * u, x, v), None
+            return jax.lax.scan(step, x, jnp.arange(K))[0]
+
+        def guided(params, x, cond):
+            field = _fields(graphdef, params, cfg)
+
+            def step(x, k):
+                v, _ = guidance.guided_velocity(lambda x_, t_: field(x_, t_, cond), x, taus[k], target, weight,
+                                                precond=JointChunk(0.5, 1.0), beta=10.0)
+                return jax.tree.map(lambda a, u: a + (taus[k + 1] - taus[k]) * u, x, v), None
+            return jax.lax.scan(step, x, jnp.arange(K))[0]
+
+        fu, cu = compile_timed(unguided, params, x, cond)
+        fg, cg = compile_timed(guided, params, x, cond)
+        tu, tg = timeit(fu, params, x, cond, repeats=repeats), timeit(fg, params, x, cond, repeats=repeats)
+        rows.append({"arch": cfg.arch, "batch": b, "unguided_ms_per_eval": 1e3 * tu["median_s"] / K,
+                     "guided_ms_per_eval": 1e3 * tg["median_s"] / K, "ratio": tg["median_s"] / tu["median_s"],
+                     "compile_s": cu + cg})
+        print(rows[-1], flush=True)
+    return rows
+
+
+def _reference_program(graphdef, params, cfg, delay: int, schedule: str, mode: str):
+    """RTC's reference structure: vmap(vjp) per sample; delay, schedule, mode static (Python)."""
+    taus = solvers.flow_times(K)
+    w_np = np.asarray(masks.prefix_weights(delay, delay, cfg.horizon, schedule))  # computed at trace time
+    w_a = jnp.asarray(w_np if mode != "none" else np.zeros_like(w_np))[:, None]
+    w_z = (1.0 if mode == "fbfm" else 0.0) * jnp.array([1.0] * min(delay // cfg.state_stride, cfg.n_slots)
+                                                        + [0.0] * (cfg.n_slots - min(delay // cfg.state_stride, cfg.n_slots)))[:, None]
+
+    def run(params, x, cond, target):
+        model = nnx.merge(graphdef, params)
+
+        def single(x1, c1, y1):
+            def step(x, k):
+                tau = taus[k]
+
+                def denoiser(x_):
+                    v = JointChunk(*model(x_.z, x_.a, tau, c1.history, c1.task))
+                    return jax.tree.map(lambda a, u: a + (1 - tau) * u, x_, v), v
+                if mode == "none":
+                    v = JointChunk(*model(x.z, x.a, tau, c1.history, c1.task))
+                else:
+                    x1_hat, vjp_fn, v = jax.vjp(denoiser, x, has_aux=True)
+                    err = JointChunk((y1.z - x1_hat.z) * w_z, (y1.a - x1_hat.a) * w_a)
+                    g = vjp_fn(err)[0]
+                    lam = guidance.guidance_weight(tau, 10.0)
+                    v = jax.tree.map(lambda u, gi: u + lam * gi, v, g)
+                return jax.tree.map(lambda a, u: a + (taus[k + 1] - taus[k]) * u, x, v), None
+            return jax.lax.scan(step, x1, jnp.arange(K))[0]
+        return jax.vmap(single)(x, cond, target)
+
+    return run
+
+
+def reference_vs_ours(graphdef, params, cfg, batch: int, repeats: int) -> dict:
+    x, cond, target = _inputs(cfg, batch, jax.random.PRNGKey(0))
+    delays, modes = (2, 4, 6, 8, 10), ("none", "rtc", "fbfm")
+    t0 = time.perf_counter()
+    ref_compiles, ref_out = 0, []
+    for d in delays:
+        for m in modes:
+            fn, _ = compile_timed(_reference_program(graphdef, params, cfg, d, "zeros", m), params, x, cond, target)
+            ref_compiles += 1
+            ref_out.append(jax.block_until_ready(fn(params, x, cond, target)))
+    ref_wall = time.perf_counter() - t0
+    ref_step = timeit(fn, params, x, cond, target, repeats=repeats)  # the last setting (fbfm, delay 10)
+
+    offsets = clock.slot_offsets(cfg.n_slots, cfg.state_stride)
+
+    def ours(params, x, cond, target, mode, delay):
+        model = nnx.merge(graphdef, params)
+
+        def single(x1, c1, y1, m, d):
+            field = lambda x_, t_: JointChunk(*model(x_.z, x_.a, t_, c1.history, c1.task))  # noqa: E731
+            fb0 = feedback.feedback_init(jnp.zeros(cfg.d_z), cfg.n_slots, cfg.d_z, cfg.horizon)
+            fb0 = jax.lax.fori_loop(0, cfg.n_slots, lambda i, f: jax.lax.cond(
+                offsets[i] <= d, lambda f: feedback.install(f, i, y1.z[i]), lambda f: f, f), fb0)
+            cons = samplers.Constraints(y1.a, masks.action_weights(d, d, cfg.horizon, "zeros"), fb0, offsets)
+            return samplers.sample_joint(field, x1, cons, samplers.guidance_params(mode=m), samplers.make_schedule(
+                solvers.flow_times(K))).x
+        return jax.vmap(single, in_axes=(0, 0, 0, None, None))(x, cond, target, mode, delay)
+
+    t0 = time.perf_counter()
+    fn, _ = compile_timed(ours, params, x, cond, target, jnp.int32(0), jnp.int32(2))
+    for d in delays:
+        for mi in range(3):
+            jax.block_until_ready(fn(params, x, cond, target, jnp.int32(mi), jnp.int32(d)))
+    ours_wall = time.perf_counter() - t0
+    ours_step = timeit(fn, params, x, cond, target, jnp.int32(2), jnp.int32(10), repeats=repeats)
+    return {"batch": batch, "settings": len(delays) * len(modes), "reference_compiles": ref_compiles,
+            "ours_compiles": 1, "reference_sweep_wall_s": ref_wall, "ours_sweep_wall_s": ours_wall,
+            "reference_ms_per_chunk": 1e3 * ref_step["median_s"], "ours_ms_per_chunk": 1e3 * ours_step["median_s"],
+            "sweep_speedup": ref_wall / ours_wall, "per_chunk_speedup": ref_step["median_s"] / ours_step["median_s"]}
+
+
+def latency(graphdef, params, cfg, repeats: int) -> dict:
+    """One FBFM chunk at batch 1 with the world (a replayed latent stream) inside the scan."""
+    pol = None
+    x, cond, target = _inputs(cfg, 1, jax.random.PRNGKey(1))
+    x, cond = jax.tree.map(lambda a: a[0], (x, cond))
+    offsets = clock.slot_offsets(cfg.n_slots, cfg.state_stride)
+    stream = jax.random.normal(jax.random.PRNGKey(2), (cfg.horizon, cfg.d_z))
+
+    def chunk(params, x, cond, stream):
+        from models.policy import policy as make_policy
+        from models.normalize import Normalizer
+
+        z, a, c = jnp.zeros(cfg.d_z), jnp.zeros(cfg.d_a), jnp.zeros(cfg.d_c)
+        p = make_policy(graphdef, params, Normalizer(z - 1, z + 1, a - 1, a + 1, c - 1, c + 1))
+        cons = samplers.Constraints(jnp.zeros((cfg.horizon, cfg.d_a)), masks.action_weights(8, 8, cfg.horizon),
+                                    feedback.feedback_init(jnp.zeros(cfg.d_z), cfg.n_slots, cfg.d_z, cfg.horizon), offsets)
+        gp = samplers.guidance_params(mode=masks.Mode.FBFM)
+        common = dict(world=samplers.replay_world(), world_state=(stream, jnp.zeros((), jnp.int32)),
+                      overlap_actions=cons.action_target)
+        if cfg.arch == "joint":
+            sched = samplers.make_schedule(solvers.flow_times(K), clock.lockstep_clock(K, 8))
+            return samplers.sample_joint(lambda x_, t_: p.field(x_, t_, cond), x, cons, gp, sched, **common).x
+        rz, ra = samplers.split_clock(clock.lockstep_clock(2 * K, 8), K)
+        sz, sa = samplers.make_schedule(solvers.flow_times(K), rz), samplers.make_schedule(solvers.flow_times(K), ra)
+        return samplers.sample_stagewise(lambda z, t: p.state_field(z, t, cond), lambda a, t, ctx: p.action_field(
+            a, t, cond, ctx), x.z, x.a, cons, gp, sz, sa, **common).x
+
+    del pol
+    fn, c_s = compile_timed(chunk, params, x, cond, stream)
+    t = timeit(fn, params, x, cond, stream, repeats=repeats * 5)
+    evals = K if cfg.arch == "joint" else 2 * K
+    return {"arch": cfg.arch, "evaluations": evals, "ms_per_chunk": 1e3 * t["median_s"],
+            "ms_per_guided_eval": 1e3 * t["median_s"] / evals, "compile_s": c_s}
+
+
+def precision(task: str, arch: str, batch: int, repeats: int) -> dict:
+    """bf16 model compute (float32 params, guidance scalars and sample) against float32."""
+    out = {}
+    samples = {}
+    for dtype in ("float32", "bfloat16"):
+        graphdef, params, _, cfg, _ = default_model(task, arch, dtype)
+        x, cond, target = _inputs(cfg, batch, jax.random.PRNGKey(3))
+        weight = masks.joint_weights(jnp.array([1.0] * 2 + [0.0] * (cfg.n_slots - 2)),
+                                     masks.prefix_weights(8, 8, cfg.horizon, "zeros"), cfg.d_z, cfg.d_a)
+        taus = solvers.flow_times(K)
+
+        def guided(params, x, cond):
+            field = _fields(graphdef, params, cfg)
+
+            def step(x, k):
+                v, _ = guidance.guided_velocity(lambda x_, t_: field(x_, t_, cond), x, taus[k], target, weight)
+                return jax.tree.map(lambda a, u: a + (taus[k + 1] - taus[k]) * u.astype(a.dtype), x, v), None
+            return jax.lax.scan(step, x, jnp.arange(K))[0]
+
+        fn, _ = compile_timed(guided, params, x, cond)
+        out[f"{dtype}_ms_per_eval"] = 1e3 * timeit(fn, params, x, cond, repeats=repeats)["median_s"] / K
+        samples[dtype] = fn(params, x, cond)
+    diff = jax.tree.map(lambda a, b: float(jnp.sqrt(jnp.mean(jnp.square(a - b.astype(a.dtype))))),
+                        samples["float32"], samples["bfloat16"])
+    scale = jax.tree.map(lambda a: float(jnp.sqrt(jnp.mean(jnp.square(a)))), samples["float32"])
+    out.update({"arch": arch, "batch": batch, "speedup": out["float32_ms_per_eval"] / out["bfloat16_ms_per_eval"],
+                "rms_change_states": diff.z, "rms_change_actions": diff.a, "rms_states": scale.z,
+                "rms_actions": scale.a})
+    return out
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="push")
+    p.add_argument("--batches", default="1,64,256,1024,4096")
+    p.add_argument("--reference-batch", type=int, default=256)
+    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--out", default="benchmarks/results/guidance.json")
+    a = p.parse_args(argv)
+    batches = [int(b) for b in a.batches.split(",")]
+    record = {"task": a.task, "K": K, "overhead": [], "latency": [], "precision": []}
+    for arch in ("joint", "stagewise"):
+        graphdef, params, _, cfg, source = default_model(a.task, arch)
+        record[f"{arch}_model"] = {"source": source, "config": cfg.to_dict()}
+        record["overhead"] += overhead(graphdef, params, cfg, batches, a.repeats)
+        record["latency"].append(latency(graphdef, params, cfg, a.repeats))
+        print(record["latency"][-1], flush=True)
+        if arch == "joint":
+            record["reference"] = reference_vs_ours(graphdef, params, cfg, a.reference_batch, a.repeats)
+            print(record["reference"], flush=True)
+        record["precision"].append(precision(a.task, arch, max(batches), a.repeats))
+        print(record["precision"][-1], flush=True)
+    record["peak_memory_bytes"] = peak_memory()
+    write(pathlib.Path(a.out), record)
+
+
+if __name__ == "__main__":
+    main()

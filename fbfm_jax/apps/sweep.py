@@ -1,0 +1,227 @@
+"""`fbfm sweep`: a gain or delay as a traced axis, every value in one compiled call.
+
+A grid sweep stacks (values x episodes) rollout parameters into one batch, so
+the whole sweep is one `vmap`ped program: no Python loop over values, one
+compile. Every value runs the same episode keys, so values are paired.
+
+`--bisect N` reproduces the paper's kp search (App. D): the log-range
+endpoints and the unit gain first (one call), then N rounds that
+each evaluate the geometric midpoint between the best point and its better
+neighbour (one call each, all rounds sharing one compiled program).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+
+import numpy as np
+
+from fbfm_jax import stats
+from fbfm_jax.apps import eval as ev
+from fbfm_jax.apps import methods as M
+from fbfm_jax.apps import provenance, reporting
+
+PARAMS = ("kp", "p_z", "beta", "delay")
+LOG_AXES = ("kp", "p_z", "beta")
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig(ev.RunFlags):
+    """Flags of `fbfm sweep`."""
+
+    task: str = "push"
+    arch: str = "joint"
+    method: str = "fbfm"
+    param: str = "kp"  # kp | p_z | beta | delay
+    values: tuple[str, ...] = ("0.01", "0.1", "1", "10")  # grid (p_z also takes 1 / rms / l1)
+    bisect: int = 0  # > 0: the paper's log bisection of `param` over [lo, hi] with this many rounds
+    lo: float = 1e-3
+    hi: float = 1e2
+    episodes: int = 64
+    name: str = "sweep"
+
+    def __post_init__(self):
+        super().__post_init__()
+        ev.check_tasks((self.task,))
+        M.check_methods((self.method,))
+        if self.param not in PARAMS:
+            raise ValueError(f"param must be one of {PARAMS}; got {self.param!r}")
+        if self.episodes < 1 or self.bisect < 0:
+            raise ValueError(f"episodes must be >= 1 and bisect >= 0; got {self.episodes}, {self.bisect}")
+        if self.bisect:
+            if self.param not in LOG_AXES:
+                raise ValueError(f"--bisect searches a log axis {LOG_AXES}; got param {self.param!r}")
+            if not 0 < self.lo < self.hi:
+                raise ValueError(f"a log range needs 0 < lo < hi; got lo={self.lo}, hi={self.hi}")
+        elif not self.values:
+            raise ValueError("values must list at least one value (or pass --bisect N)")
+        else:
+            parse_values(self.param, self.values)
+
+
+def parse_values(param: str, values) -> list[tuple[str, float | str]]:
+    """(label, value) pairs; log axes need positive values; p_z may name a rule."""
+    out = []
+    for v in values:
+        if param == "p_z" and v in ("1", "one", "rms", "l1"):
+            out.append((v, v))
+            continue
+        try:
+            x = float(v)
+        except ValueError:
+            raise ValueError(f"values of {param} must be numbers" + (" or 1 / rms / l1" if param == "p_z" else "")
+                             + f"; got {v!r}") from None
+        if param in LOG_AXES and not x > 0:
+            raise ValueError(f"values of {param} lie on a log axis and must be > 0; got {v!r}")
+        if param == "delay" and (x != int(x) or x < 0):
+            raise ValueError(f"values of delay must be non-negative integers; got {v!r}")
+        out.append((v, x))
+    return out
+
+
+def _row_params(cfg: SweepConfig, cell, value) -> tuple:
+    ck = cell.ckpt.config
+    delay = int(value) if cfg.param == "delay" else cfg.delay
+    p_z = value if cfg.param == "p_z" else cfg.p_z
+    p_z = M.resolve_p_z(str(p_z) if not isinstance(p_z, float) else repr(p_z), delay, ck.horizon,
+                        ck.state_stride, ck.d_z, ck.d_a)
+    kw = dict(delay=delay, execution=max(cfg.execution, delay, 1), kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta)
+    if cfg.param in ("kp", "beta"):
+        kw[cfg.param] = float(value)
+    return M.method_params(cfg.method, ck.horizon, **kw), kw
+
+
+def run(cfg: SweepConfig) -> dict:
+    out = pathlib.Path(cfg.out)
+    store = out / cfg.name
+    store.mkdir(parents=True, exist_ok=True)
+    ev._check_resume(store, cfg)
+    grid = parse_values(cfg.param, cfg.values) if not cfg.bisect else []
+    min_s = min([max(cfg.execution, int(v), 1) for _, v in grid] if cfg.param == "delay" else [cfg.s])
+    cell = ev.load_eval_cell(dataclasses.replace(cfg, execution=min_s if cfg.param == "delay" else cfg.execution),
+                             cfg.task, cfg.arch)
+    runner = ev.Runner(cell)
+    keys = ev.episode_keys(cfg.seed, cfg.task, cfg.episodes)
+    done: dict[str, dict] = {}
+
+    def evaluate(points: list[tuple[str, float | str]]) -> None:
+        todo = [(lab, v) for lab, v in points if lab not in done and not (store / f"{_safe(lab)}.npz").is_file()]
+        if todo:
+            rows = [_row_params(cfg, cell, v)[0] for _, v in todo]
+            for (lab, _), res in zip(todo, runner(rows, keys)):
+                ev._atomic_npz(store / f"{_safe(lab)}.npz", res)
+        for lab, v in points:
+            loaded = np.load(store / f"{_safe(lab)}.npz")
+            done[lab] = {"value": v, "kw": _row_params(cfg, cell, v)[1], **{f: loaded[f] for f in loaded.files}}
+
+    def score(points):
+        evaluate(points)
+        return {lab: float(np.mean(done[lab]["success"])) for lab, _ in points}
+
+    if cfg.bisect:
+        list(bisection(cfg.lo, cfg.hi, cfg.bisect, score))
+    else:
+        evaluate(grid)
+    rows = summarize(cfg, done)
+    record = {"config": dataclasses.asdict(cfg), "provenance": provenance.record(), "rows": rows,
+              "compiles": runner.compiles, "compile_s": runner.compile_s, "run_s": runner.run_s,
+              "order": list(done)}
+    reporting.write_json(out / f"{cfg.name}.json", record)
+    reporting.write_csv(out / f"{cfg.name}.csv", rows)
+    plot(out / f"{cfg.name}.png", cfg, rows)
+    return record
+
+
+def bisection(lo: float, hi: float, rounds: int, score):
+    """The paper's logarithmic screening: yields the points in evaluation order.
+
+    `score(points)` evaluates [(label, value)] and returns {label: success}. Start:
+    lo, the unit gain 1 (the geometric midpoint if 1 is outside (lo, hi)) and hi,
+    as the paper's 0.001, 1, 100; each round: the geometric midpoint between the
+    best point and its better-scoring neighbour (App. D, Table kp-screening).
+    """
+    centre = 1.0 if lo < 1.0 < hi else math.sqrt(lo * hi)
+    pts = [(_label(x), x) for x in (lo, centre, hi)]
+    scores = dict(score(pts))
+    yield from pts
+    values = {lab: x for lab, x in pts}
+    for _ in range(rounds):
+        order = sorted(values, key=values.get)
+        best = max(order, key=lambda lab: (scores[lab], -abs(math.log(values[lab]))))
+        i = order.index(best)
+        nbrs = [order[j] for j in (i - 1, i + 1) if 0 <= j < len(order)]
+        nbr = max(nbrs, key=lambda lab: scores[lab])
+        x = math.sqrt(values[best] * values[nbr])
+        pt = (_label(x), x)
+        scores.update(score([pt]))
+        values[pt[0]] = x
+        yield pt
+
+
+def _label(x: float) -> str:
+    return f"{x:.6g}"
+
+
+def _safe(label: str) -> str:
+    return "v_" + label.replace("/", "_")
+
+
+def summarize(cfg: SweepConfig, done: dict) -> list[dict]:
+    best = max(done, key=lambda lab: np.mean(done[lab]["success"])) if done else None
+    rows = []
+    for lab, d in done.items():
+        rs = stats.rate_summary(d["success"])
+        ps = stats.paired_summary(done[best]["success"], d["success"])
+        rows.append({"param": cfg.param, "label": lab, "value": d["kw"].get(cfg.param, d["value"])
+                     if cfg.param != "p_z" else d["kw"]["p_z"], "successes": rs.successes, "episodes": rs.n,
+                     "success": rs.rate, "ci_low": rs.low, "ci_high": rs.high,
+                     "max_action_norm": float(np.max(d["max_action_norm"])),
+                     "p95_action_norm": float(np.percentile(d["max_action_norm"], 95)),
+                     "mean_length": float(np.mean(d["length"])), "state_error": float(np.mean(d["state_error"])),
+                     "correction_z": float(np.mean(d["correction_z"])), "correction_a": float(np.mean(d["correction_a"])),
+                     "rejected_updates": int(np.sum(d["rejected_updates"])),
+                     "vs_best_p": ps.p_value, "vs_best_wins": ps.b_only, "vs_best_losses": ps.a_only})
+    return rows
+
+
+def plot(path: pathlib.Path, cfg: SweepConfig, rows: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = sorted(rows, key=lambda r: r["value"])
+    x = [r["value"] for r in rows]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(8, 3.2))
+    a1.errorbar(x, [r["success"] for r in rows], yerr=[[r["success"] - r["ci_low"] for r in rows],
+                [r["ci_high"] - r["success"] for r in rows]], marker="o", capsize=3)
+    a1.set_ylabel("success (Wilson 95%)")
+    a1.set_ylim(0, 1.05)
+    a2.plot(x, [r["max_action_norm"] for r in rows], marker="o", label="max")
+    a2.plot(x, [r["p95_action_norm"] for r in rows], marker="s", label="95th pct.")
+    a2.set_ylabel("max executed action norm")
+    a2.set_yscale("log")
+    a2.legend(fontsize=8)
+    for ax in (a1, a2):
+        ax.set_xlabel(cfg.param)
+        if cfg.param in LOG_AXES:
+            ax.set_xscale("log")
+    fig.suptitle(f"{cfg.task}/{cfg.arch} {cfg.method}: sweep of {cfg.param} ({rows[0]['episodes']} paired episodes "
+                 "per point)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(cfg: SweepConfig) -> int:
+    record = run(cfg)
+    print(reporting.table(record["rows"], ["label", "value", "successes", "episodes", "success", "ci_low", "ci_high",
+                                           "vs_best_p", "max_action_norm", "p95_action_norm", "state_error",
+                                           "correction_z", "correction_a"]))
+    print(f"\n{record['compiles']} compile(s), {record['compile_s']:.1f} s compile, {record['run_s']:.1f} s run; "
+          f"wrote {cfg.out}/{cfg.name}.json, .csv, .png")
+    print(json.dumps({"order": record["order"]}))
+    return 0

@@ -1,0 +1,160 @@
+"""End-to-end tests of `fbfm eval`, `fbfm sweep` and `fbfm predict` on tiny CPU checkpoints.
+
+The checkpoints are untrained tiny models with random output heads: these
+tests check the protocol's invariants and the commands' behaviour, not numbers.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from fbfm_jax.apps import cli, predict, sweep, wiring
+from fbfm_jax.apps import eval as ev
+from fbfm_jax.apps import methods as M
+from models import checkpoint, wam
+from models.config import WAMConfig
+from models.normalize import Normalizer
+from sim import registry
+
+TINY = dict(horizon=16, state_stride=4, n_hist=2, hist_stride=4, width=32, depth=1, heads=2, action_depth=1)
+
+
+def _save_random(directory, task, arch, seed=0, **overrides):
+    env = registry.load(task)
+    cfg = WAMConfig(arch=arch, d_z=env.latent_size, d_a=0 if arch == "world" else env.action_size,
+                    d_c=env.condition_size, **(TINY | overrides))
+    graphdef, params = nnx.split(wam.build(cfg, seed), nnx.Param)
+    pure = nnx.to_pure_dict(params)
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(pure)
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
+    # Random heads and modulations: a generic, non-trivial field (an untrained model is v = 0).
+    leaves = [0.2 * jax.random.normal(k, v.shape) if any(s in jax.tree_util.keystr(p) for s in ("out", "ada", "final"))
+              else v for k, (p, v) in zip(keys, leaves)]
+    z, a, c = jnp.zeros(cfg.d_z), jnp.zeros(cfg.d_a), jnp.zeros(cfg.d_c)
+    norm = Normalizer(z - 1, z + 1, a - 1, a + 1, c - 1, c + 1)
+    checkpoint.save(wiring.checkpoint_path(directory, task, arch), cfg, jax.tree_util.tree_unflatten(treedef, leaves),
+                    norm, {"task": task, "arch": arch})
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ckpts")
+    _save_random(d, "push", "joint")
+    _save_random(d, "push", "stagewise")
+    _save_random(d, "ball_collision", "world", horizon=40, state_stride=4)
+    return d
+
+
+def _cfg(ckpts, out, **kw):
+    base = dict(tasks=("push",), archs=("joint",), methods=("none", "rtc", "fbfm"), episodes=3, num_steps=4,
+                action_steps=4, checkpoints=str(ckpts), out=str(out), progress=False)
+    return ev.EvalConfig(**(base | kw))
+
+
+def test_eval_invariants(ckpts, tmp_path):
+    cfg = _cfg(ckpts, tmp_path)
+    record = ev.run(cfg)
+    rows = {r["method"]: r for r in record["rows"]}
+    # NONE: no correction at all. RTC: an action residual, which in a joint model also moves the
+    # state coordinates through the reciprocal cross block J_AZ. FBFM: state and action residuals.
+    assert rows["none"]["correction_a"] == 0.0 and rows["none"]["correction_z"] == 0.0
+    assert rows["rtc"]["correction_a"] > 0.0 and rows["fbfm"]["correction_z"] > 0.0
+    # Guided prefixes follow the committed actions far more closely.
+    assert rows["rtc"]["prefix_error"] < 0.2 * rows["none"]["prefix_error"]
+    assert rows["fbfm"]["prefix_error"] < 0.5 * rows["none"]["prefix_error"]
+    assert all(r["promotion_mismatches"] == 0 and r["feedback_rejected"] == 0 for r in rows.values())
+    assert "vs_rtc_p" in rows["fbfm"] and "vs_none_p" in rows["fbfm"]
+    for suffix in (".json", ".csv", ".png"):
+        assert (tmp_path / f"eval{suffix}").is_file()
+
+
+def test_paired_modes_start_from_identical_states(ckpts):
+    cell = wiring.load_cell("push", "joint", checkpoints=ckpts, num_steps=4, min_execution=8)
+    rows = [M.method_params(m, 16, delay=8, execution=8, kp=1.0, p_z=1.0, p_a=1.0, beta=10.0)
+            for m in ("none", "rtc", "fbfm")]
+    params = jax.tree.map(lambda *x: jnp.repeat(jnp.stack(x), 2, 0), *rows)
+    keys = jnp.tile(ev.episode_keys(0, "push", 2), (3, 1))
+    _, res = jax.jit(wiring.program(cell, keep=True))(cell.ckpt.params, params, keys)
+    z0 = np.asarray(res.log.z[:, 0])
+    np.testing.assert_array_equal(z0[0:2], z0[2:4])
+    np.testing.assert_array_equal(z0[0:2], z0[4:6])
+    # The first wave is awaited in every mode: the first 8 executed steps coincide.
+    np.testing.assert_array_equal(np.asarray(res.log.z[0:2, :9]), np.asarray(res.log.z[4:6, :9]))
+
+
+def test_eval_resumes_finished_chunks(ckpts, tmp_path, monkeypatch):
+    cfg = _cfg(ckpts, tmp_path, methods=("none", "rtc", "fbfm"), episodes=4, batch=2, archs=("stagewise",))
+    first = ev.run(cfg)
+    rows = {r["method"]: r for r in first["rows"]}
+    # Stage-wise RTC guides only the action flow: its state flow is never corrected.
+    assert rows["rtc"]["correction_z"] == 0.0 and rows["fbfm"]["correction_z"] > 0.0
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a finished chunk was recomputed")
+
+    monkeypatch.setattr(ev.Runner, "__call__", refuse)
+    second = ev.run(cfg)
+    assert [r["successes"] for r in first["rows"]] == [r["successes"] for r in second["rows"]]
+    with pytest.raises(ValueError, match="different configuration"):
+        ev.run(dataclasses.replace(cfg, kp=2.0))
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["eval", "--delay", "-1"], "delay and execution must be >= 0"),
+        (["eval", "--tasks", "juggle"], "tasks must be a non-empty subset"),
+        (["eval", "--methods", "magic"], "methods must be a non-empty subset"),
+        (["eval", "--disturb", "sometimes"], "disturb must be"),
+        (["eval", "--beta", "0"], "beta must be > 0"),
+        (["sweep", "--param", "kp", "--values", "0.1", "-1"], "log axis and must be > 0"),
+        (["sweep", "--param", "gamma"], "param must be one of"),
+        (["sweep", "--bisect", "3", "--lo", "1", "--hi", "0.1"], "0 < lo < hi"),
+        (["predict", "--coverage", "-2"], "coverage must list slot counts >= 0"),
+    ],
+)
+def test_invalid_flags_exit_with_a_clear_message(argv, message, capsys):
+    assert cli.main(argv) == 2
+    assert message in " ".join(capsys.readouterr().err.split())
+
+
+def test_unknown_checkpoint_is_explained(tmp_path, capsys):
+    assert cli.main(["eval", "--checkpoints", str(tmp_path), "--no-progress", "--out", str(tmp_path)]) == 2
+    assert "fbfm train --task push --arch joint" in " ".join(capsys.readouterr().err.split())
+
+
+def test_sweep_equals_separate_evaluations_and_compiles_once(ckpts, tmp_path):
+    cfg = sweep.SweepConfig(task="push", arch="joint", param="kp", values=("0.1", "1", "10"), episodes=3, num_steps=4,
+                            checkpoints=str(ckpts), out=str(tmp_path), progress=False)
+    record = sweep.run(cfg)
+    assert record["compiles"] == 1
+    by_value = {r["label"]: r for r in record["rows"]}
+    for kp in ("0.1", "1", "10"):
+        single = ev.run(_cfg(ckpts, tmp_path / f"e{kp}", methods=("fbfm",), kp=float(kp), num_steps=4))
+        (row,) = single["rows"]
+        for field in ("successes", "max_action_norm", "correction_z", "correction_a", "state_error"):
+            np.testing.assert_allclose(by_value[kp][field], row[field], rtol=1e-4, atol=1e-6)
+
+
+def test_bisection_follows_the_papers_order():
+    # Scores of the paper's screening (App. D): the proposals must be its geometric midpoints.
+    table = {0.001: 0.55, 1.0: 0.65, 100.0: 0.0, 0.0316228: 0.8, 0.177828: 0.6, 0.0749894: 0.7, 0.0486968: 0.8}
+
+    def score(points):
+        return {lab: next(s for k, s in table.items() if abs(np.log(k / v)) < 1e-4) for lab, v in points}
+
+    got = [v for _, v in sweep.bisection(1e-3, 1e2, 4, score)]
+    np.testing.assert_allclose(got, [0.001, 1.0, 100.0, 0.0316228, 0.177828, 0.0749894, 0.0486968], rtol=1e-5)
+
+
+def test_predict_full_coverage_beats_open_loop(ckpts, tmp_path):
+    cfg = predict.PredictConfig(episodes=4, coverage=(0, 5, 10), launch=20, num_steps=8, checkpoints=str(ckpts),
+                                out=str(tmp_path), progress=False)
+    record = predict.run(cfg)
+    err = {r["coverage_slots"]: r["mean_error_cm"] for r in record["rows"]}
+    assert err[10] < 0.5 * err[0]
+    assert (tmp_path / "predict.png").is_file() and (tmp_path / "predict_strip.png").is_file()
