@@ -81,3 +81,37 @@ def tree_equal(a, b) -> bool:
     """Bitwise equality of two pytrees of arrays."""
     la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
     return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+TINY_MODEL = dict(horizon=16, state_stride=4, n_hist=2, hist_stride=4, width=32, depth=1, heads=2, action_depth=1)
+
+
+def save_random_checkpoint(directory, task, arch, seed=0, **overrides):
+    """A tiny untrained checkpoint with random heads (a generic non-trivial field) for `task`."""
+    from flax import nnx
+
+    from fbfm_jax.apps import wiring
+    from models import checkpoint, wam
+    from models.config import WAMConfig
+    from models.normalize import Normalizer
+    from sim import registry
+
+    env = registry.load(task)
+    cfg = WAMConfig(arch=arch, d_z=env.latent_size, d_a=0 if arch == "world" else env.action_size,
+                    d_c=env.condition_size, **(TINY_MODEL | overrides))
+    params = randomize_heads(nnx.to_pure_dict(nnx.split(wam.build(cfg, seed), nnx.Param)[1]), seed)
+    z, a, c = jnp.zeros(cfg.d_z), jnp.zeros(cfg.d_a), jnp.zeros(cfg.d_c)
+    norm = Normalizer(z - 1, z + 1, a - 1, a + 1, c - 1, c + 1)
+    checkpoint.save(wiring.checkpoint_path(directory, task, arch), cfg, params, norm, {"task": task, "arch": arch})
+
+
+def randomize_heads(params: dict, seed: int = 0, scale: float = 0.2) -> dict:
+    """Random output heads and adaLN modulations: an untrained model is v = 0 (zero-initialised
+    heads); this makes it a generic, non-trivial field for structural tests."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(params)
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
+    new = [scale * jax.random.normal(k, v.shape) if any(s in jax.tree_util.keystr(p) for s in ("out", "ada", "final"))
+           else v for k, (p, v) in zip(keys, leaves)]
+    return jax.tree_util.tree_unflatten(treedef, new)
+
+

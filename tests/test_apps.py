@@ -10,42 +10,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import nnx
 
 from fbfm_jax.apps import cli, predict, sweep, wiring
 from fbfm_jax.apps import eval as ev
 from fbfm_jax.apps import methods as M
-from models import checkpoint, wam
-from models.config import WAMConfig
-from models.normalize import Normalizer
-from sim import registry
-
-TINY = dict(horizon=16, state_stride=4, n_hist=2, hist_stride=4, width=32, depth=1, heads=2, action_depth=1)
-
-
-def _save_random(directory, task, arch, seed=0, **overrides):
-    env = registry.load(task)
-    cfg = WAMConfig(arch=arch, d_z=env.latent_size, d_a=0 if arch == "world" else env.action_size,
-                    d_c=env.condition_size, **(TINY | overrides))
-    graphdef, params = nnx.split(wam.build(cfg, seed), nnx.Param)
-    pure = nnx.to_pure_dict(params)
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(pure)
-    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
-    # Random heads and modulations: a generic, non-trivial field (an untrained model is v = 0).
-    leaves = [0.2 * jax.random.normal(k, v.shape) if any(s in jax.tree_util.keystr(p) for s in ("out", "ada", "final"))
-              else v for k, (p, v) in zip(keys, leaves)]
-    z, a, c = jnp.zeros(cfg.d_z), jnp.zeros(cfg.d_a), jnp.zeros(cfg.d_c)
-    norm = Normalizer(z - 1, z + 1, a - 1, a + 1, c - 1, c + 1)
-    checkpoint.save(wiring.checkpoint_path(directory, task, arch), cfg, jax.tree_util.tree_unflatten(treedef, leaves),
-                    norm, {"task": task, "arch": arch})
-
+from tests.helpers import save_random_checkpoint
 
 @pytest.fixture(scope="module")
 def ckpts(tmp_path_factory):
     d = tmp_path_factory.mktemp("ckpts")
-    _save_random(d, "push", "joint")
-    _save_random(d, "push", "stagewise")
-    _save_random(d, "ball_collision", "world", horizon=40, state_stride=4)
+    save_random_checkpoint(d, "push", "joint")
+    save_random_checkpoint(d, "push", "stagewise")
+    save_random_checkpoint(d, "ball_collision", "world", horizon=40, state_stride=4)
     return d
 
 

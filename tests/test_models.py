@@ -12,6 +12,7 @@ from models import checkpoint, dataset, normalize, policy, train, wam
 from models.config import WAMConfig
 from fbfm_jax.masks import JointChunk
 from fbfm_jax.rollout import Condition
+from tests.helpers import randomize_heads
 
 TINY = dict(d_z=4, d_a=2, d_c=2, horizon=8, state_stride=4, n_hist=2, hist_stride=2, width=32, depth=1, heads=2,
             action_depth=1)
@@ -33,14 +34,8 @@ def _synthetic(n_ep=64, steps=40, seed=0):
 
 
 def _randomize_heads(model, seed=0):
-    """Replace the zero-initialised output heads by random weights (structure tests)."""
     graphdef, params = nnx.split(model, nnx.Param)
-    pure = nnx.to_pure_dict(params)
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(pure)
-    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
-    new = [0.3 * jax.random.normal(k, v.shape) if "out" in jax.tree_util.keystr(p) or "ada" in jax.tree_util.keystr(p)
-           or "final" in jax.tree_util.keystr(p) else v for k, (p, v) in zip(keys, leaves)]
-    return nnx.merge(graphdef, jax.tree_util.tree_unflatten(treedef, new))
+    return nnx.merge(graphdef, randomize_heads(nnx.to_pure_dict(params), seed, scale=0.3))
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +52,7 @@ def trained_joint():
     state = (params, params, tx.init(params))
     losses = []
     for i in range(tcfg.steps // tcfg.steps_per_call):
-        state, l = run(state, jax.random.PRNGKey(i))
+        state, l = run(state, jax.random.PRNGKey(i), i * tcfg.steps_per_call, tcfg.steps)
         losses.append(np.asarray(l))
     return cfg, graphdef, state[1], norm, np.concatenate(losses)
 

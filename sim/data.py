@@ -1,0 +1,332 @@
+"""Demonstration datasets: expert rollouts with action-noise injection, written as resumable shards.
+
+Each episode runs the task's scripted expert closed-loop; the EXECUTED action
+is the expert's clean action plus AR(1) Gaussian noise (clipped to [-1, 1]),
+while the clean action at the visited state is stored as the ``label``, so
+learned policies see (and are taught) recoveries. Disturbances are on by
+default with the task's default settings.
+
+Layout of ``out/``:
+    shard_00000.npz ...  obs [E, T+1, d_obs] float32 (obs[0] = reset, obs[t+1] after action[t]),
+                         action [E, T, d_a] float32 (executed), label [E, T, d_a] float32,
+                         condition [E, d_c] float32, success bool [E], disturb_time int32 [E],
+                         noise_std float32 [E], shard_index, key_data (the shard's PRNG key)
+    meta.json            task, task config, data config, per-shard counts and keys,
+                         format version, total episodes, success rate
+
+Shard ``i`` uses the key ``fold_in(PRNGKey(seed), i)`` and always simulates
+``shard_size`` episodes (a smaller last shard keeps the first ones), so every
+episode is the same whichever shards were skipped or how many exist.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+import pathlib
+import tempfile
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from sim import registry, validation
+from sim.env import MjxTask
+from sim.rollout import ActionNoise, rollout
+
+FORMAT_VERSION = 1
+ARRAY_KEYS = ("obs", "action", "label", "condition", "success", "disturb_time", "noise_std")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """What to generate (the whole config is stored in meta.json and checked on resume)."""
+
+    task: str
+    episodes: int
+    out: str
+    seed: int = 0
+    shard_size: int = 256
+    action_noise: float = 0.1  # std of executed-action noise, in action units ([-1, 1])
+    noise_correlation: float = 0.8  # AR(1) coefficient per control step (0: white)
+    noisy_fraction: float = 1.0  # fraction of episodes with noise (the rest are clean)
+    disturb: bool = True  # False sets the task's disturb_prob to 0
+    task_overrides: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.task not in registry.ALL:
+            raise ValueError(f"unknown task {self.task!r}; valid tasks: {list(registry.ALL)}")
+        validation.check_int("episodes", self.episodes, 1)
+        validation.check_int("shard_size", self.shard_size, 1)
+        validation.check_nonnegative("action_noise", self.action_noise)
+        validation.check_range("noise_correlation", self.noise_correlation, 0.0, 0.999)
+        validation.check_range("noisy_fraction", self.noisy_fraction, 0.0, 1.0)
+
+
+def make_env(cfg: DataConfig) -> MjxTask:
+    """The task with ``cfg.task_overrides`` applied (disturbances off unless ``cfg.disturb``)."""
+    overrides = dict(cfg.task_overrides)
+    if not cfg.disturb:
+        overrides["disturb_prob"] = 0.0
+    return registry.load(cfg.task, overrides)
+
+
+def shard_counts(cfg: DataConfig) -> list[int]:
+    """Episodes in each shard: full shards and a smaller last one."""
+    full, rest = divmod(cfg.episodes, cfg.shard_size)
+    return [cfg.shard_size] * full + ([rest] if rest else [])
+
+
+def shard_key(seed: int, index: int) -> jax.Array:
+    """PRNG key of shard ``index``: depends only on (seed, index)."""
+    return jax.random.fold_in(jax.random.PRNGKey(seed), index)
+
+
+def _identity(cfg: DataConfig, env: MjxTask) -> dict[str, Any]:
+    """Everything that determines the dataset's content (compared on resume)."""
+    data_config = dataclasses.asdict(cfg)
+    data_config.pop("out")  # a moved dataset is still the same dataset
+    return json.loads(
+        json.dumps(
+            {
+                "format_version": FORMAT_VERSION,
+                "task": cfg.task,
+                "task_config": dataclasses.asdict(env.config),
+                "data_config": data_config,
+                "seed": cfg.seed,
+                "shards": [
+                    {
+                        "index": i,
+                        "episodes": n,
+                        "key_data": np.asarray(
+                            jax.random.key_data(shard_key(cfg.seed, i))
+                        ).tolist(),
+                    }
+                    for i, n in enumerate(shard_counts(cfg))
+                ],
+                "total_episodes": cfg.episodes,
+            }
+        )
+    )
+
+
+def make_shard_fn(env: MjxTask, cfg: DataConfig):
+    """Jitted ``shard key -> dict of [shard_size, ...] arrays``: scan over time, vmap over episodes.
+
+    One compiled program per (task, config), reused for every shard.
+    """
+    expert = registry.get_expert(env)
+
+    def episode(key):
+        reset_key, noise_key, choose_key = jax.random.split(key, 3)
+        state = env.reset(reset_key)
+        noise_std = cfg.action_noise * jax.random.bernoulli(choose_key, cfg.noisy_fraction)
+        noise = ActionNoise(std=noise_std, correlation=cfg.noise_correlation)
+        records = rollout(env, expert, state, noise_key, noise)
+        return {
+            "obs": records["obs"],
+            "action": records["action"],
+            "label": records["label"],
+            "condition": env.condition(state),
+            "success": records["success"][-1] > 0.5,
+            "disturb_time": state.info["disturb_time"],
+            "noise_std": jnp.asarray(noise_std, jnp.float32),
+        }
+
+    def shard(key):
+        return jax.vmap(episode)(jax.random.split(key, cfg.shard_size))
+
+    return jax.jit(shard)
+
+
+def shard_path(out: str | os.PathLike, index: int) -> pathlib.Path:
+    return pathlib.Path(out) / f"shard_{index:05d}.npz"
+
+
+def _write_atomic(path: pathlib.Path, write) -> None:
+    """Write via a temporary file in the same directory, then rename (never a partial file)."""
+    handle = tempfile.NamedTemporaryFile(
+        dir=path.parent, prefix=f".{path.name}.", suffix=".part", delete=False
+    )
+    try:
+        with handle:
+            write(handle)
+        os.chmod(handle.name, 0o644)  # NamedTemporaryFile creates 0600 files
+        os.replace(handle.name, path)
+    except BaseException:
+        os.unlink(handle.name)
+        raise
+
+
+def _write_json(path: pathlib.Path, content: dict) -> None:
+    _write_atomic(path, lambda f: f.write(json.dumps(content, indent=2).encode()))
+
+
+def _shard_is_complete(path: pathlib.Path, index: int, episodes: int, env: MjxTask) -> bool:
+    """A shard counts as done if it loads and has every array with the expected shape."""
+    if not path.exists():
+        return False
+    try:
+        with np.load(path) as shard:
+            expected = {
+                "obs": (episodes, env.episode_length + 1, env.observation_size),
+                "action": (episodes, env.episode_length, env.action_size),
+                "label": (episodes, env.episode_length, env.action_size),
+                "condition": (episodes, env.condition_size),
+                "success": (episodes,),
+                "disturb_time": (episodes,),
+                "noise_std": (episodes,),
+            }
+            shapes_ok = all(shard[k].shape == shape for k, shape in expected.items())
+            return shapes_ok and int(shard["shard_index"]) == index
+    except Exception:  # noqa: BLE001 - any unreadable file is simply regenerated
+        return False
+
+
+def _check_out_dir(out: pathlib.Path, identity: dict) -> None:
+    """Refuse to mix datasets: an existing meta.json must describe the same dataset."""
+    meta_path = out / "meta.json"
+    if meta_path.exists():
+        existing = json.loads(meta_path.read_text())
+        stored = {k: existing.get(k) for k in identity}
+        if stored != identity:
+            differing = sorted(k for k in identity if stored[k] != identity[k])
+            raise ValueError(
+                f"{out} holds a dataset generated with a different config "
+                f"(differs in {differing}); "
+                "use another `out` or delete the directory"
+            )
+    elif any(out.glob("shard_*.npz")):
+        raise ValueError(
+            f"{out} has shards but no meta.json; refusing to resume an unknown dataset"
+        )
+
+
+def generate(cfg: DataConfig, progress: bool = True) -> dict[str, Any]:
+    """Generate (or finish generating) the dataset described by ``cfg``.
+
+    Args:
+      cfg: the data config.
+      progress: show a tqdm bar (episodes, rate, ETA).
+    Returns:
+      Summary: out, task, total episodes, shards generated / skipped, success
+      rate, seconds spent.
+    """
+    env = make_env(cfg)
+    out = pathlib.Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    identity = _identity(cfg, env)
+    _check_out_dir(out, identity)
+    _write_json(out / "meta.json", {**identity, "complete": False})
+    counts = shard_counts(cfg)
+    todo = [
+        i for i, n in enumerate(counts) if not _shard_is_complete(shard_path(out, i), i, n, env)
+    ]
+    started = time.time()
+    if todo:
+        _write_shards(env, cfg, todo, progress)
+    success_rate = _finish_meta(out, identity, len(counts))
+    return {
+        "out": str(out),
+        "task": cfg.task,
+        "episodes": cfg.episodes,
+        "shards": len(counts),
+        "generated_shards": len(todo),
+        "skipped_shards": len(counts) - len(todo),
+        "success_rate": success_rate,
+        "seconds": time.time() - started,
+    }
+
+
+def _write_shards(env: MjxTask, cfg: DataConfig, todo: list[int], progress: bool) -> None:
+    """Simulate and atomically write the shards ``todo`` (one compiled program for all)."""
+    counts = shard_counts(cfg)
+    shard_fn = make_shard_fn(env, cfg)
+    total = sum(counts[i] for i in todo)
+    with tqdm(total=total, unit="ep", desc=f"{cfg.task} data", disable=not progress) as bar:
+        for index in todo:
+            key = shard_key(cfg.seed, index)
+            arrays = {k: np.asarray(v)[: counts[index]] for k, v in shard_fn(key).items()}
+            arrays["shard_index"] = np.int64(index)
+            arrays["key_data"] = np.asarray(jax.random.key_data(key))
+            _write_atomic(shard_path(cfg.out, index), lambda f, a=arrays: np.savez(f, **a))
+            bar.update(counts[index])
+
+
+def _finish_meta(out: pathlib.Path, identity: dict, num_shards: int) -> float:
+    """Mark the dataset complete in meta.json, with its success rate (returned)."""
+    successes = []
+    for index in range(num_shards):
+        with np.load(shard_path(out, index)) as shard:
+            successes.append(shard["success"])
+    success_rate = float(np.concatenate(successes).mean())
+    meta = {
+        **identity,
+        "complete": True,
+        "success_rate": success_rate,
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "device": jax.devices()[0].device_kind,
+    }
+    _write_json(out / "meta.json", meta)
+    return success_rate
+
+
+def load(out: str | os.PathLike) -> dict[str, Any]:
+    """Load a complete dataset: every array concatenated over shards, plus ``meta``.
+
+    Args:
+      out: dataset directory written by ``generate``.
+    Returns:
+      dict with ``obs`` [N, T+1, d_obs], ``action`` [N, T, d_a], ``label``,
+      ``condition`` [N, d_c], ``success`` [N], ``disturb_time`` [N],
+      ``noise_std`` [N] and ``meta`` (the parsed meta.json).
+    """
+    out = pathlib.Path(out)
+    meta_path = out / "meta.json"
+    if not meta_path.exists():
+        raise FileNotFoundError(f"{meta_path} not found; generate the dataset first")
+    meta = json.loads(meta_path.read_text())
+    if not meta.get("complete"):
+        raise ValueError(f"dataset in {out} is incomplete; rerun generate with the same config")
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_KEYS}
+    for shard in meta["shards"]:
+        with np.load(shard_path(out, shard["index"])) as arrays:
+            for k in ARRAY_KEYS:
+                parts[k].append(arrays[k])
+    loaded: dict[str, Any] = {k: np.concatenate(v, axis=0) for k, v in parts.items()}
+    loaded["meta"] = meta
+    return loaded
+
+
+def main() -> None:
+    """CLI: ``python -m sim.data --task push --episodes 1024 --out data/push``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", required=True, choices=registry.ALL)
+    parser.add_argument("--episodes", type=int, required=True)
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--shard-size", type=int, default=256)
+    parser.add_argument("--action-noise", type=float, default=DataConfig.action_noise)
+    parser.add_argument("--no-disturb", action="store_true")
+    args = parser.parse_args()
+    cfg = DataConfig(
+        task=args.task,
+        episodes=args.episodes,
+        out=args.out,
+        seed=args.seed,
+        shard_size=args.shard_size,
+        action_noise=args.action_noise,
+        disturb=not args.no_disturb,
+    )
+    print(json.dumps(generate(cfg), indent=2))
+
+
+if __name__ == "__main__":
+    main()

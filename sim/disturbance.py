@@ -1,0 +1,70 @@
+"""Velocity-kick disturbances: sampled once per episode at reset, applied at one control step.
+
+A disturbance is an instantaneous change of an object's planar velocity
+(an impulse divided by its mass) at the start of control step
+``disturb_time``; ``disturb_time = -1`` means the episode has none. Both the
+time and the velocity change live in ``State.info``, so a rollout with the
+disturbance removed is the same compiled program with ``disturb_time = -1``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from sim import validation
+
+NO_DISTURBANCE = -1
+
+
+def validate(config) -> None:
+    """Check the shared disturbance fields of a task config.
+
+    Args:
+      config: a task config with ``disturb_prob``, ``disturb_magnitude``,
+        ``disturb_window`` and ``episode_length``.
+    """
+    validation.check_range("disturb_prob", config.disturb_prob, 0.0, 1.0)
+    validation.check_nonnegative("disturb_magnitude", config.disturb_magnitude)
+    validation.check_window("disturb_window", config.disturb_window, config.episode_length)
+
+
+def sample(key: jax.Array, config) -> dict[str, jax.Array]:
+    """Draw this episode's disturbance.
+
+    The three random parts use separate sub-keys, so switching the probability
+    between 0 and 1 with the same key changes only whether the kick happens,
+    never its time or direction.
+
+    Args:
+      key: PRNG key.
+      config: task config (see ``validate``).
+    Returns:
+      ``{"disturb_time": int32 [] (-1 if none), "disturb_velocity": float32 [2]}``.
+    """
+    active_key, time_key, angle_key = jax.random.split(key, 3)
+    active = jax.random.bernoulli(active_key, config.disturb_prob)
+    start, end = config.disturb_window
+    time = jax.random.randint(time_key, (), start, end, dtype=jnp.int32)
+    angle = jax.random.uniform(angle_key, (), minval=-jnp.pi, maxval=jnp.pi)
+    velocity = config.disturb_magnitude * jnp.stack([jnp.cos(angle), jnp.sin(angle)])
+    return {
+        "disturb_time": jnp.where(active, time, NO_DISTURBANCE).astype(jnp.int32),
+        "disturb_velocity": velocity.astype(jnp.float32),
+    }
+
+
+def apply(data: mjx.Data, info: dict, dofs: tuple[int, int]) -> mjx.Data:
+    """Add the episode's velocity kick to ``qvel[dofs]`` if this is the disturbance step.
+
+    Args:
+      data: physics state before this control step's substeps.
+      info: ``State.info`` with ``step``, ``disturb_time``, ``disturb_velocity``.
+      dofs: the two velocity indices (x, y) of the disturbed object.
+    Returns:
+      ``data`` with the kick added (unchanged on every other step).
+    """
+    fire = info["step"] == info["disturb_time"]
+    kick = jnp.where(fire, info["disturb_velocity"], jnp.zeros_like(info["disturb_velocity"]))
+    return data.replace(qvel=data.qvel.at[jnp.asarray(dofs)].add(kick))

@@ -1,0 +1,258 @@
+"""Measure the scripted experts' success rates, undisturbed and disturbed, with Wilson intervals.
+
+``python -m sim.measure_experts --episodes 256`` runs every task on the same
+seeded initial states: the expert without disturbance, the expert with a
+disturbance in every episode (``disturb_prob = 1`` with the task's default
+magnitude and window), a do-nothing baseline (zero actions, no disturbance)
+that shows the task is not solved by the dynamics alone, and the expert with
+its actions executed 8 steps late (undisturbed and disturbed), which shows how
+much an 8-action inference delay costs without state feedback. It
+writes ``results/sim/experts.json`` and ``results/sim/experts.md``.
+For ball_collision (no agent) "success" is "the balls collided".
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import math
+import pathlib
+import platform
+import subprocess
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sim import registry
+from sim.disturbance import NO_DISTURBANCE
+from sim.env import MjxTask
+from sim.rollout import rollout
+
+DELAY = 8  # the WAMs' default inference delay, in actions
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95 % for z = 1.96)."""
+    if trials == 0:
+        return (0.0, 1.0)
+    p = successes / trials
+    denominator = 1.0 + z**2 / trials
+    centre = (p + z**2 / (2 * trials)) / denominator
+    half = z * math.sqrt(p * (1 - p) / trials + z**2 / (4 * trials**2)) / denominator
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _rate(flags: np.ndarray) -> dict[str, Any]:
+    k, n = int(flags.sum()), int(flags.size)
+    low, high = wilson_interval(k, n)
+    return {"success": k / n, "successes": k, "episodes": n, "wilson95": [low, high]}
+
+
+def make_evaluator(env: MjxTask, action_delay: int = 0):
+    """Jitted ``(keys, disturbed, passive) -> (success [N, T+1], disturb_time [N])``.
+
+    ``keys`` [N] PRNG keys, ``disturbed`` and ``passive`` [N] bool.
+
+    ``env`` must have ``disturb_prob = 1``; undisturbed episodes have their
+    disturbance removed (same initial state, ``disturb_time = -1``); passive
+    episodes execute zero actions instead of the expert's; with ``action_delay``
+    the expert's actions are executed that many steps late.
+    """
+    expert = registry.get_expert(env)
+
+    def episode(key, disturbed, passive):
+        state = env.reset(key)
+        info = {
+            **state.info,
+            "disturb_time": jnp.where(disturbed, state.info["disturb_time"], NO_DISTURBANCE),
+        }
+        state = state.replace(info=info)
+        policy = lambda s: jnp.where(passive, 0.0, expert(s))  # noqa: E731
+        records = rollout(env, policy, state, action_delay=action_delay)
+        return records["success"], info["disturb_time"]
+
+    return jax.jit(jax.vmap(episode))
+
+
+def measure_task(name: str, episodes: int, seed: int, delay: int = DELAY) -> dict[str, Any]:
+    """Success statistics of one task's expert (see module docstring)."""
+    env = registry.load(name, {"disturb_prob": 1.0})
+    keys = jnp.tile(jax.random.split(jax.random.PRNGKey(seed), episodes), (3, 1))
+    disturbed = jnp.repeat(jnp.array([False, True, False]), episodes)
+    passive = jnp.repeat(jnp.array([False, False, True]), episodes)
+    started = time.time()
+    success, disturb_time = map(np.asarray, make_evaluator(env)(keys, disturbed, passive))
+    final = success[:, -1] > 0.5
+    first = np.argmax(success > 0.5, axis=1)  # obs index of the first success
+    clean, kicked, idle = (slice(i * episodes, (i + 1) * episodes) for i in range(3))
+    # A kick at step t first shows in obs[t + 1]; success latched at obs index <= t came before it.
+    before_kick = final[kicked] & (first[kicked] <= disturb_time[kicked])
+    row = {
+        "task": name,
+        "control_hz": 1.0 / env.dt,
+        "dt": env.dt,
+        "episode_length": env.episode_length,
+        "obs_size": env.observation_size,
+        "action_size": env.action_size,
+        "condition_size": env.condition_size,
+        "episodes": episodes,
+        "seed": seed,
+        "undisturbed": _rate(final[clean]),
+        "disturbed": _rate(final[kicked]),
+        "zero_action_baseline": _rate(final[idle]),
+        "disturbed_success_before_kick": float(before_kick.mean()),
+        "median_first_success_step": {
+            "undisturbed": _median(first[clean][final[clean]]),
+            "disturbed": _median(first[kicked][final[kicked]]),
+        },
+    }
+    if env.action_size > 0:
+        row["action_delay"] = delay
+        row.update(_delayed(env, keys[: 2 * episodes], disturbed[: 2 * episodes], delay))
+    default = registry.default_config(name)
+    row["disturbance"] = {
+        "default_prob": default.disturb_prob,
+        "magnitude": default.disturb_magnitude,
+        "window": list(default.disturb_window),
+    }
+    row["task_config"] = dataclasses.asdict(default)
+    row["seconds_with_compile"] = time.time() - started
+    return row
+
+
+def _delayed(env: MjxTask, keys: jax.Array, disturbed: jax.Array, delay: int) -> dict[str, Any]:
+    """Success of the expert whose actions are executed ``delay`` steps late."""
+    passive = jnp.zeros_like(disturbed)
+    success, _ = make_evaluator(env, delay)(keys, disturbed, passive)
+    final = np.asarray(success)[:, -1] > 0.5
+    half = final.shape[0] // 2
+    return {"delayed_undisturbed": _rate(final[:half]), "delayed_disturbed": _rate(final[half:])}
+
+
+def _median(values: np.ndarray) -> float | None:
+    return float(np.median(values)) if values.size else None
+
+
+def _commit() -> str:
+    """Short HEAD hash (+"-dirty" if sim/ differs from it), or "uncommitted" without git/HEAD."""
+    here = pathlib.Path(__file__).parent
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", *args], capture_output=True, text=True, check=True, cwd=here
+        ).stdout.strip()
+
+    try:
+        head = git("rev-parse", "--short", "HEAD")
+        dirty = git("status", "--porcelain", "--", str(here))
+    except (OSError, subprocess.CalledProcessError):
+        return "uncommitted"
+    return f"{head}-dirty" if dirty else (head or "uncommitted")
+
+
+def _fmt(rate: dict[str, Any]) -> str:
+    low, high = rate["wilson95"]
+    return f"{100 * rate['success']:.1f}% [{100 * low:.1f}, {100 * high:.1f}]"
+
+
+def _fmt_delayed(row: dict[str, Any]) -> str:
+    if "delayed_undisturbed" not in row:
+        return "n/a (no agent)"
+    return f"{_fmt(row['delayed_undisturbed'])} / {_fmt(row['delayed_disturbed'])}"
+
+
+def to_markdown(report: dict[str, Any]) -> str:
+    """The report as a markdown table (one row per task, provenance in every row)."""
+    columns = [
+        "task",
+        "control rate",
+        "episode length",
+        "obs / action dims",
+        "undisturbed success",
+        "disturbed success",
+        "zero-action baseline",
+        "kicks after success",
+        "8-step-delayed expert (undisturbed / disturbed)",
+        "episodes",
+        "seed",
+        "commit",
+        "date",
+        "device",
+    ]
+    lines = [
+        "# Scripted expert success rates",
+        "",
+        "Success = the task's latched success metric at the end of the episode; brackets are "
+        "Wilson 95 % intervals. *Disturbed*: one velocity kick in every episode (task default "
+        "magnitude and window). *Zero-action baseline*: no action, no disturbance. *Kicks after "
+        "success*: fraction of disturbed episodes already successful when the kick hit. "
+        "*8-step-delayed expert*: the same (high-gain feedback) expert with every action "
+        "executed 8 control steps (0.4 s) after the state it was computed from: how much the "
+        "world moves during an 8-action inference delay (a chunking policy plans ahead instead, "
+        "so this is not a bound on its success). "
+        "ball_collision has no agent: its success is 'the balls collided'.",
+        "",
+        "| " + " | ".join(columns) + " |",
+        "|" + "---|" * len(columns),
+    ]
+    for row in report["tasks"]:
+        cells = [
+            row["task"],
+            f"{row['control_hz']:.0f} Hz",
+            str(row["episode_length"]),
+            f"{row['obs_size']} / {row['action_size']}",
+            _fmt(row["undisturbed"]),
+            _fmt(row["disturbed"]),
+            _fmt(row["zero_action_baseline"]),
+            f"{100 * row['disturbed_success_before_kick']:.1f}%",
+            _fmt_delayed(row),
+            str(row["episodes"]),
+            str(row["seed"]),
+            report["commit"],
+            report["date"],
+            report["device"],
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", f"jax {report['jax_version']}, python {report['python_version']}", ""]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=256)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--tasks", nargs="*", default=list(registry.ALL))
+    parser.add_argument("--out", default="results/sim")
+    args = parser.parse_args()
+    rows = []
+    for name in args.tasks:
+        row = measure_task(name, args.episodes, args.seed)
+        print(
+            f"{name}: undisturbed {_fmt(row['undisturbed'])}, "
+            f"disturbed {_fmt(row['disturbed'])}, zero-action {_fmt(row['zero_action_baseline'])} "
+            f"({row['seconds_with_compile']:.1f} s)",
+            flush=True,
+        )
+        rows.append(row)
+    report = {
+        "tasks": rows,
+        "commit": _commit(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "device": jax.devices()[0].device_kind,
+        "jax_version": jax.__version__,
+        "python_version": platform.python_version(),
+    }
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "experts.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / "experts.md").write_text(to_markdown(report))
+    print(f"wrote {out / 'experts.json'} and {out / 'experts.md'}")
+
+
+if __name__ == "__main__":
+    main()

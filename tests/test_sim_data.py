@@ -1,0 +1,107 @@
+"""Demonstration generation: shard layout, noise injection, resume and config checks."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from sim import data, registry
+
+SHORT = {"episode_length": 40, "disturb_window": (5, 20)}  # short episodes keep the test fast
+
+
+@pytest.fixture(scope="module")
+def push_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("push_data")
+    cfg = data.DataConfig(
+        task="push", episodes=10, out=str(out), shard_size=4, seed=3, task_overrides=SHORT
+    )
+    first = data.generate(cfg, progress=False)
+    return cfg, first
+
+
+def test_shards_and_meta(push_dataset):
+    cfg, summary = push_dataset
+    assert (
+        summary["shards"] == 3
+        and summary["generated_shards"] == 3
+        and summary["skipped_shards"] == 0
+    )
+    meta = json.loads((data.shard_path(cfg.out, 0).parent / "meta.json").read_text())
+    assert (
+        meta["complete"]
+        and meta["total_episodes"] == 10
+        and meta["format_version"] == data.FORMAT_VERSION
+    )
+    assert [s["episodes"] for s in meta["shards"]] == [4, 4, 2]
+    assert meta["task_config"]["episode_length"] == 40 and meta["data_config"]["seed"] == 3
+    assert 0.0 <= meta["success_rate"] <= 1.0
+    with np.load(data.shard_path(cfg.out, 2)) as shard:
+        assert shard["obs"].shape == (2, 41, 8) and shard["obs"].dtype == np.float32
+        assert shard["action"].shape == (2, 40, 2) and shard["label"].shape == (2, 40, 2)
+        assert shard["condition"].shape == (2, 2) and shard["success"].dtype == bool
+        assert shard["disturb_time"].dtype == np.int32
+
+
+def test_load_concatenates_and_noise_is_injected(push_dataset):
+    cfg, _ = push_dataset
+    loaded = data.load(cfg.out)
+    assert loaded["obs"].shape == (10, 41, 8) and loaded["meta"]["task"] == "push"
+    env = data.make_env(cfg)
+    assert np.all(np.abs(loaded["action"]) <= 1.0)
+    assert np.all(np.abs(loaded["label"]) <= 1.0 + 1e-6)
+    gap = np.abs(loaded["action"] - loaded["label"])
+    assert 0.02 < gap.mean() < 0.2, (
+        f"executed-vs-label gap {gap.mean():.3f} does not match noise std 0.1"
+    )
+    # obs[0] is the reset observation of the condition's episode: the puck starts off the goal.
+    start_distance = np.linalg.norm(loaded["obs"][:, 0, 2:4] - loaded["condition"], axis=-1)
+    assert np.all(start_distance >= env.config.min_goal_distance - 1e-6)
+    kicked = loaded["disturb_time"] >= 0
+    assert 0 < kicked.sum() < 10  # default disturb_prob 0.5 with 10 episodes
+    assert np.all((loaded["disturb_time"][kicked] >= 5) & (loaded["disturb_time"][kicked] < 20))
+
+
+def test_resume_skips_finished_shards_and_regenerates_identically(push_dataset):
+    cfg, _ = push_dataset
+    before = data.load(cfg.out)
+    again = data.generate(cfg, progress=False)
+    assert again["generated_shards"] == 0 and again["skipped_shards"] == 3
+    data.shard_path(cfg.out, 1).unlink()
+    data.shard_path(cfg.out, 2).write_bytes(b"truncated")  # a corrupt shard is regenerated too
+    repaired = data.generate(cfg, progress=False)
+    assert repaired["generated_shards"] == 2
+    after = data.load(cfg.out)
+    for key in data.ARRAY_KEYS:
+        np.testing.assert_array_equal(after[key], before[key])
+
+
+def test_config_mismatch_raises(push_dataset):
+    cfg, _ = push_dataset
+    other = data.DataConfig(
+        task="push", episodes=10, out=cfg.out, shard_size=4, seed=4, task_overrides=SHORT
+    )
+    with pytest.raises(ValueError, match="different config"):
+        data.generate(other, progress=False)
+    with pytest.raises(ValueError, match="action_noise"):
+        data.DataConfig(task="push", episodes=1, out=cfg.out, action_noise=-1.0)
+    with pytest.raises(ValueError, match="unknown task"):
+        data.DataConfig(task="juggle", episodes=1, out=cfg.out)
+
+
+def test_agent_free_task_records_empty_actions(tmp_path):
+    cfg = data.DataConfig(
+        task="ball_collision",
+        episodes=3,
+        out=str(tmp_path),
+        shard_size=3,
+        task_overrides={"episode_length": 30, "disturb_window": (5, 20)},
+    )
+    summary = data.generate(cfg, progress=False)
+    loaded = data.load(tmp_path)
+    assert loaded["action"].shape == (3, 30, 0) and loaded["label"].shape == (3, 30, 0)
+    assert loaded["obs"].shape == (3, 31, 8) and loaded["condition"].shape == (3, 0)
+    assert summary["generated_shards"] == 1
+    assert registry.load("ball_collision").action_size == 0
