@@ -71,5 +71,7 @@ def write(path: pathlib.Path, record: dict) -> None:
 
     path.parent.mkdir(parents=True, exist_ok=True)
     record = {"provenance": provenance.record(), **record}
-    path.write_text(json.dumps(record, indent=2, default=lambda x: np.asarray(x).tolist()) + "\n")
-    print(f"wrote {path}")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=2, default=lambda x: np.asarray(x).tolist()) + "\n")
+    tmp.replace(path)
+    print(f"wrote {path}", flush=True)

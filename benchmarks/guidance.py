@@ -236,23 +236,31 @@ def main(argv=None) -> None:
     p.add_argument("--batches", default="1,64,256,1024,4096")
     p.add_argument("--reference-batch", type=int, default=256)
     p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--sections", default="overhead,latency,reference,precision")
+    p.add_argument("--archs", default="joint,stagewise")
     p.add_argument("--out", default="benchmarks/results/guidance.json")
     a = p.parse_args(argv)
+    sections = set(a.sections.split(","))
     batches = [int(b) for b in a.batches.split(",")]
     record = {"task": a.task, "K": K, "overhead": [], "latency": [], "precision": []}
-    for arch in ("joint", "stagewise"):
+    out = pathlib.Path(a.out)
+    for arch in a.archs.split(","):
         graphdef, params, _, cfg, source = default_model(a.task, arch)
         record[f"{arch}_model"] = {"source": source, "config": cfg.to_dict()}
-        record["overhead"] += overhead(graphdef, params, cfg, batches, a.repeats)
-        record["latency"].append(latency(graphdef, params, cfg, a.repeats))
-        print(record["latency"][-1], flush=True)
-        if arch == "joint":
+        # Written after every section: a time limit keeps what was measured.
+        if "latency" in sections:
+            record["latency"].append(latency(graphdef, params, cfg, a.repeats))
+            write(out, record)
+        if "overhead" in sections:
+            record["overhead"] += overhead(graphdef, params, cfg, batches, a.repeats)
+            write(out, record)
+        if arch == "joint" and "reference" in sections:
             record["reference"] = reference_vs_ours(graphdef, params, cfg, a.reference_batch, a.repeats)
-            print(record["reference"], flush=True)
-        record["precision"].append(precision(a.task, arch, max(batches), a.repeats))
-        print(record["precision"][-1], flush=True)
-    record["peak_memory_bytes"] = peak_memory()
-    write(pathlib.Path(a.out), record)
+            write(out, record)
+        if "precision" in sections:
+            record["precision"].append(precision(a.task, arch, max(batches), a.repeats))
+        record["peak_memory_bytes"] = peak_memory()
+        write(out, record)
 
 
 if __name__ == "__main__":

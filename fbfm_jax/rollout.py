@@ -169,6 +169,8 @@ class WaveRecord(NamedTuple):
     t: jax.Array  # []: launch time
     delay: jax.Array  # []: committed actions executed during this solve
     z_hat: jax.Array  # [n_slots, d_z]: generated state slots
+    a_hat: jax.Array  # [H, d_a]: generated actions (model coordinates)
+    committed: jax.Array  # [H, d_a]: the previous chunk aligned to this one (Y^A)
     prefix_error: jax.Array  # []: RMS of generated minus committed actions over the delay prefix
     history_t: jax.Array  # [L]: times of the history entries at launch
     feedback_rejected: jax.Array  # []: rejected feedback installs
@@ -307,7 +309,7 @@ def _wave(policy, env: EnvFns, spec: RolloutSpec, params: RolloutParams, carry: 
     state, hist = _execute(world, res.exec.world, hist, res.x.a, delay, s)
     diff = jnp.where((jnp.arange(spec.horizon) < delay)[:, None], res.x.a - y_a, 0.0)
     record = WaveRecord(
-        t=t0, delay=delay, z_hat=res.x.z,
+        t=t0, delay=delay, z_hat=res.x.z, a_hat=res.x.a, committed=y_a,
         prefix_error=jnp.sqrt(jnp.sum(diff**2) / jnp.maximum(delay * y_a.shape[-1], 1)),
         history_t=carry.hist.t, feedback_rejected=res.exec.feedback.rejected, diagnostics=res.diagnostics,
     )

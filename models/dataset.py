@@ -20,11 +20,12 @@ from models.normalize import Normalizer
 
 
 class Demos(NamedTuple):
-    """Normalised episodes on the device."""
+    """Normalised episodes on the device, and the windows training may use."""
 
     z: jax.Array  # [E, T + 1, d_z]
     a: jax.Array  # [E, T, d_a]
     c: jax.Array  # [E, d_c]
+    index: jax.Array  # [N, 2] int32: (episode, start) of every usable window
 
 
 class Batch(NamedTuple):
@@ -36,14 +37,35 @@ class Batch(NamedTuple):
     a: jax.Array  # [B, H, d_a]
 
 
-def to_demos(z: np.ndarray, a: np.ndarray, c: np.ndarray, norm: Normalizer) -> Demos:
+def window_index(n_episodes: int, n_steps: int, horizon: int, disturb_time: np.ndarray | None = None) -> np.ndarray:
+    """(episode, start) of every window of `horizon` steps, [N, 2] int32.
+
+    With `disturb_time` ([E], -1 for none), windows whose future contains the
+    episode's external kick (start <= kick time < start + horizon) are left out:
+    the kick cannot be predicted from the history, and a model trained to
+    imagine one would sometimes act on kicks that never come. Windows that start
+    after the kick stay in, so the model still learns to recover from one.
+    """
+    if n_steps < horizon:
+        raise ValueError(f"episodes of {n_steps} steps are shorter than the model horizon {horizon}")
+    e, t = np.meshgrid(np.arange(n_episodes), np.arange(n_steps - horizon + 1), indexing="ij")
+    keep = np.ones_like(e, bool)
+    if disturb_time is not None:
+        kick = np.asarray(disturb_time)[:, None]
+        keep = ~((kick >= 0) & (t <= kick) & (kick < t + horizon))
+    return np.stack([e[keep], t[keep]], axis=-1).astype(np.int32)
+
+
+def to_demos(z: np.ndarray, a: np.ndarray, c: np.ndarray, norm: Normalizer, horizon: int,
+             disturb_time: np.ndarray | None = None) -> Demos:
     """Normalises raw latents z [E, T+1, d_z], labels a [E, T, d_a], conditions c [E, d_c]."""
     if z.ndim != 3 or a.ndim != 3 or c.ndim != 2 or z.shape[1] != a.shape[1] + 1 or len({len(z), len(a), len(c)}) != 1:
         raise ValueError(
             f"demonstrations must be z [E, T+1, d_z], a [E, T, d_a], c [E, d_c]; got {z.shape}, {a.shape}, {c.shape}"
         )
+    index = window_index(z.shape[0], z.shape[1] - 1, horizon, disturb_time)
     return Demos(norm.z(jnp.asarray(z, jnp.float32)), norm.a(jnp.asarray(a, jnp.float32)),
-                 norm.c(jnp.asarray(c, jnp.float32)))
+                 norm.c(jnp.asarray(c, jnp.float32)), jnp.asarray(index))
 
 
 def window(demos: Demos, cfg: WAMConfig, e, t) -> Batch:
@@ -56,14 +78,9 @@ def window(demos: Demos, cfg: WAMConfig, e, t) -> Batch:
 
 
 def sample(demos: Demos, cfg: WAMConfig, key: jax.Array, batch_size: int) -> Batch:
-    """A uniformly random batch of windows (jittable)."""
-    n_ep, n_t = demos.z.shape[0], demos.z.shape[1] - 1
-    if n_t < cfg.horizon:
-        raise ValueError(f"episodes of {n_t} steps are shorter than the model horizon {cfg.horizon}")
-    ke, kt = jax.random.split(key)
-    e = jax.random.randint(ke, (batch_size,), 0, n_ep)
-    t = jax.random.randint(kt, (batch_size,), 0, n_t - cfg.horizon + 1)
-    return jax.vmap(lambda e_, t_: window(demos, cfg, e_, t_))(e, t)
+    """A uniformly random batch of the usable windows (jittable)."""
+    i = jax.random.randint(key, (batch_size,), 0, demos.index.shape[0])
+    return jax.vmap(lambda et: window(demos, cfg, et[0], et[1]))(demos.index[i])
 
 
 def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -78,7 +95,8 @@ def split_episodes(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, 
 LATENTS_FORMAT = "fbfm-jax-latent-demos-v1"
 
 
-def save_latents(path, z: np.ndarray, label: np.ndarray, condition: np.ndarray, meta: dict) -> None:
+def save_latents(path, z: np.ndarray, label: np.ndarray, condition: np.ndarray, meta: dict,
+                 disturb_time: np.ndarray | None = None) -> None:
     """Demonstrations already encoded (z = task encoder of the observations), one .npz file.
 
     Training from this file needs neither the simulator nor its encoder, so it
@@ -91,8 +109,9 @@ def save_latents(path, z: np.ndarray, label: np.ndarray, condition: np.ndarray, 
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npz")
+    kick = np.full(len(z), -1, np.int32) if disturb_time is None else np.asarray(disturb_time, np.int32)
     np.savez_compressed(tmp, z=np.asarray(z, np.float32), label=np.asarray(label, np.float32),
-                        condition=np.asarray(condition, np.float32), format=LATENTS_FORMAT,
+                        condition=np.asarray(condition, np.float32), disturb_time=kick, format=LATENTS_FORMAT,
                         meta=json.dumps(meta, default=str))
     os.replace(tmp, path)
 
@@ -104,7 +123,8 @@ def load_latents(path) -> dict:
     with np.load(path, allow_pickle=False) as f:
         if str(f["format"]) != LATENTS_FORMAT:
             raise ValueError(f"{path} is not a latent-demonstration file ({LATENTS_FORMAT})")
-        return {"z": f["z"], "label": f["label"], "condition": f["condition"], "meta": json.loads(str(f["meta"]))}
+        return {"z": f["z"], "label": f["label"], "condition": f["condition"], "disturb_time": f["disturb_time"],
+                "meta": json.loads(str(f["meta"]))}
 
 
 def export_latents(task: str, data_dir: str, out: str) -> dict:
@@ -119,7 +139,8 @@ def export_latents(task: str, data_dir: str, out: str) -> dict:
     if demo["meta"].get("task") != task:
         raise ValueError(f"{data_dir} holds task {demo['meta'].get('task')!r}, not {task!r}")
     z = np.asarray(jax.jit(env.encode)(demo["obs"]))
-    save_latents(out, z, demo["label"], demo["condition"], {"task": task, "source": str(data_dir), **demo["meta"]})
+    save_latents(out, z, demo["label"], demo["condition"], {"task": task, "source": str(data_dir), **demo["meta"]},
+                 disturb_time=demo["disturb_time"])
     return {"task": task, "episodes": int(z.shape[0]), "steps": int(z.shape[1] - 1), "out": out}
 
 

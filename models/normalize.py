@@ -74,9 +74,10 @@ def fit(z: np.ndarray, a: np.ndarray, c: np.ndarray, q: float = 1.0) -> Normaliz
     """Fits the q-th / (100 - q)-th percentiles of z [..., d_z], a [..., d_a], c [..., d_c]."""
 
     def qs(x):
-        x = np.asarray(x, np.float64).reshape(-1, np.shape(x)[-1])
-        if x.shape[-1] == 0 or x.shape[0] == 0:
-            return np.zeros(x.shape[-1], np.float32), np.zeros(x.shape[-1], np.float32)
+        d = np.shape(x)[-1]
+        if d == 0 or np.size(x) == 0:  # no actions (world model) or no task condition
+            return np.zeros(d, np.float32), np.zeros(d, np.float32)
+        x = np.asarray(x, np.float64).reshape(-1, d)
         return np.percentile(x, q, axis=0).astype(np.float32), np.percentile(x, 100 - q, axis=0).astype(np.float32)
 
     (zl, zh), (al, ah), (cl, ch) = qs(z), qs(a), qs(c)

@@ -49,9 +49,12 @@ class TrainConfig:
     ema_decay: float = 0.999
     tau_sampling: str = "uniform"  # uniform | logit_normal
     context_noise: float = 0.05  # stage-wise action-context noise (normalised units)
+    exclude_kick_futures: bool = True  # leave out windows whose future holds the episode's kick
+    init: str = ""  # warm start from this checkpoint (same task, arch and config)
     val_fraction: float = 0.1
     val_every: int = 1000
     steps_per_call: int = 50
+    time_budget_s: float = 0.0  # > 0: shorten the schedule to finish within this wall time
     seed: int = 0
     scale: str = "cpu"  # cpu (default sizes) | gpu (models.config.GPU_SCALE)
     horizon: int = 0  # 0: the architecture's default (24 actions; world model 120)
@@ -82,9 +85,24 @@ def model_config(cfg: TrainConfig, d_z: int, d_a: int, d_c: int) -> WAMConfig:
 
 
 def optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
-    schedule = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, min(cfg.warmup, cfg.steps - 1) or 1, cfg.steps,
-                                                  end_value=0.05 * cfg.lr)
-    return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.adamw(schedule, weight_decay=cfg.weight_decay))
+    """Clipping and AdamW with decoupled weight decay, at unit learning rate.
+
+    The learning rate `learning_rate(cfg, step, total)` multiplies the update in
+    the step function instead, with the total step count a traced value: a time
+    budget can then shorten the schedule without recompiling.
+    """
+    return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), optax.scale_by_adam(),
+                       optax.add_decayed_weights(cfg.weight_decay), optax.scale(-1.0))
+
+
+def learning_rate(cfg: TrainConfig, step, total) -> jax.Array:
+    """Linear warm-up to `lr`, then cosine decay to 5% of it at step `total` (both traced)."""
+    step = jnp.asarray(step, jnp.float32)
+    total = jnp.maximum(jnp.asarray(total, jnp.float32), 2.0)
+    warm = jnp.minimum(float(cfg.warmup), total - 1.0)
+    frac = jnp.clip((step - warm) / jnp.maximum(total - warm, 1.0), 0.0, 1.0)
+    cosine = 0.05 + 0.95 * 0.5 * (1.0 + jnp.cos(jnp.pi * frac))
+    return cfg.lr * jnp.where(step < warm, (step + 1.0) / jnp.maximum(warm, 1.0), cosine)
 
 
 def _atomic_write(path: pathlib.Path, blob: bytes) -> None:
@@ -97,10 +115,21 @@ def _atomic_write(path: pathlib.Path, blob: bytes) -> None:
     os.replace(tmp, path)
 
 
-def _save_state(path: pathlib.Path, state, step: int, fingerprint: str, history: list) -> None:
+def _fit_budget(cfg: TrainConfig, total: int, step: int, timed_steps: int, timed_s: float, elapsed_s: float) -> int:
+    """Shortens the schedule so that training ends within `cfg.time_budget_s` (never lengthens it)."""
+    if timed_steps <= 0 or timed_s <= 0:
+        return total
+    rate = timed_steps / timed_s
+    reachable = step + int(rate * max(0.0, 0.95 * cfg.time_budget_s - elapsed_s))
+    reachable -= reachable % cfg.steps_per_call
+    # `step` itself when the budget is spent: the loop then ends after this call.
+    return max(step, min(total, reachable))
+
+
+def _save_state(path: pathlib.Path, state, step: int, fingerprint: str, history: list, total: int) -> None:
     leaves = [np.asarray(x) for x in jax.tree.leaves(state)]
     blob = serialization.msgpack_serialize({"leaves": leaves, "step": step, "fingerprint": fingerprint,
-                                            "history": json.dumps(history)})
+                                            "history": json.dumps(history), "total": total})
     _atomic_write(path, blob)
 
 
@@ -114,28 +143,32 @@ def _load_state(path: pathlib.Path, template, fingerprint: str):
     leaves = [jnp.asarray(x) for x in payload["leaves"]]
     if len(leaves) != treedef.num_leaves:
         raise ValueError(f"{path} does not match the model; delete it to restart")
-    return jax.tree.unflatten(treedef, leaves), int(payload["step"]), json.loads(payload["history"])
+    return (jax.tree.unflatten(treedef, leaves), int(payload["step"]), json.loads(payload["history"]),
+            int(payload["total"]))
 
 
 def make_step_fn(cfg: TrainConfig, mcfg: WAMConfig, graphdef, tx, demos: dataset.Demos):
-    """`steps_per_call` optimiser steps in one jitted scan: (state, key) -> (state, losses)."""
+    """`steps_per_call` optimiser steps in one jitted scan: (state, key, step, total) -> (state, losses)."""
 
     def loss_fn(params, batch, key):
         return objective.loss(nnx.merge(graphdef, params), mcfg.arch, batch, key, cfg.tau_sampling, cfg.context_noise)
 
-    def one(state, key):
-        params, ema, opt_state = state
+    def one(carry, key):
+        (params, ema, opt_state), step, total = carry
         kb, kl = jax.random.split(key)
         batch = dataset.sample(demos, mcfg, kb, cfg.batch_size)
         loss, grads = jax.value_and_grad(loss_fn)(params, batch, kl)
         updates, opt_state = tx.update(grads, opt_state, params)
-        params = optax.apply_updates(params, updates)
+        lr = learning_rate(cfg, step, total)
+        params = optax.apply_updates(params, jax.tree.map(lambda u: lr * u, updates))
         ema = optax.incremental_update(params, ema, 1.0 - cfg.ema_decay)
-        return (params, ema, opt_state), loss
+        return ((params, ema, opt_state), step + 1, total), loss
 
     @jax.jit
-    def run(state, key):
-        return jax.lax.scan(one, state, jax.random.split(key, cfg.steps_per_call))
+    def run(state, key, step, total):
+        (state, _, _), losses = jax.lax.scan(one, (state, jnp.asarray(step, jnp.int32), jnp.asarray(total, jnp.int32)),
+                                             jax.random.split(key, cfg.steps_per_call))
+        return state, losses
 
     return run, jax.jit(loss_fn)
 
@@ -150,7 +183,7 @@ def _load_demos(cfg: TrainConfig):
         lat = dataset.load_latents(cfg.data)
         if lat["meta"].get("task") != cfg.task:
             raise ValueError(f"{cfg.data} holds task {lat['meta'].get('task')!r}, not {cfg.task!r}")
-        return lat["z"], lat["label"], lat["condition"], lat["meta"]
+        return lat["z"], lat["label"], lat["condition"], lat["disturb_time"], lat["meta"]
     from sim import data as sim_data
     from sim import registry
 
@@ -161,58 +194,73 @@ def _load_demos(cfg: TrainConfig):
                           progress=cfg.progress)
     demo = sim_data.load(str(root))
     z = np.asarray(jax.jit(env.encode)(jnp.asarray(demo["obs"])))
-    return z, np.asarray(demo["label"]), np.asarray(demo["condition"]), demo["meta"]
+    return z, np.asarray(demo["label"]), np.asarray(demo["condition"]), np.asarray(demo["disturb_time"]), demo["meta"]
 
 
 def train(cfg: TrainConfig) -> dict:
     """Runs (or resumes) a training run; returns its record (also in out/train.json)."""
     out = pathlib.Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    z, a, c, data_meta = _load_demos(cfg)
+    z, a, c, kick, data_meta = _load_demos(cfg)
     train_idx, val_idx = dataset.split_episodes(len(z), cfg.val_fraction, cfg.seed)
-    norm = fit(z[train_idx], a[train_idx], c[train_idx])
     mcfg = model_config(cfg, z.shape[-1], a.shape[-1], c.shape[-1])
-    demos = dataset.to_demos(z[train_idx], a[train_idx], c[train_idx], norm)
-    val = dataset.to_demos(z[val_idx], a[val_idx], c[val_idx], norm)
     graphdef, params = nnx.split(wam.build(mcfg, cfg.seed), nnx.Param)
     params = nnx.to_pure_dict(params)
+    if cfg.init:  # warm start from a checkpoint of the same architecture (its normalisation is kept)
+        start = checkpoint.load(cfg.init, task=cfg.task, arch=cfg.arch)
+        if start.config != mcfg:
+            raise ValueError(f"init checkpoint {cfg.init} has config {start.config}, the run needs {mcfg}")
+        params, norm = start.params, start.normalizer
+    else:
+        norm = fit(z[train_idx], a[train_idx], c[train_idx])
+    kick = kick if cfg.exclude_kick_futures else np.full(len(z), -1)
+
+    def demos_of(idx):
+        return dataset.to_demos(z[idx], a[idx], c[idx], norm, mcfg.horizon, kick[idx])
+
+    demos, val = demos_of(train_idx), demos_of(val_idx)
     tx = optimizer(cfg)
     state = (params, params, tx.init(params))
-    fingerprint = json.dumps([dataclasses.asdict(cfg) | {"progress": None}, mcfg.to_dict()], sort_keys=True)
+    fingerprint = json.dumps([dataclasses.asdict(cfg) | {"progress": None, "time_budget_s": None}, mcfg.to_dict()],
+                             sort_keys=True)
     resumed = _load_state(out / "train_state.msgpack", state, fingerprint)
-    step, history = (0, []) if resumed is None else resumed[1:]
+    step, history = (0, []) if resumed is None else resumed[1:3]
     if resumed is not None:
         state = resumed[0]
     run, eval_loss = make_step_fn(cfg, mcfg, graphdef, tx, demos)
     val_batch = dataset.sample(val, mcfg, jax.random.PRNGKey(10_000 + cfg.seed), 1024)
     val_key = jax.random.PRNGKey(20_000 + cfg.seed)
     key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), step)
-    calls = math.ceil((cfg.steps - step) / cfg.steps_per_call)
+    total = cfg.steps if resumed is None else resumed[3]
     bar = _bar(cfg, step)
-    t_start, steps_done, recent, t_warm = time.time(), 0, [], None
-    for _ in range(calls):
+    t_start, steps_done, recent, t_warm, warm_steps = time.time(), 0, [], None, 0
+    while step < total:
         key, sub = jax.random.split(key)
-        state, losses = run(state, sub)
+        state, losses = run(state, sub, step, total)
         recent.append(float(jnp.mean(losses)))
-        if t_warm is None:  # the first call includes compilation
-            t_warm, warm_steps = time.time(), cfg.steps_per_call
         step += cfg.steps_per_call
         steps_done += cfg.steps_per_call
+        if t_warm is None:  # the first call includes compilation
+            t_warm, warm_steps = time.time(), steps_done
+        elif cfg.time_budget_s:
+            total = _fit_budget(cfg, total, step, steps_done - warm_steps, time.time() - t_warm, time.time() - t_start)
         if bar is not None:
+            bar.total = total
             bar.update(cfg.steps_per_call)
             bar.set_postfix(loss=f"{recent[-1]:.4f}")
-        if step % cfg.val_every < cfg.steps_per_call or step >= cfg.steps:
+        if step % cfg.val_every < cfg.steps_per_call or step >= total:
             v = float(eval_loss(state[1], val_batch, val_key))
             history.append({"step": step, "train_loss": float(np.mean(recent)), "val_loss": v,
                             "wall_s": time.time() - t_start})
             recent = []
-            _save_state(out / "train_state.msgpack", state, step, fingerprint, history)
+            _save_state(out / "train_state.msgpack", state, step, fingerprint, history, total)
             _write_curve(out, history)
     if bar is not None:
         bar.close()
     wall = time.time() - t_start
     record = {
-        "task": cfg.task, "arch": cfg.arch, "steps": step, "train_config": dataclasses.asdict(cfg),
+        "task": cfg.task, "arch": cfg.arch, "steps": step, "steps_planned": cfg.steps,
+        "train_config": dataclasses.asdict(cfg),
         "model_config": mcfg.to_dict(), "params": wam.param_count(nnx.merge(graphdef, state[1])),
         "episodes_train": int(len(train_idx)), "episodes_val": int(len(val_idx)),
         "data": {"source": str(cfg.data or f"data/{cfg.task}"), "episodes": int(len(z)),

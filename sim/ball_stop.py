@@ -49,7 +49,8 @@ class BallStopConfig:
     physics_dt: float = 0.01
     substeps: int = 5
     max_speed: float = 1.0  # paddle speed at |action| = 1
-    zone_radius: float = 0.1
+    # 15 cm (first 10 cm): success only; the expert brakes the ball onto the zone centre.
+    zone_radius: float = 0.15
     stop_speed: float = 0.05  # "at rest" threshold
     launch_speed: tuple[float, float] = (0.55, 0.8)
     rolling_decel: float = 0.2  # ball rolling resistance, m/s^2

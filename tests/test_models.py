@@ -48,7 +48,7 @@ def trained_joint():
     graphdef, params = nnx.split(wam.build(cfg), nnx.Param)
     params = nnx.to_pure_dict(params)
     tx = train.optimizer(tcfg)
-    run, eval_loss = train.make_step_fn(tcfg, cfg, graphdef, tx, dataset.to_demos(z, a, c, norm))
+    run, eval_loss = train.make_step_fn(tcfg, cfg, graphdef, tx, dataset.to_demos(z, a, c, norm, cfg.horizon))
     state = (params, params, tx.init(params))
     losses = []
     for i in range(tcfg.steps // tcfg.steps_per_call):
@@ -168,6 +168,18 @@ def test_config_validation():
         WAMConfig(arch="world", d_z=2, d_a=1, d_c=0)
     with pytest.raises(ValueError, match="tau_sampling must be one of"):
         train.TrainConfig(tau_sampling="beta")
+
+
+def test_windows_skip_futures_holding_a_kick():
+    idx = dataset.window_index(2, 20, 8, np.array([10, -1]))
+    starts0 = set(idx[idx[:, 0] == 0, 1].tolist())
+    assert starts0 == set(range(0, 3)) | set(range(11, 13))  # starts 3..10 see the kick at step 10
+    assert set(idx[idx[:, 0] == 1, 1].tolist()) == set(range(13))
+
+
+def test_normalizer_handles_empty_modalities():
+    n = normalize.fit(np.ones((5, 3, 2)), np.zeros((5, 3, 0)), np.zeros((5, 0)))
+    assert n.a_lo.shape == (0,) and n.c_hi.shape == (0,)
 
 
 def test_normalizer_round_trip_and_quantiles():

@@ -33,10 +33,14 @@ def render_main(cfg) -> int:
 
 def _table():
     from models.train import TrainConfig
-    from sim.data import DataConfig
-    from sim.render import RenderConfig
 
-    return {"train": (TrainConfig, train_main), "data": (DataConfig, data_main), "render": (RenderConfig, render_main)}
+    table = {"train": (TrainConfig, train_main)}
+    try:  # data and render need mujoco; training from latent files does not
+        from sim.data import DataConfig
+        from sim.render import RenderConfig
+    except ImportError:  # pragma: no cover - machines without mujoco
+        return table
+    return table | {"data": (DataConfig, data_main), "render": (RenderConfig, render_main)}
 
 
 COMMANDS = _table()
