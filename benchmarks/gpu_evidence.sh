@@ -23,7 +23,7 @@ for t in push ball_stop push_sequence; do
   done
 done
 for t in push ball_stop; do
-  ( $F sweep --task $t --param p_z --values 1 rms l1 --episodes $SW --name gpu_sweep_pz_$t $COMMON \
+  ( $F sweep --task $t --param p_z --values 1 rms l1 0.1 10 --episodes $SW --name gpu_sweep_pz_$t $COMMON \
     && $F sweep --task $t --param kp --bisect 4 --episodes $SW --name gpu_sweep_kp_$t $COMMON ) > "$OUT/log_sweep_$t.txt" 2>&1 &
 done
 $F predict --episodes $PR --name gpu_predict $COMMON > "$OUT/log_predict.txt" 2>&1 &
