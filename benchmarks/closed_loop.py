@@ -97,7 +97,7 @@ def main(argv=None) -> None:
     record["precision"] = precision(a.task, "joint", a.precision_episodes)
     print(record["precision"], flush=True)
     record["peak_memory_bytes"] = peak_memory()
-    write(pathlib.Path(a.out), record)
+    write(pathlib.Path(a.out), record, "benchmarks.closed_loop")
 
 
 if __name__ == "__main__":

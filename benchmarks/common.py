@@ -66,11 +66,14 @@ def peak_memory() -> int | None:
     return stats.get("peak_bytes_in_use")
 
 
-def write(path: pathlib.Path, record: dict) -> None:
+def write(path: pathlib.Path, record: dict, module: str | None = None) -> None:
+    import sys
+
     from fbfm_jax.apps import provenance
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    record = {"provenance": provenance.record(), **record}
+    command = " ".join(["python -m " + (module or pathlib.Path(sys.argv[0]).stem)] + sys.argv[1:])
+    record = {"provenance": provenance.record(command), **record}
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(record, indent=2, default=lambda x: np.asarray(x).tolist()) + "\n")
     tmp.replace(path)

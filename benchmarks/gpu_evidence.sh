@@ -11,6 +11,8 @@ OUT=${1:-results}
 mkdir -p "$OUT" "$OUT/bench"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=egl
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/fbfm_jax_cache}
+# The device copy has no .git: pass the commit in, e.g. FBFM_COMMIT=$(git rev-parse --short HEAD).
+export FBFM_COMMIT=${FBFM_COMMIT:-$(git rev-parse --short HEAD 2>/dev/null || echo unknown)}
 F="python3 -m fbfm_jax.apps.cli"
 if [ "${SIZE:-full}" = tiny ]; then EP=4; SW=3; PR=4; MW=8; BENCH="--batches 1,8 --repeats 2 --reference-batch 8"
 else EP=1000; SW=500; PR=256; MW=512; BENCH="--batches 1,64,256,1024,4096 --repeats 10 --reference-batch 256"; fi

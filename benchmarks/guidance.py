@@ -250,17 +250,17 @@ def main(argv=None) -> None:
         # Written after every section: a time limit keeps what was measured.
         if "latency" in sections:
             record["latency"].append(latency(graphdef, params, cfg, a.repeats))
-            write(out, record)
+            write(out, record, "benchmarks.guidance")
         if "overhead" in sections:
             record["overhead"] += overhead(graphdef, params, cfg, batches, a.repeats)
-            write(out, record)
+            write(out, record, "benchmarks.guidance")
         if arch == "joint" and "reference" in sections:
             record["reference"] = reference_vs_ours(graphdef, params, cfg, a.reference_batch, a.repeats)
-            write(out, record)
+            write(out, record, "benchmarks.guidance")
         if "precision" in sections:
             record["precision"].append(precision(a.task, arch, max(batches), a.repeats))
         record["peak_memory_bytes"] = peak_memory()
-        write(out, record)
+        write(out, record, "benchmarks.guidance")
 
 
 if __name__ == "__main__":

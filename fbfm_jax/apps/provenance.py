@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import os
 import pathlib
 import platform
 import subprocess
@@ -14,7 +15,13 @@ ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def commit() -> str:
-    """`git rev-parse --short HEAD`, with "-dirty" when the tree has changes; "unknown" outside git."""
+    """`git rev-parse --short HEAD` (+ "-dirty" for a changed tree); `FBFM_COMMIT` where there is no git.
+
+    A copy of the tree without its .git (a remote GPU machine) names its commit
+    through the environment variable `FBFM_COMMIT`.
+    """
+    if os.environ.get("FBFM_COMMIT"):
+        return os.environ["FBFM_COMMIT"]
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                               timeout=10, check=True).stdout.strip()

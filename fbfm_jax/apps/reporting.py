@@ -88,8 +88,9 @@ def plot_success(path: pathlib.Path, rows: list[dict], title: str = "") -> None:
             sel = {r["method"]: r for r in rows if r["task"] == task and r["arch"] == arch}
             xs = [i + (j - (len(archs) - 1) / 2) * width for i, m in enumerate(methods) if m in sel]
             ys = [sel[m]["success"] for m in methods if m in sel]
-            lo = [sel[m]["success"] - sel[m]["ci_low"] for m in methods if m in sel]
-            hi = [sel[m]["ci_high"] - sel[m]["success"] for m in methods if m in sel]
+            # Clipped at 0: at a rate of 0 or 1 the Wilson bound equals the rate up to rounding.
+            lo = [max(0.0, sel[m]["success"] - sel[m]["ci_low"]) for m in methods if m in sel]
+            hi = [max(0.0, sel[m]["ci_high"] - sel[m]["success"]) for m in methods if m in sel]
             ax.bar(xs, ys, width=width * 0.9, yerr=[lo, hi], capsize=3, label=arch)
         n = max((r["episodes"] for r in rows if r["task"] == task), default=0)
         ax.set_title(f"{task} (n = {n} per bar)")

@@ -196,8 +196,8 @@ def plot(path: pathlib.Path, cfg: SweepConfig, rows: list[dict]) -> None:
     rows = sorted(rows, key=lambda r: r["value"])
     x = [r["value"] for r in rows]
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(8, 3.2))
-    a1.errorbar(x, [r["success"] for r in rows], yerr=[[r["success"] - r["ci_low"] for r in rows],
-                [r["ci_high"] - r["success"] for r in rows]], marker="o", capsize=3)
+    a1.errorbar(x, [r["success"] for r in rows], yerr=[[max(0.0, r["success"] - r["ci_low"]) for r in rows],
+                [max(0.0, r["ci_high"] - r["success"]) for r in rows]], marker="o", capsize=3)
     a1.set_ylabel("success (Wilson 95%)")
     a1.set_ylim(0, 1.05)
     a2.plot(x, [r["max_action_norm"] for r in rows], marker="o", label="max")
