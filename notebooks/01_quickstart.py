@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -22,6 +24,7 @@
 
 # %%
 import os
+import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -86,7 +89,8 @@ assert gap["rtc"] < gap["none"] and gap["fbfm"] < gap["none"]
 
 # %%
 cfg = ev.EvalConfig(tasks=(TASK,), archs=(ARCH,), methods=("sync", "none", "rtc", "fbfm"),
-                    episodes=4 if SMALL else 64, name="notebook_quickstart", out="/tmp/fbfm_notebooks",
+                    episodes=4 if SMALL else 64, name="notebook_quickstart",
+                    out=tempfile.mkdtemp(prefix="fbfm_notebook_"),  # fresh: never resume an old run
                     progress=False)
 record = ev.run(cfg)
 print(reporting.table(record["rows"], ["method", "successes", "episodes", "success", "ci_low", "ci_high",

@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -21,6 +23,7 @@
 
 # %%
 import os
+import tempfile
 
 import matplotlib.pyplot as plt
 
@@ -28,7 +31,9 @@ from fbfm_jax.apps import reporting, sweep
 
 SMALL = os.environ.get("FBFM_NOTEBOOK_SIZE", "full") == "small"
 EPISODES = 3 if SMALL else 64
-OUT = "/tmp/fbfm_notebooks"
+# A fresh directory per run: results of an earlier run (another configuration)
+# would otherwise be resumed or refused.
+OUT = tempfile.mkdtemp(prefix="fbfm_notebook_")
 
 # %%
 kp = sweep.run(sweep.SweepConfig(task="push", arch="joint", param="kp",

@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -22,6 +24,7 @@
 
 # %%
 import os
+import tempfile
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -29,7 +32,9 @@ import numpy as np
 from fbfm_jax.apps import predict, reporting
 
 SMALL = os.environ.get("FBFM_NOTEBOOK_SIZE", "full") == "small"
-OUT = "/tmp/fbfm_notebooks"
+# A fresh directory per run: results of an earlier run (another configuration)
+# would otherwise be resumed or refused.
+OUT = tempfile.mkdtemp(prefix="fbfm_notebook_")
 
 # %%
 cfg = predict.PredictConfig(episodes=4 if SMALL else 64, num_steps=10 if SMALL else 20, name="notebook_predict",
