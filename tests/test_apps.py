@@ -5,6 +5,7 @@ tests check the protocol's invariants and the commands' behaviour, not numbers.
 """
 
 import dataclasses
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -75,8 +76,17 @@ def test_eval_resumes_finished_chunks(ckpts, tmp_path, monkeypatch):
     monkeypatch.setattr(ev.Runner, "__call__", refuse)
     second = ev.run(cfg)
     assert [r["successes"] for r in first["rows"]] == [r["successes"] for r in second["rows"]]
+    # The same checkpoints at another path (a clone elsewhere) still resume: they are keyed by content.
+    moved = shutil.copytree(ckpts, tmp_path / "moved_ckpts")
+    third = ev.run(dataclasses.replace(cfg, checkpoints=str(moved)))
+    assert [r["successes"] for r in first["rows"]] == [r["successes"] for r in third["rows"]]
     with pytest.raises(ValueError, match="different configuration"):
         ev.run(dataclasses.replace(cfg, kp=2.0))
+    # A retrained (here: altered) checkpoint is a different configuration.
+    path = moved / "push_stagewise.ckpt"
+    path.write_bytes(path.read_bytes() + b"\0")
+    with pytest.raises(ValueError, match="different configuration"):
+        ev.run(dataclasses.replace(cfg, checkpoints=str(moved)))
 
 
 @pytest.mark.parametrize(

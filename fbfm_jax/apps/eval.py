@@ -11,6 +11,7 @@ seed, wall and compile time) and a plot of success by method.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import pathlib
 import time
@@ -85,7 +86,7 @@ class EvalConfig(RunFlags):
     tasks: tuple[str, ...] = DEFAULT_TASKS
     archs: tuple[str, ...] = ("joint",)
     methods: tuple[str, ...] = ("sync", "none", "rtc", "fbfm")
-    episodes: int = 32  # paired episodes per task, model and method
+    episodes: int = 50  # paired episodes per task, model and method
     bid_samples: int = 8
     batch: int = 0  # episodes per compiled call (0: all at once); sets the resume granularity
 
@@ -257,10 +258,27 @@ def run(cfg: EvalConfig) -> dict:
     return record
 
 
+def _file_digest(path: pathlib.Path) -> str:
+    if not path.is_file():
+        return "missing"
+    return "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def resume_key(cfg) -> dict:
+    """The configuration that results are reused for: everything but the progress bar, with the
+    checkpoints named by content (so a clone elsewhere resumes, and a retrained model never does)."""
+    key = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "progress"}
+    tasks = key["tasks"] if "tasks" in key else (key["task"],)
+    archs = key["archs"] if "archs" in key else (key["arch"],)
+    key["checkpoints"] = {f"{t}_{a}": _file_digest(wiring.checkpoint_path(cfg.checkpoints, t, a))
+                          for t in tasks for a in archs}
+    return json.loads(json.dumps(key))
+
+
 def _check_resume(cell_dir: pathlib.Path, cfg: EvalConfig) -> None:
-    """Chunks in `cell_dir` are reused only by an identical configuration (the progress bar aside)."""
+    """Chunks in `cell_dir` are reused only by an identical configuration (see `resume_key`)."""
     fp = cell_dir / "config.json"
-    key = json.loads(json.dumps({k: v for k, v in dataclasses.asdict(cfg).items() if k != "progress"}))
+    key = resume_key(cfg)
     if fp.is_file() and json.loads(fp.read_text()) != key:
         raise ValueError(f"{cell_dir} holds results of a different configuration; pass another --name "
                          f"or delete that directory")
