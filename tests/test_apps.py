@@ -78,7 +78,8 @@ def test_eval_resumes_finished_chunks(ckpts, tmp_path, monkeypatch):
     assert [r["successes"] for r in first["rows"]] == [r["successes"] for r in second["rows"]]
     # The same checkpoints at another path (a clone elsewhere) still resume: they are keyed by content.
     moved = shutil.copytree(ckpts, tmp_path / "moved_ckpts")
-    third = ev.run(dataclasses.replace(cfg, checkpoints=str(moved)))
+    # ... and so does the same output directory spelled differently.
+    third = ev.run(dataclasses.replace(cfg, checkpoints=str(moved), out=f"{tmp_path}/./"))
     assert [r["successes"] for r in first["rows"]] == [r["successes"] for r in third["rows"]]
     with pytest.raises(ValueError, match="different configuration"):
         ev.run(dataclasses.replace(cfg, kp=2.0))

@@ -265,9 +265,10 @@ def _file_digest(path: pathlib.Path) -> str:
 
 
 def resume_key(cfg) -> dict:
-    """The configuration that results are reused for: everything but the progress bar, with the
-    checkpoints named by content (so a clone elsewhere resumes, and a retrained model never does)."""
-    key = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "progress"}
+    """The configuration that results are reused for: everything but the progress bar and the output
+    location (the store's own place), with the checkpoints named by content (so a clone elsewhere
+    resumes, and a retrained model never does)."""
+    key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("progress", "out")}
     tasks = key["tasks"] if "tasks" in key else (key["task"],)
     archs = key["archs"] if "archs" in key else (key["arch"],)
     key["checkpoints"] = {f"{t}_{a}": _file_digest(wiring.checkpoint_path(cfg.checkpoints, t, a))
