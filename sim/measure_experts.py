@@ -17,10 +17,8 @@ import argparse
 import dataclasses
 import datetime
 import json
-import math
 import pathlib
 import platform
-import subprocess
 import time
 from typing import Any
 
@@ -28,23 +26,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fbfm_jax.apps import provenance
+from fbfm_jax.stats import wilson_interval
 from sim import registry
 from sim.disturbance import NO_DISTURBANCE
 from sim.env import MjxTask
 from sim.rollout import rollout
 
 DELAY = 8  # the WAMs' default inference delay, in actions
-
-
-def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion (95 % for z = 1.96)."""
-    if trials == 0:
-        return (0.0, 1.0)
-    p = successes / trials
-    denominator = 1.0 + z**2 / trials
-    centre = (p + z**2 / (2 * trials)) / denominator
-    half = z * math.sqrt(p * (1 - p) / trials + z**2 / (4 * trials**2)) / denominator
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 def _rate(flags: np.ndarray) -> dict[str, Any]:
@@ -138,23 +127,6 @@ def _median(values: np.ndarray) -> float | None:
     return float(np.median(values)) if values.size else None
 
 
-def _commit() -> str:
-    """Short HEAD hash (+"-dirty" if sim/ differs from it), or "uncommitted" without git/HEAD."""
-    here = pathlib.Path(__file__).parent
-
-    def git(*args: str) -> str:
-        return subprocess.run(
-            ["git", *args], capture_output=True, text=True, check=True, cwd=here
-        ).stdout.strip()
-
-    try:
-        head = git("rev-parse", "--short", "HEAD")
-        dirty = git("status", "--porcelain", "--", str(here))
-    except (OSError, subprocess.CalledProcessError):
-        return "uncommitted"
-    return f"{head}-dirty" if dirty else (head or "uncommitted")
-
-
 def _fmt(rate: dict[str, Any]) -> str:
     low, high = rate["wilson95"]
     return f"{100 * rate['success']:.1f}% [{100 * low:.1f}, {100 * high:.1f}]"
@@ -241,7 +213,7 @@ def main() -> None:
         rows.append(row)
     report = {
         "tasks": rows,
-        "commit": _commit(),
+        "commit": provenance.commit(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "device": jax.devices()[0].device_kind,
         "jax_version": jax.__version__,
