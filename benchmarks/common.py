@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import pathlib
 import statistics
 import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -69,12 +67,8 @@ def peak_memory() -> int | None:
 def write(path: pathlib.Path, record: dict, module: str | None = None) -> None:
     import sys
 
-    from fbfm_jax.apps import provenance
+    from fbfm_jax.apps import provenance, reporting
 
-    path.parent.mkdir(parents=True, exist_ok=True)
     command = " ".join(["python -m " + (module or pathlib.Path(sys.argv[0]).stem)] + sys.argv[1:])
-    record = {"provenance": provenance.record(command), **record}
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(record, indent=2, default=lambda x: np.asarray(x).tolist()) + "\n")
-    tmp.replace(path)
+    reporting.write_json(path, {"provenance": provenance.record(command), **record})
     print(f"wrote {path}", flush=True)

@@ -173,8 +173,8 @@ def latency(graphdef, params, cfg, repeats: int) -> dict:
     stream = jax.random.normal(jax.random.PRNGKey(2), (cfg.horizon, cfg.d_z))
 
     def chunk(params, x, cond, stream):
-        from models.policy import policy as make_policy
         from models.normalize import Normalizer
+        from models.policy import policy as make_policy
 
         z, a, c = jnp.zeros(cfg.d_z), jnp.zeros(cfg.d_a), jnp.zeros(cfg.d_c)
         p = make_policy(graphdef, params, Normalizer(z - 1, z + 1, a - 1, a + 1, c - 1, c + 1))

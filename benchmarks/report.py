@@ -147,7 +147,7 @@ def main(argv=None) -> None:
         out += ["## CPU figures (this project's 2-core development machine)", ""]
         if gc:
             out += [_prov(gc), ""] + overhead_table(gc) + [""]
-            out += [f"Latency at batch 1: " + ", ".join(f"{r['arch']} {r['ms_per_chunk']:.1f} ms per chunk"
+            out += ["Latency at batch 1: " + ", ".join(f"{r['arch']} {r['ms_per_chunk']:.1f} ms per chunk"
                                                          for r in gc["latency"]), ""]
         if cc:
             out += [_prov(cc), "", "| episodes | run s | compile s | environment steps / s |", "|---|---|---|---|"]

@@ -187,7 +187,7 @@ def run_cell(cfg: EvalConfig, task: str, arch: str, cell_dir: pathlib.Path, bar=
             if not path.is_file():
                 rows = [M.method_params(m, ck.horizon, **kw) for m in group]
                 outs = runner(rows, keys_all[start : start + size])
-                _atomic_npz(path, {f"{m}/{f}": v for m, o in zip(group, outs) for f, v in o.items()})
+                reporting.write_npz(path, {f"{m}/{f}": v for m, o in zip(group, outs) for f, v in o.items()})
             loaded = np.load(path)
             for key in loaded.files:
                 m, f = key.split("/")
@@ -198,12 +198,6 @@ def run_cell(cfg: EvalConfig, task: str, arch: str, cell_dir: pathlib.Path, bar=
         timing["run_s"] += runner.run_s
     results = {m: {f: np.concatenate(v) for f, v in d.items()} for m, d in per_method.items()}
     return {"results": results, "timing": timing, "p_z": p_z, "spec": dataclasses.asdict(cell.spec)}
-
-
-def _atomic_npz(path: pathlib.Path, arrays: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    tmp.replace(path)
 
 
 def summarize(task: str, arch: str, results: dict) -> list[dict]:

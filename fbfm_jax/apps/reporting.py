@@ -9,6 +9,8 @@ import os
 import pathlib
 import tempfile
 
+import numpy as np
+
 
 def progress(total: int, desc: str, enabled: bool = True):
     """A tqdm bar with rate and ETA (None when disabled)."""
@@ -19,17 +21,28 @@ def progress(total: int, desc: str, enabled: bool = True):
     return tqdm(total=total, desc=desc, unit="ep", dynamic_ncols=True, smoothing=0.1)
 
 
-def _atomic_text(path: pathlib.Path, text: str) -> None:
+def atomic_write(path: pathlib.Path, write, binary: bool = False) -> None:
+    """`write(file)` into a temporary file beside `path`, then rename: readers never see a partial file."""
+    path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "wb" if binary else "w") as f:
+            write(f)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def write_npz(path: pathlib.Path, arrays: dict) -> None:
+    atomic_write(path, lambda f: np.savez(f, **arrays), binary=True)
 
 
 def write_json(path: pathlib.Path, record: dict) -> None:
-    _atomic_text(pathlib.Path(path), json.dumps(record, indent=2, default=_jsonable) + "\n")
+    text = json.dumps(record, indent=2, default=_jsonable) + "\n"
+    atomic_write(path, lambda f: f.write(text))
 
 
 def _jsonable(x):

@@ -112,7 +112,7 @@ def run(cfg: SweepConfig) -> dict:
         if todo:
             rows = [_row_params(cfg, cell, v)[0] for _, v in todo]
             for (lab, _), res in zip(todo, runner(rows, keys)):
-                ev._atomic_npz(store / f"{_safe(lab)}.npz", res)
+                reporting.write_npz(store / f"{_safe(lab)}.npz", res)
         for lab, v in points:
             loaded = np.load(store / f"{_safe(lab)}.npz")
             done[lab] = {"value": v, "kw": _row_params(cfg, cell, v)[1], **{f: loaded[f] for f in loaded.files}}
