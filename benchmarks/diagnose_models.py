@@ -51,6 +51,7 @@ def _apply(params, x):
 
 def behaviour_cloning(env, demo, norm, steps: int, eval_episodes: int, seed: int) -> dict:
     """Fits the MLP on (z_t, goal) -> label and runs it closed loop, undisturbed and disturbed."""
+    from sim import registry
     from sim import rollout as sim_rollout
 
     z = np.asarray(norm.z(env.encode(jnp.asarray(demo["obs"][:, :-1]))))
@@ -79,8 +80,6 @@ def behaviour_cloning(env, demo, norm, steps: int, eval_episodes: int, seed: int
     out = {"train_mse": float(loss), "steps": steps}
     keys = jax.random.split(jax.random.PRNGKey(seed + 1), eval_episodes)
     for name, prob in (("undisturbed", 0.0), ("default_disturbance", None)):
-        from sim import registry
-
         e = registry.load(env.name, {} if prob is None else {"disturb_prob": prob})
         res = jax.jit(jax.vmap(lambda k: sim_rollout.rollout(e, policy, e.reset(k))))(keys)
         out[f"closed_loop_success_{name}"] = float(np.mean(np.asarray(res["final_state"].metrics["success"])))

@@ -42,6 +42,12 @@ def _inputs(cfg, batch: int, key):
     return x, cond, target
 
 
+def feedback_weight(cfg):
+    """W of a mid-solve FBFM chunk: two observed state slots and an 8-action hard prefix."""
+    return masks.joint_weights(jnp.array([1.0] * 2 + [0.0] * (cfg.n_slots - 2)),
+                               masks.prefix_weights(8, 8, cfg.horizon, "zeros"), cfg.d_z, cfg.d_a)
+
+
 def _fields(graphdef, params, cfg):
     """Batched native fields of the model: the joint field or the stage-wise action field."""
     model = nnx.merge(graphdef, params)
@@ -60,8 +66,7 @@ def overhead(graphdef, params, cfg, batches, repeats) -> list[dict]:
     rows = []
     for b in batches:
         x, cond, target = _inputs(cfg, b, jax.random.PRNGKey(b))
-        weight = masks.joint_weights(jnp.array([1.0] * 2 + [0.0] * (cfg.n_slots - 2)),
-                                     masks.prefix_weights(8, 8, cfg.horizon, "zeros"), cfg.d_z, cfg.d_a)
+        weight = feedback_weight(cfg)
 
         def unguided(params, x, cond):
             field = _fields(graphdef, params, cfg)
@@ -166,7 +171,6 @@ def reference_vs_ours(graphdef, params, cfg, batch: int, repeats: int) -> dict:
 
 def latency(graphdef, params, cfg, repeats: int) -> dict:
     """One FBFM chunk at batch 1 with the world (a replayed latent stream) inside the scan."""
-    pol = None
     x, cond, target = _inputs(cfg, 1, jax.random.PRNGKey(1))
     x, cond = jax.tree.map(lambda a: a[0], (x, cond))
     offsets = clock.slot_offsets(cfg.n_slots, cfg.state_stride)
@@ -191,7 +195,6 @@ def latency(graphdef, params, cfg, repeats: int) -> dict:
         return samplers.sample_stagewise(lambda z, t: p.state_field(z, t, cond), lambda a, t, ctx: p.action_field(
             a, t, cond, ctx), x.z, x.a, cons, gp, sz, sa, **common).x
 
-    del pol
     fn, c_s = compile_timed(chunk, params, x, cond, stream)
     t = timeit(fn, params, x, cond, stream, repeats=repeats * 5)
     evals = K if cfg.arch == "joint" else 2 * K
@@ -206,8 +209,7 @@ def precision(task: str, arch: str, batch: int, repeats: int) -> dict:
     for dtype in ("float32", "bfloat16"):
         graphdef, params, _, cfg, _ = default_model(task, arch, dtype)
         x, cond, target = _inputs(cfg, batch, jax.random.PRNGKey(3))
-        weight = masks.joint_weights(jnp.array([1.0] * 2 + [0.0] * (cfg.n_slots - 2)),
-                                     masks.prefix_weights(8, 8, cfg.horizon, "zeros"), cfg.d_z, cfg.d_a)
+        weight = feedback_weight(cfg)
         taus = solvers.flow_times(K)
 
         def guided(params, x, cond):

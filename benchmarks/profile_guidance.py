@@ -29,8 +29,8 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks.common import default_model, timeit, write
-from benchmarks.guidance import _fields, _inputs
-from fbfm_jax import guidance, masks
+from benchmarks.guidance import _fields, _inputs, feedback_weight
+from fbfm_jax import guidance
 from fbfm_jax.masks import JointChunk
 
 
@@ -48,8 +48,7 @@ def profile(task: str, arch: str, batches: list[int], repeats: int, trace: str |
     rows = []
     for b in batches:
         x, cond, target = _inputs(cfg, b, jax.random.PRNGKey(b))
-        weight = masks.joint_weights(jnp.array([1.0] * 2 + [0.0] * (cfg.n_slots - 2)),
-                                     masks.prefix_weights(8, 8, cfg.horizon, "zeros"), cfg.d_z, cfg.d_a)
+        weight = feedback_weight(cfg)
         tau = jnp.float32(0.3)
 
         def unguided(params, x, cond):
