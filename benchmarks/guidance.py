@@ -169,8 +169,12 @@ def reference_vs_ours(graphdef, params, cfg, batch: int, repeats: int) -> dict:
             "sweep_speedup": ref_wall / ours_wall, "per_chunk_speedup": ref_step["median_s"] / ours_step["median_s"]}
 
 
-def latency(graphdef, params, cfg, repeats: int) -> dict:
-    """One FBFM chunk at batch 1 with the world (a replayed latent stream) inside the scan."""
+def latency(graphdef, params, cfg, repeats: int, with_world: bool = True) -> dict:
+    """One FBFM chunk at batch 1 with the world (a replayed latent stream) inside the scan.
+
+    `with_world=False` runs the same sampler without executing anything (no
+    release loop), which isolates the cost of the in-scan execution.
+    """
     x, cond, target = _inputs(cfg, 1, jax.random.PRNGKey(1))
     x, cond = jax.tree.map(lambda a: a[0], (x, cond))
     offsets = clock.slot_offsets(cfg.n_slots, cfg.state_stride)
@@ -186,7 +190,7 @@ def latency(graphdef, params, cfg, repeats: int) -> dict:
                                     feedback.feedback_init(jnp.zeros(cfg.d_z), cfg.n_slots, cfg.d_z, cfg.horizon), offsets)
         gp = samplers.guidance_params(mode=masks.Mode.FBFM)
         common = dict(world=samplers.replay_world(), world_state=(stream, jnp.zeros((), jnp.int32)),
-                      overlap_actions=cons.action_target)
+                      overlap_actions=cons.action_target) if with_world else {}
         if cfg.arch == "joint":
             sched = samplers.make_schedule(solvers.flow_times(K), clock.lockstep_clock(K, 8))
             return samplers.sample_joint(lambda x_, t_: p.field(x_, t_, cond), x, cons, gp, sched, **common).x
@@ -198,7 +202,7 @@ def latency(graphdef, params, cfg, repeats: int) -> dict:
     fn, c_s = compile_timed(chunk, params, x, cond, stream)
     t = timeit(fn, params, x, cond, stream, repeats=repeats * 5)
     evals = K if cfg.arch == "joint" else 2 * K
-    return {"arch": cfg.arch, "evaluations": evals, "ms_per_chunk": 1e3 * t["median_s"],
+    return {"arch": cfg.arch, "with_world": with_world, "evaluations": evals, "ms_per_chunk": 1e3 * t["median_s"],
             "ms_per_guided_eval": 1e3 * t["median_s"] / evals, "compile_s": c_s}
 
 

@@ -1,0 +1,87 @@
+"""Where one batch-1 FBFM chunk spends its time: from a bare scan of fields to the full sampler.
+
+    python -m benchmarks.latency_breakdown --out benchmarks/results/latency_breakdown.json
+
+At batch 1 a chunk is latency bound: its cost is the number of kernels and
+host synchronisations, not arithmetic. For the default joint model this times
+four programs of K = 10 solver evaluations, each a step closer to the sampler
+the evaluation uses:
+
+1. `unguided`: a scan of the native field (the floor of any sampler);
+2. `guided`: a scan of `guidance.guided_velocity` (field + endpoint VJP +
+   eq. fbfm-guided-field), the floor of a guided chunk;
+3. `sampler`: `samplers.sample_joint` without a world (masks, feedback
+   targets, diagnostics, safeguard; no execution);
+4. `sampler_world`: the same with a replayed latent stream executed inside
+   the scan (the data-dependent release loop of the pseudo-asynchronous clock).
+
+The gaps between consecutive rows say what each layer costs. Run it under
+different `XLA_FLAGS` (e.g. command buffers for loops) to compare backends'
+handling of the in-scan control flow; the flags are recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks.common import compile_timed, default_model, timeit, write
+from benchmarks.guidance import K, _fields, _inputs, feedback_weight, latency
+from fbfm_jax import guidance, solvers
+from fbfm_jax.masks import JointChunk
+
+
+def _scans(graphdef, params, cfg, repeats: int) -> dict:
+    taus = solvers.flow_times(K)
+    x, cond, target = _inputs(cfg, 1, jax.random.PRNGKey(1))
+    weight = feedback_weight(cfg)
+
+    def unguided(params, x, cond):
+        field = _fields(graphdef, params, cfg)
+
+        def step(x, k):
+            v = field(x, taus[k], cond)
+            return jax.tree.map(lambda a, u: a + (taus[k + 1] - taus[k]) * u, x, v), None
+        return jax.lax.scan(step, x, jnp.arange(K))[0]
+
+    def guided(params, x, cond):
+        field = _fields(graphdef, params, cfg)
+
+        def step(x, k):
+            v, _ = guidance.guided_velocity(lambda x_, t_: field(x_, t_, cond), x, taus[k], target, weight,
+                                            precond=JointChunk(1.0, 1.0), beta=10.0)
+            return jax.tree.map(lambda a, u: a + (taus[k + 1] - taus[k]) * u, x, v), None
+        return jax.lax.scan(step, x, jnp.arange(K))[0]
+
+    out = {}
+    for name, fn in (("unguided", unguided), ("guided", guided)):
+        compiled, _ = compile_timed(fn, params, x, cond)
+        out[name] = 1e3 * timeit(compiled, params, x, cond, repeats=repeats)["median_s"]
+    return out
+
+
+def breakdown(task: str, repeats: int) -> dict:
+    graphdef, params, _, cfg, source = default_model(task, "joint")
+    ms = _scans(graphdef, params, cfg, repeats)
+    ms["sampler"] = latency(graphdef, params, cfg, repeats, with_world=False)["ms_per_chunk"]
+    ms["sampler_world"] = latency(graphdef, params, cfg, repeats, with_world=True)["ms_per_chunk"]
+    print({k: round(v, 3) for k, v in ms.items()}, flush=True)
+    return {"model": source, "evaluations": K, "ms_per_chunk": ms,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "device": jax.devices()[0].device_kind}
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="push")
+    p.add_argument("--repeats", type=int, default=50)
+    p.add_argument("--out", default="benchmarks/results/latency_breakdown.json")
+    a = p.parse_args(argv)
+    write(pathlib.Path(a.out), breakdown(a.task, a.repeats), "benchmarks.latency_breakdown")
+
+
+if __name__ == "__main__":
+    main()
