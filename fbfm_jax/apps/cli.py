@@ -10,6 +10,7 @@ so a flag and a config field never disagree:
     fbfm sweep    vmapped gain sweeps in one compile
     fbfm predict  state-prediction coverage ablation of the world model
     fbfm mechanism  the context-switch and cross-modal correction analysis
+    fbfm compare  paired test of two eval stores (e.g. two checkpoints) on the same episodes
 """
 
 from __future__ import annotations
@@ -22,9 +23,10 @@ USAGE = __doc__.split("\n\n")[2]
 
 def _commands():
     # Imported lazily so that `fbfm --help` and `import fbfm_jax` stay light.
+    from fbfm_jax.apps import compare
     from fbfm_jax.apps import eval as eval_app
 
-    table = {"eval": (eval_app.EvalConfig, eval_app.main)}
+    table = {"eval": (eval_app.EvalConfig, eval_app.main), "compare": (compare.CompareConfig, compare.main)}
     try:
         from fbfm_jax.apps import train_app
 

@@ -1,0 +1,97 @@
+"""`fbfm compare`: two evaluation stores on the same paired episodes (e.g. two checkpoints).
+
+    fbfm compare --a results/run_a --b results/run_b --cell push/joint --method sync
+
+`fbfm eval` draws episode `i` of a task from `(seed, task, i)`, so two stores
+made with the same seed, episode count and disturbance setting hold the same
+initial states and disturbances: their outcomes pair episode by episode. This
+reads the per-episode successes of one method in one cell of each store and
+prints both rates with Wilson intervals and the exact McNemar test of B vs A
+(`fbfm_jax.stats`). Stores that do not pair are refused with the reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+
+import numpy as np
+
+from fbfm_jax import stats
+
+# Settings that fix which episodes a store holds; everything else may differ.
+PAIRING_KEYS = ("seed", "episodes", "disturb")
+
+
+@dataclasses.dataclass(frozen=True)
+class CompareConfig:
+    """Paired comparison of one method's success in one cell of two `fbfm eval` stores."""
+
+    a: str  # store directory of the reference run (results/<name>)
+    b: str  # store directory of the run compared with it
+    cell: str = "push/joint"  # task/arch
+    method: str = "sync"  # a method both stores evaluated (method b defaults to it)
+    method_b: str = ""  # "" = the same method as in A
+
+    def __post_init__(self):
+        if self.cell.count("/") != 1:
+            raise ValueError(f"cell must be 'task/arch' (e.g. push/joint); got {self.cell!r}")
+
+
+def _config(store: pathlib.Path) -> dict:
+    path = store / "config.json"
+    if not path.is_file():
+        raise ValueError(f"{store} is not an `fbfm eval` store (no config.json)")
+    return json.loads(path.read_text())
+
+
+def load_outcomes(store: str | pathlib.Path, cell: str, method: str, field: str = "success") -> np.ndarray:
+    """Per-episode `field` of `method` in `cell` of an eval store, in episode order."""
+    store = pathlib.Path(store)
+    task, arch = cell.split("/")
+    cfg = _config(store)
+    if task not in cfg.get("tasks", ()) or arch not in cfg.get("archs", ()):
+        raise ValueError(f"{store} holds tasks {cfg.get('tasks')} x archs {cfg.get('archs')}; no cell {cell!r}")
+    chunks = []
+    for path in sorted(store.glob(f"{task}_{arch}_*_*.npz")):
+        group = path.stem[len(f"{task}_{arch}_"):].rsplit("_", 1)[0].split("-")
+        if method in group:
+            with np.load(path) as z:
+                chunks.append(z[f"{method}/{field}"])
+    if not chunks:
+        raise ValueError(f"{store} has no results of method {method!r} in {cell} (methods: {cfg.get('methods')})")
+    out = np.concatenate(chunks)
+    if out.shape[0] != cfg["episodes"]:
+        raise ValueError(f"{store} holds {out.shape[0]} of its {cfg['episodes']} episodes of {method!r} in "
+                         f"{cell}: the run is incomplete (resume it with the same `fbfm eval` command)")
+    return out
+
+
+def compare(cfg: CompareConfig) -> dict:
+    """Rates, intervals and the exact McNemar test of B against A."""
+    ca, cb = _config(pathlib.Path(cfg.a)), _config(pathlib.Path(cfg.b))
+    for k in PAIRING_KEYS:
+        if ca.get(k) != cb.get(k):
+            raise ValueError(f"the stores do not pair: {k} is {ca.get(k)!r} in A and {cb.get(k)!r} in B")
+    method_b = cfg.method_b or cfg.method
+    a = load_outcomes(cfg.a, cfg.cell, cfg.method)
+    b = load_outcomes(cfg.b, cfg.cell, method_b)
+    ra, rb, ps = stats.rate_summary(a), stats.rate_summary(b), stats.paired_summary(a, b)
+    return {"cell": cfg.cell, "episodes": int(a.size),
+            "a": {"store": cfg.a, "method": cfg.method, "successes": ra.successes, "rate": ra.rate,
+                  "ci": [ra.low, ra.high], "checkpoints": ca.get("checkpoints")},
+            "b": {"store": cfg.b, "method": method_b, "successes": rb.successes, "rate": rb.rate,
+                  "ci": [rb.low, rb.high], "checkpoints": cb.get("checkpoints")},
+            "difference": ps.difference, "b_only": ps.b_only, "a_only": ps.a_only, "p_value": ps.p_value}
+
+
+def main(cfg: CompareConfig) -> int:
+    r = compare(cfg)
+    for side in ("a", "b"):
+        s = r[side]
+        print(f"{side.upper()}: {s['store']} [{s['method']}]  {s['successes']}/{r['episodes']} = {s['rate']:.3f} "
+              f"[{s['ci'][0]:.3f}, {s['ci'][1]:.3f}]")
+    print(f"B - A = {r['difference']:+.3f}; only B solved {r['b_only']}, only A solved {r['a_only']}; "
+          f"exact McNemar p = {r['p_value']:.3g} ({cfg.cell}, {r['episodes']} paired episodes)")
+    return 0
