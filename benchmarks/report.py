@@ -143,6 +143,20 @@ def main(argv=None) -> None:
                     f"{r['time_ratio']:.2f} | {r['guided_ms']:.3f} | {r['remat_dots_flops_ratio']:.2f} / "
                     f"{r['remat_dots_bytes_ratio']:.2f} / {r['remat_dots_time_ratio']:.2f} |" for r in pr["profile"]]
             out += [""]
+    breakdowns = [r for r in (_load(gpu / "latency_breakdown.json"), _load(gpu / "latency_breakdown_cmdbuf.json"),
+                              _load(cpu / "latency_breakdown.json")) if r]
+    if breakdowns:
+        out += ["## 8. Latency breakdown: one batch-1 chunk, layer by layer (joint model, 10 evaluations)", "",
+                "`python -m benchmarks.latency_breakdown`: a scan of the native field, a scan of the guided "
+                "field, the sampler without a world and the sampler with the world executed inside the scan. "
+                "The gaps between columns are what each layer costs.", "",
+                "| device | XLA_FLAGS | unguided ms | guided ms | sampler ms | sampler + world ms | provenance |",
+                "|---|---|---|---|---|---|---|"]
+        for r in breakdowns:
+            ms = r["ms_per_chunk"]
+            out += [f"| {r['device']} | `{r['xla_flags'] or 'default'}` | {ms['unguided']:.2f} | {ms['guided']:.2f} | "
+                    f"{ms['sampler']:.2f} | {ms['sampler_world']:.2f} | {_prov(r)} |"]
+        out += [""]
     if gc or cc:
         out += ["## CPU figures (this project's 2-core development machine)", ""]
         if gc:
