@@ -16,7 +16,8 @@ def _store(root, name, success_by_method, *, seed=0, disturb="off", chunk=4, epi
     methods = list(success_by_method)
     n = len(next(iter(success_by_method.values())))
     (d / "config.json").write_text(json.dumps({"tasks": ["push"], "archs": ["joint"], "methods": methods,
-                                               "seed": seed, "episodes": episodes or n, "disturb": disturb}))
+                                               "seed": seed, "episodes": episodes or n, "disturb": disturb,
+                                               "batch": chunk}))
     for start in range(0, n, chunk):
         arrays = {f"{m}/success": np.asarray(s[start:start + chunk], bool) for m, s in success_by_method.items()}
         np.savez(d / f"push_joint_{'-'.join(methods)}_{start:06d}.npz", **arrays)

@@ -19,6 +19,7 @@ import pathlib
 import numpy as np
 
 from fbfm_jax import stats
+from fbfm_jax.apps import eval as ev
 
 # Settings that fix which episodes a store holds; everything else may differ.
 PAIRING_KEYS = ("seed", "episodes", "disturb")
@@ -53,19 +54,18 @@ def load_outcomes(store: str | pathlib.Path, cell: str, method: str, field: str 
     cfg = _config(store)
     if task not in cfg.get("tasks", ()) or arch not in cfg.get("archs", ()):
         raise ValueError(f"{store} holds tasks {cfg.get('tasks')} x archs {cfg.get('archs')}; no cell {cell!r}")
-    chunks = []
-    for path in sorted(store.glob(f"{task}_{arch}_*_*.npz")):
-        group = path.stem[len(f"{task}_{arch}_"):].rsplit("_", 1)[0].split("-")
-        if method in group:
-            with np.load(path) as z:
-                chunks.append(z[f"{method}/{field}"])
-    if not chunks:
+    group = next((g for g in ev.groups(cfg.get("methods", ())) if method in g), None)
+    if group is None:
         raise ValueError(f"{store} has no results of method {method!r} in {cell} (methods: {cfg.get('methods')})")
-    out = np.concatenate(chunks)
-    if out.shape[0] != cfg["episodes"]:
-        raise ValueError(f"{store} holds {out.shape[0]} of its {cfg['episodes']} episodes of {method!r} in "
-                         f"{cell}: the run is incomplete (resume it with the same `fbfm eval` command)")
-    return out
+    parts = []
+    for start, _ in ev.chunks(cfg["episodes"], cfg.get("batch", 0)):
+        path = ev.chunk_path(store, task, arch, group, start)
+        if not path.is_file():
+            raise ValueError(f"{store} lacks {path.name}: the run is incomplete (resume it with the same "
+                             f"`fbfm eval` command)")
+        with np.load(path) as z:
+            parts.append(z[f"{method}/{field}"])
+    return np.concatenate(parts)
 
 
 def compare(cfg: CompareConfig) -> dict:

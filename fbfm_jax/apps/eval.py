@@ -122,16 +122,22 @@ def episode_keys(seed: int, task: str, n: int) -> jax.Array:
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
 
 
-def _groups(methods) -> list[tuple[str, ...]]:
+def groups(methods) -> list[tuple[str, ...]]:
     """Methods sharing one compiled program (BID needs its own static sample count)."""
     main = tuple(m for m in methods if not M.METHODS[m][3])
     bid = tuple(m for m in methods if M.METHODS[m][3])
     return [g for g in (main, bid) if g]
 
 
-def _chunks(cfg: EvalConfig):
-    size = cfg.batch or cfg.episodes
-    return [(i, min(size, cfg.episodes - i)) for i in range(0, cfg.episodes, size)]
+def chunks(episodes: int, batch: int) -> list[tuple[int, int]]:
+    """(start, size) of the stored chunks: `batch` episodes each (0: all in one)."""
+    size = batch or episodes
+    return [(i, min(size, episodes - i)) for i in range(0, episodes, size)]
+
+
+def chunk_path(cell_dir: pathlib.Path, task: str, arch: str, group, start: int) -> pathlib.Path:
+    """The store file of one method group on the chunk of episodes beginning at `start`."""
+    return pathlib.Path(cell_dir) / f"{task}_{arch}_{'-'.join(group)}_{start:06d}.npz"
 
 
 class Runner:
@@ -179,11 +185,11 @@ def run_cell(cfg: EvalConfig, task: str, arch: str, cell_dir: pathlib.Path, bar=
     keys_all = episode_keys(cfg.seed, task, cfg.episodes)
     per_method: dict[str, dict[str, list]] = {m: {} for m in cfg.methods}
     timing = {"compile_s": 0.0, "run_s": 0.0}
-    for group in _groups(cfg.methods):
+    for group in groups(cfg.methods):
         spec = cell.spec if group[0] != "bid" else dataclasses.replace(cell.spec, bid_samples=cfg.bid_samples)
         runner = Runner(cell, spec, mesh)
-        for start, size in _chunks(cfg):
-            path = cell_dir / f"{task}_{arch}_{'-'.join(group)}_{start:06d}.npz"
+        for start, size in chunks(cfg.episodes, cfg.batch):
+            path = chunk_path(cell_dir, task, arch, group, start)
             if not path.is_file():
                 rows = [M.method_params(m, ck.horizon, **kw) for m in group]
                 outs = runner(rows, keys_all[start : start + size])
