@@ -61,30 +61,35 @@ def _fields(graphdef, params, cfg):
     return action_field
 
 
-def overhead(graphdef, params, cfg, batches, repeats) -> list[dict]:
+def scan_programs(graphdef, cfg, target, weight, precond):
+    """K Euler steps of the native field and of the FBFM-guided field: `(params, x, cond) -> x`."""
     taus = solvers.flow_times(K)
+
+    def unguided(params, x, cond):
+        field = _fields(graphdef, params, cfg)
+
+        def step(x, k):
+            v = field(x, taus[k], cond)
+            return jax.tree.map(lambda a, u: a + (taus[k + 1] - taus[k]) * u, x, v), None
+        return jax.lax.scan(step, x, jnp.arange(K))[0]
+
+    def guided(params, x, cond):
+        field = _fields(graphdef, params, cfg)
+
+        def step(x, k):
+            v, _ = guidance.guided_velocity(lambda x_, t_: field(x_, t_, cond), x, taus[k], target, weight,
+                                            precond=precond, beta=10.0)
+            return jax.tree.map(lambda a, u: a + (taus[k + 1] - taus[k]) * u, x, v), None
+        return jax.lax.scan(step, x, jnp.arange(K))[0]
+
+    return unguided, guided
+
+
+def overhead(graphdef, params, cfg, batches, repeats) -> list[dict]:
     rows = []
     for b in batches:
         x, cond, target = _inputs(cfg, b, jax.random.PRNGKey(b))
-        weight = feedback_weight(cfg)
-
-        def unguided(params, x, cond):
-            field = _fields(graphdef, params, cfg)
-
-            def step(x, k):
-                v = field(x, taus[k], cond)
-                return jax.tree.map(lambda a, u: a + (taus[k + 1] - taus[k]) * u, x, v), None
-            return jax.lax.scan(step, x, jnp.arange(K))[0]
-
-        def guided(params, x, cond):
-            field = _fields(graphdef, params, cfg)
-
-            def step(x, k):
-                v, _ = guidance.guided_velocity(lambda x_, t_: field(x_, t_, cond), x, taus[k], target, weight,
-                                                precond=JointChunk(0.5, 1.0), beta=10.0)
-                return jax.tree.map(lambda a, u: a + (taus[k + 1] - taus[k]) * u, x, v), None
-            return jax.lax.scan(step, x, jnp.arange(K))[0]
-
+        unguided, guided = scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(0.5, 1.0))
         fu, cu = compile_timed(unguided, params, x, cond)
         fg, cg = compile_timed(guided, params, x, cond)
         tu, tg = timeit(fu, params, x, cond, repeats=repeats), timeit(fg, params, x, cond, repeats=repeats)

@@ -27,38 +27,17 @@ import os
 import pathlib
 
 import jax
-import jax.numpy as jnp
 
 from benchmarks.common import compile_timed, default_model, timeit, write
-from benchmarks.guidance import K, _fields, _inputs, feedback_weight, latency
-from fbfm_jax import guidance, solvers
+from benchmarks.guidance import K, _inputs, feedback_weight, latency, scan_programs
 from fbfm_jax.masks import JointChunk
 
 
 def _scans(graphdef, params, cfg, repeats: int) -> dict:
-    taus = solvers.flow_times(K)
     x, cond, target = _inputs(cfg, 1, jax.random.PRNGKey(1))
-    weight = feedback_weight(cfg)
-
-    def unguided(params, x, cond):
-        field = _fields(graphdef, params, cfg)
-
-        def step(x, k):
-            v = field(x, taus[k], cond)
-            return jax.tree.map(lambda a, u: a + (taus[k + 1] - taus[k]) * u, x, v), None
-        return jax.lax.scan(step, x, jnp.arange(K))[0]
-
-    def guided(params, x, cond):
-        field = _fields(graphdef, params, cfg)
-
-        def step(x, k):
-            v, _ = guidance.guided_velocity(lambda x_, t_: field(x_, t_, cond), x, taus[k], target, weight,
-                                            precond=JointChunk(1.0, 1.0), beta=10.0)
-            return jax.tree.map(lambda a, u: a + (taus[k + 1] - taus[k]) * u, x, v), None
-        return jax.lax.scan(step, x, jnp.arange(K))[0]
-
     out = {}
-    for name, fn in (("unguided", unguided), ("guided", guided)):
+    for name, fn in zip(("unguided", "guided"),
+                        scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(1.0, 1.0))):
         compiled, _ = compile_timed(fn, params, x, cond)
         out[name] = 1e3 * timeit(compiled, params, x, cond, repeats=repeats)["median_s"]
     return out
