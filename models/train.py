@@ -39,7 +39,7 @@ class TrainConfig:
     arch: str = "joint"  # joint | stagewise | world
     steps: int = 20000
     out: str = "runs/push_joint"
-    data: str = ""  # demonstration directory ("" = data/<task>, generated if missing)
+    data: str = ""  # demonstrations: directory or .npz, several comma-separated ("" = data/<task>, generated if missing)
     episodes: int = 2000  # demonstrations to generate when `data` has none
     batch_size: int = 256
     lr: float = 3e-4
@@ -174,21 +174,36 @@ def make_step_fn(cfg: TrainConfig, mcfg: WAMConfig, graphdef, tx, demos: dataset
 
 
 def _load_demos(cfg: TrainConfig):
-    """Latents z [E, T+1, d_z], labels [E, T, d_a], conditions [E, d_c] and the data's meta.
+    """Latents z [E, T+1, d_z], labels [E, T, d_a], conditions [E, d_c], kick times [E] and the data's meta.
 
     `cfg.data` is a `sim.data` directory (encoded here with the task's encoder;
-    generated on first use) or a latent-demonstration `.npz` (no simulator needed).
+    generated on first use), a latent-demonstration `.npz` (no simulator
+    needed), or several of either separated by commas, concatenated in order
+    (e.g. noisy and clean demonstrations of the same task).
     """
-    if cfg.data.endswith(".npz"):
-        lat = dataset.load_latents(cfg.data)
+    sources = [s for s in cfg.data.split(",") if s] if cfg.data else [""]
+    if len(sources) == 1:
+        return _load_source(cfg, sources[0])
+    parts = [_load_source(cfg, s) for s in sources]
+    shapes = {(p[0].shape[1:], p[1].shape[1:], p[2].shape[1:]) for p in parts}
+    if len(shapes) != 1:
+        raise ValueError(f"data sources {sources} differ in episode length or sizes: {sorted(shapes)}")
+    arrays = [np.concatenate([np.asarray(p[i]) for p in parts]) for i in range(4)]
+    return (*arrays, {"task": cfg.task, "sources": [{"source": s, "episodes": int(len(p[0])), "meta": p[4]}
+                                                    for s, p in zip(sources, parts)]})
+
+
+def _load_source(cfg: TrainConfig, source: str):
+    if source.endswith(".npz"):
+        lat = dataset.load_latents(source)
         if lat["meta"].get("task") != cfg.task:
-            raise ValueError(f"{cfg.data} holds task {lat['meta'].get('task')!r}, not {cfg.task!r}")
+            raise ValueError(f"{source} holds task {lat['meta'].get('task')!r}, not {cfg.task!r}")
         return lat["z"], lat["label"], lat["condition"], lat["disturb_time"], lat["meta"]
     from sim import data as sim_data
     from sim import registry
 
     env = registry.load(cfg.task)
-    root = pathlib.Path(cfg.data or f"data/{cfg.task}")
+    root = pathlib.Path(source or f"data/{cfg.task}")
     if not (root / "meta.json").is_file():
         sim_data.generate(sim_data.DataConfig(task=cfg.task, episodes=cfg.episodes, out=str(root), seed=cfg.seed),
                           progress=cfg.progress)

@@ -7,7 +7,9 @@
 # models.dataset`, default .gpu), INIT (directory of <task>_<arch>.ckpt to warm
 # start from, default checkpoints; empty = from scratch), BUDGET_S (per-process
 # wall-time budget, default 480), STEPS (planned steps; the budget shortens the
-# schedule, never lengthens it), BATCH (default 1024), TASKS, ARCHS.
+# schedule, never lengthens it), BATCH (default 1024), TASKS, ARCHS, EXTRA (a
+# suffix: also train on $LATENTS/<task>$EXTRA.latents.npz, e.g. EXTRA=_clean for
+# noise-free demonstrations) and TAG (suffix of the run and output names).
 # Warm starts keep the checkpoint's normalisation; the optimiser state, warm-up
 # and cosine schedule start afresh.
 set -u
@@ -21,10 +23,13 @@ for t in ${TASKS:-push ball_stop push_sequence}; do
   for a in ${ARCHS:-joint stagewise}; do
     init=()
     [ -n "$INIT" ] && init=(--init "$INIT/${t}_$a.ckpt")
+    data="$LATENTS/$t.latents.npz"
+    [ -n "${EXTRA:-}" ] && data="$data,$LATENTS/$t$EXTRA.latents.npz"
+    name="${t}_$a${TAG:-}"
     python3 -m fbfm_jax.apps.cli train --task "$t" --arch "$a" --steps "${STEPS:-100000}" \
-      --batch-size "${BATCH:-1024}" --data "$LATENTS/$t.latents.npz" "${init[@]}" \
+      --batch-size "${BATCH:-1024}" --data "$data" "${init[@]}" \
       --time-budget-s "${BUDGET_S:-480}" --steps-per-call 100 --val-every 1000 --no-progress \
-      --out "runs/train_all_${t}_$a" > "$OUT/log_train_${t}_$a.txt" 2>&1 &
+      --out "runs/train_all_$name" > "$OUT/log_train_$name.txt" 2>&1 &
   done
 done
 wait

@@ -190,3 +190,23 @@ def test_normalizer_round_trip_and_quantiles():
     np.testing.assert_allclose(np.percentile(xn[:, :2], [1, 99], axis=0), [[-1, -1], [1, 1]], atol=1e-3)
     np.testing.assert_allclose(n.z_inv(n.z(x)), x, atol=1e-5)
     assert np.all(np.isfinite(xn))
+
+
+def test_several_data_sources_concatenate_in_order(tmp_path):
+    z1, a1, c1 = _synthetic(n_ep=3, steps=10, seed=1)
+    z2, a2, c2 = _synthetic(n_ep=2, steps=10, seed=2)
+    p1, p2, p3 = tmp_path / "noisy.npz", tmp_path / "clean.npz", tmp_path / "short.npz"
+    dataset.save_latents(p1, z1, a1, c1, {"task": "push"}, disturb_time=np.array([4, -1, 7]))
+    dataset.save_latents(p2, z2, a2, c2, {"task": "push"})
+    z, a, c, kick, meta = train._load_demos(train.TrainConfig(data=f"{p1},{p2}", progress=False))
+    np.testing.assert_array_equal(z, np.concatenate([z1, z2]))
+    np.testing.assert_array_equal(a, np.concatenate([a1, a2]))
+    np.testing.assert_array_equal(c, np.concatenate([c1, c2]))
+    np.testing.assert_array_equal(kick, [4, -1, 7, -1, -1])
+    assert [s["episodes"] for s in meta["sources"]] == [3, 2] and meta["task"] == "push"
+    z3, a3, c3 = _synthetic(n_ep=2, steps=6, seed=3)
+    dataset.save_latents(p3, z3, a3, c3, {"task": "push"})
+    with pytest.raises(ValueError, match="differ in episode length"):
+        train._load_demos(train.TrainConfig(data=f"{p1},{p3}", progress=False))
+    with pytest.raises(ValueError, match="holds task 'push', not 'ball_stop'"):
+        train._load_demos(train.TrainConfig(task="ball_stop", data=f"{p1},{p2}", progress=False))
