@@ -62,6 +62,30 @@ def plot_scaling(g: dict, c: dict | None, path: pathlib.Path) -> None:
     plt.close(fig)
 
 
+def _dispatch_note(profile: dict, breakdowns: list) -> list[str]:
+    """Reads a profile's measured times against the in-scan cost of an evaluation on the same device.
+
+    The profile times single calls of AOT-compiled programs; where one call at
+    batch 1 costs several in-scan evaluations, the time column measures
+    dispatch, not the field, except at the largest batch.
+    """
+    dev = profile["provenance"]["device"]
+    same = [b for b in breakdowns if b["provenance"]["device"] == dev and not b.get("xla_flags")]
+    joint1 = [r for r in profile["profile"] if r["arch"] == "joint" and r["batch"] == 1]
+    if not same or not joint1:
+        return []
+    in_scan = same[0]["ms_per_chunk"]["unguided"] / same[0]["evaluations"]
+    call = joint1[0]["unguided_ms"]
+    if call < 2 * in_scan:
+        return []
+    big = max(r["batch"] for r in profile["profile"])
+    ratios = ", ".join(f"{r['arch']} {r['time_ratio']:.2f} (remat {r['remat_dots_time_ratio']:.2f})"
+                       for r in profile["profile"] if r["batch"] == big)
+    return [f"On {dev} one unguided call at batch 1 takes {call:.2f} ms, an evaluation inside a scan "
+            f"{in_scan:.2f} ms (section 8): these single-call times are dispatch-bound, and only the largest "
+            f"batch ({big}: {ratios}) says something about the field itself.", ""]
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--gpu", default=str(ROOT / "results" / "gpu"))
@@ -131,6 +155,8 @@ def main(argv=None) -> None:
         out += [f"| {r['arch']} | {r['batch']} | {r['float32_ms_per_eval']:.3f} | {r['bfloat16_ms_per_eval']:.3f} | "
                 f"{r['speedup']:.2f} | {r['rms_change_states']:.4f} / {r['rms_change_actions']:.4f} (of RMS "
                 f"{r['rms_states']:.2f} / {r['rms_actions']:.2f}) |" for r in g["precision"]] + [""]
+    breakdowns = [r for r in (_load(gpu / "latency_breakdown.json"), _load(gpu / "latency_breakdown_cmdbuf.json"),
+                              _load(cpu / "latency_breakdown.json")) if r]
     if profiles:
         out += ["## 7. Profile: XLA's cost model of one unguided and one guided evaluation", "",
                 "The compiled programs' own flop and byte counts (`compiled.cost_analysis()`), next to their "
@@ -142,9 +168,7 @@ def main(argv=None) -> None:
             out += [f"| {r['arch']} | {r['batch']} | {r['flops_ratio']:.2f} | {r['bytes_ratio']:.2f} | "
                     f"{r['time_ratio']:.2f} | {r['guided_ms']:.3f} | {r['remat_dots_flops_ratio']:.2f} / "
                     f"{r['remat_dots_bytes_ratio']:.2f} / {r['remat_dots_time_ratio']:.2f} |" for r in pr["profile"]]
-            out += [""]
-    breakdowns = [r for r in (_load(gpu / "latency_breakdown.json"), _load(gpu / "latency_breakdown_cmdbuf.json"),
-                              _load(cpu / "latency_breakdown.json")) if r]
+            out += [""] + _dispatch_note(pr, breakdowns)
     if breakdowns:
         out += ["## 8. Latency breakdown: one batch-1 chunk, layer by layer (joint model, 10 evaluations)", "",
                 "`python -m benchmarks.latency_breakdown`: a scan of the native field, a scan of the guided "
