@@ -66,8 +66,8 @@ def _dispatch_note(profile: dict, breakdowns: list) -> list[str]:
     """Reads a profile's measured times against the in-scan cost of an evaluation on the same device.
 
     The profile times single calls of AOT-compiled programs; where one call at
-    batch 1 costs several in-scan evaluations, the time column measures
-    dispatch, not the field, except at the largest batch.
+    batch 1 costs several in-scan evaluations, every time in the table carries
+    that dispatch, so only its columns compare with each other.
     """
     dev = profile["provenance"]["device"]
     same = [b for b in breakdowns if b["provenance"]["device"] == dev and not b.get("xla_flags")]
@@ -76,14 +76,16 @@ def _dispatch_note(profile: dict, breakdowns: list) -> list[str]:
         return []
     in_scan = same[0]["ms_per_chunk"]["unguided"] / same[0]["evaluations"]
     call = joint1[0]["unguided_ms"]
-    if call < 2 * in_scan:
+    if call < 4 * in_scan:  # dispatch is a minor part of a call
         return []
     big = max(r["batch"] for r in profile["profile"])
-    ratios = ", ".join(f"{r['arch']} {r['time_ratio']:.2f} (remat {r['remat_dots_time_ratio']:.2f})"
+    at_big = ", ".join(f"{r['arch']} {r['guided_ms']:.2f} ms plain, "
+                       f"{r['remat_dots_time_ratio'] * r['unguided_ms']:.2f} ms remat"
                        for r in profile["profile"] if r["batch"] == big)
     return [f"On {dev} one unguided call at batch 1 takes {call:.2f} ms, an evaluation inside a scan "
-            f"{in_scan:.2f} ms (section 8): these single-call times are dispatch-bound, and only the largest "
-            f"batch ({big}: {ratios}) says something about the field itself.", ""]
+            f"{in_scan:.2f} ms (section 8): each single-call time here carries milliseconds of dispatch, so its "
+            f"ratios understate the field's (section 1 has those), but the guided and remat times compare "
+            f"with each other (batch {big}: {at_big}).", ""]
 
 
 def main(argv=None) -> None:

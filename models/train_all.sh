@@ -19,6 +19,7 @@ export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 LATENTS=${LATENTS:-.gpu}
 INIT=${INIT-checkpoints}
 start=$(date +%s)
+names=()
 for t in ${TASKS:-push ball_stop push_sequence}; do
   for a in ${ARCHS:-joint stagewise}; do
     init=()
@@ -26,6 +27,7 @@ for t in ${TASKS:-push ball_stop push_sequence}; do
     data="$LATENTS/$t.latents.npz"
     [ -n "${EXTRA:-}" ] && data="$data,$LATENTS/$t$EXTRA.latents.npz"
     name="${t}_$a${TAG:-}"
+    names+=("$name")
     python3 -m fbfm_jax.apps.cli train --task "$t" --arch "$a" --steps "${STEPS:-100000}" \
       --batch-size "${BATCH:-1024}" --data "$data" "${init[@]}" \
       --time-budget-s "${BUDGET_S:-480}" --steps-per-call 100 --val-every 1000 --no-progress \
@@ -33,8 +35,8 @@ for t in ${TASKS:-push ball_stop push_sequence}; do
   done
 done
 wait
-for d in runs/train_all_*; do
-  name=${d#runs/train_all_}
+for name in "${names[@]}"; do  # only this invocation's runs: several may share runs/
+  d=runs/train_all_$name
   [ -f "$d/model.ckpt" ] || { echo "no checkpoint from $name (see $OUT/log_train_$name.txt)"; continue; }
   cp "$d/model.ckpt" "$OUT/$name.ckpt"
   cp "$d/train.json" "$OUT/${name}_train.json"
