@@ -7,6 +7,7 @@ import pytest
 
 from fbfm_jax import stats
 from fbfm_jax.apps import cli, compare
+from fbfm_jax.apps import eval as ev
 
 
 def _store(root, name, success_by_method, *, seed=0, disturb="off", chunk=4, episodes=None):
@@ -15,12 +16,12 @@ def _store(root, name, success_by_method, *, seed=0, disturb="off", chunk=4, epi
     d.mkdir()
     methods = list(success_by_method)
     n = len(next(iter(success_by_method.values())))
-    (d / "config.json").write_text(json.dumps({"tasks": ["push"], "archs": ["joint"], "methods": methods,
+    ev.config_path(d).write_text(json.dumps({"tasks": ["push"], "archs": ["joint"], "methods": methods,
                                                "seed": seed, "episodes": episodes or n, "disturb": disturb,
                                                "batch": chunk}))
     for start in range(0, n, chunk):
         arrays = {f"{m}/success": np.asarray(s[start:start + chunk], bool) for m, s in success_by_method.items()}
-        np.savez(d / f"push_joint_{'-'.join(methods)}_{start:06d}.npz", **arrays)
+        np.savez(ev.chunk_path(d, "push", "joint", methods, start), **arrays)
     return d
 
 

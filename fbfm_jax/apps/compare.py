@@ -41,9 +41,9 @@ class CompareConfig:
 
 
 def _config(store: pathlib.Path) -> dict:
-    path = store / "config.json"
+    path = ev.config_path(store)
     if not path.is_file():
-        raise ValueError(f"{store} is not an `fbfm eval` store (no config.json)")
+        raise ValueError(f"{store} is not an `fbfm eval` store (no {path.name})")
     return json.loads(path.read_text())
 
 

@@ -135,6 +135,11 @@ def chunks(episodes: int, batch: int) -> list[tuple[int, int]]:
     return [(i, min(size, episodes - i)) for i in range(0, episodes, size)]
 
 
+def config_path(cell_dir: pathlib.Path) -> pathlib.Path:
+    """The store file holding the configuration its chunks were made with (`resume_key`)."""
+    return pathlib.Path(cell_dir) / "config.json"
+
+
 def chunk_path(cell_dir: pathlib.Path, task: str, arch: str, group, start: int) -> pathlib.Path:
     """The store file of one method group on the chunk of episodes beginning at `start`."""
     return pathlib.Path(cell_dir) / f"{task}_{arch}_{'-'.join(group)}_{start:06d}.npz"
@@ -278,7 +283,7 @@ def resume_key(cfg) -> dict:
 
 def _check_resume(cell_dir: pathlib.Path, cfg: EvalConfig) -> None:
     """Chunks in `cell_dir` are reused only by an identical configuration (see `resume_key`)."""
-    fp = cell_dir / "config.json"
+    fp = config_path(cell_dir)
     key = resume_key(cfg)
     if fp.is_file() and json.loads(fp.read_text()) != key:
         raise ValueError(f"{cell_dir} holds results of a different configuration; pass another --name "
