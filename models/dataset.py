@@ -144,16 +144,47 @@ def export_latents(task: str, data_dir: str, out: str) -> dict:
     return {"task": task, "episodes": int(z.shape[0]), "steps": int(z.shape[1] - 1), "out": out}
 
 
+def truncate_latents(src: str, out: str, max_steps: int) -> dict:
+    """Keeps the first `max_steps` control steps of every episode of a latent-demonstration file.
+
+    For long episodes whose expert is done early (push_sequence: 400 steps, the
+    expert reaches goal B by step ~120 at the 99th percentile) the tail is the
+    puck held in the goal; dropping it halves the file, which matters where the
+    file must travel to another machine. The meta records the truncation.
+    """
+    lat = load_latents(src)
+    steps = lat["label"].shape[1]
+    if not 1 <= max_steps <= steps:
+        raise ValueError(f"max_steps must be in [1, {steps}] (the file's steps per episode), got {max_steps}")
+    meta = {**lat["meta"], "truncated": {"from": src, "steps_kept": int(max_steps), "steps_before": int(steps)}}
+    save_latents(out, lat["z"][:, : max_steps + 1], lat["label"][:, :max_steps], lat["condition"], meta,
+                 disturb_time=lat["disturb_time"])
+    return {"episodes": int(len(lat["z"])), "steps": int(max_steps), "out": out}
+
+
 def main(argv=None) -> None:
-    """`python -m models.dataset --task push --data data/push --out data/push.latents.npz`."""
+    """`python -m models.dataset --task push --data data/push --out data/push.latents.npz`.
+
+    With `--max-steps N` and a latent file as `--data`, writes its first N steps
+    per episode instead (see `truncate_latents`).
+    """
     import argparse
 
     p = argparse.ArgumentParser(description=export_latents.__doc__)
     p.add_argument("--task", required=True)
     p.add_argument("--data", required=True)
     p.add_argument("--out", required=True)
+    p.add_argument("--max-steps", type=int, default=None)
     a = p.parse_args(argv)
-    print(export_latents(a.task, a.data, a.out))
+    if a.max_steps is not None:
+        if not a.data.endswith(".npz"):
+            raise SystemExit("--max-steps needs a latent-demonstration .npz as --data")
+        task = load_latents(a.data)["meta"].get("task")
+        if task != a.task:
+            raise SystemExit(f"{a.data} holds task {task!r}, not {a.task!r}")
+        print(truncate_latents(a.data, a.out, a.max_steps))
+    else:
+        print(export_latents(a.task, a.data, a.out))
 
 
 if __name__ == "__main__":

@@ -210,3 +210,19 @@ def test_several_data_sources_concatenate_in_order(tmp_path):
         train._load_demos(train.TrainConfig(data=f"{p1},{p3}", progress=False))
     with pytest.raises(ValueError, match="holds task 'push', not 'ball_stop'"):
         train._load_demos(train.TrainConfig(task="ball_stop", data=f"{p1},{p2}", progress=False))
+
+
+def test_truncated_latents_keep_the_first_steps_bit_for_bit(tmp_path):
+    z, a, c = _synthetic(n_ep=3, steps=10, seed=4)
+    src, out = tmp_path / "long.npz", tmp_path / "short.npz"
+    dataset.save_latents(src, z, a, c, {"task": "push"}, disturb_time=np.array([2, -1, 9]))
+    dataset.truncate_latents(str(src), str(out), 6)
+    short = dataset.load_latents(out)
+    np.testing.assert_array_equal(short["z"], z[:, :7])
+    np.testing.assert_array_equal(short["label"], a[:, :6])
+    np.testing.assert_array_equal(short["condition"], c)
+    np.testing.assert_array_equal(short["disturb_time"], [2, -1, 9])
+    assert short["meta"]["task"] == "push" and short["meta"]["truncated"]["steps_kept"] == 6
+    for bad in (0, 11):
+        with pytest.raises(ValueError, match=r"max_steps must be in \[1, 10\]"):
+            dataset.truncate_latents(str(src), str(tmp_path / "bad.npz"), bad)
