@@ -48,9 +48,14 @@ def feedback_weight(cfg):
                                masks.prefix_weights(8, 8, cfg.horizon, "zeros"), cfg.d_z, cfg.d_a)
 
 
-def _fields(graphdef, params, cfg):
-    """Batched native fields of the model: the joint field or the stage-wise action field."""
+def _fields(graphdef, params, cfg, fused: bool = False):
+    """Batched native fields of the model: the joint field or the stage-wise action field.
+
+    `fused`: the backbones' one-matmul adaLN modulation (`Backbone.fused_modulation`).
+    """
     model = nnx.merge(graphdef, params)
+    for module in (model.backbone,) if cfg.arch == "joint" else (model.state.backbone, model.action.backbone):
+        module.fused_modulation = fused
     if cfg.arch == "joint":
         def field(x, tau, cond):
             return JointChunk(*model(x.z, x.a, tau, cond.history, cond.task))
@@ -61,26 +66,29 @@ def _fields(graphdef, params, cfg):
     return action_field
 
 
-def scan_programs(graphdef, cfg, target, weight, precond):
-    """K Euler steps of the native field and of the FBFM-guided field: `(params, x, cond) -> x`."""
+def scan_programs(graphdef, cfg, target, weight, precond, unroll: int = 1, fused: bool = False):
+    """K Euler steps of the native field and of the FBFM-guided field: `(params, x, cond) -> x`.
+
+    `unroll` is `lax.scan`'s (K: straight-line code, no loop); `fused` as in `_fields`.
+    """
     taus = solvers.flow_times(K)
 
     def unguided(params, x, cond):
-        field = _fields(graphdef, params, cfg)
+        field = _fields(graphdef, params, cfg, fused)
 
         def step(x, k):
             v = field(x, taus[k], cond)
             return jax.tree.map(lambda a, u: a + (taus[k + 1] - taus[k]) * u, x, v), None
-        return jax.lax.scan(step, x, jnp.arange(K))[0]
+        return jax.lax.scan(step, x, jnp.arange(K), unroll=unroll)[0]
 
     def guided(params, x, cond):
-        field = _fields(graphdef, params, cfg)
+        field = _fields(graphdef, params, cfg, fused)
 
         def step(x, k):
             v, _ = guidance.guided_velocity(lambda x_, t_: field(x_, t_, cond), x, taus[k], target, weight,
                                             precond=precond, beta=10.0)
             return jax.tree.map(lambda a, u: a + (taus[k + 1] - taus[k]) * u, x, v), None
-        return jax.lax.scan(step, x, jnp.arange(K))[0]
+        return jax.lax.scan(step, x, jnp.arange(K), unroll=unroll)[0]
 
     return unguided, guided
 

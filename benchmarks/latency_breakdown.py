@@ -15,7 +15,10 @@ the evaluation uses:
 4. `sampler_world`: the same with a replayed latent stream executed inside
    the scan (the data-dependent release loop of the pseudo-asynchronous clock).
 
-The gaps between consecutive rows say what each layer costs. Run it under
+The gaps between consecutive rows say what each layer costs. With
+`--variant-batches` the two scans are also timed with candidate optimisations
+(`VARIANTS`: the scan fully unrolled, the adaLN modulations fused into one
+matmul, both). Run it under
 different `XLA_FLAGS` (e.g. command buffers for loops) to compare backends'
 handling of the in-scan control flow; the flags are recorded.
 """
@@ -33,23 +36,32 @@ from benchmarks.guidance import K, _inputs, feedback_weight, latency, scan_progr
 from fbfm_jax.masks import JointChunk
 
 
-def _scans(graphdef, params, cfg, repeats: int) -> dict:
-    x, cond, target = _inputs(cfg, 1, jax.random.PRNGKey(1))
+# Candidate optimisations of the scans, timed side by side: (suffix, scan unroll, fused adaLN modulation).
+VARIANTS = (("", 1, False), ("_unroll", K, False), ("_fused", 1, True), ("_fused_unroll", K, True))
+
+
+def _scans(graphdef, params, cfg, repeats: int, batch: int = 1, variants=VARIANTS[:1]) -> dict:
+    x, cond, target = _inputs(cfg, batch, jax.random.PRNGKey(1))
     out = {}
-    for name, fn in zip(("unguided", "guided"),
-                        scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(1.0, 1.0))):
-        compiled, _ = compile_timed(fn, params, x, cond)
-        out[name] = 1e3 * timeit(compiled, params, x, cond, repeats=repeats)["median_s"]
+    for suffix, unroll, fused in variants:
+        programs = scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(1.0, 1.0), unroll, fused)
+        for name, fn in zip(("unguided", "guided"), programs):
+            compiled, _ = compile_timed(fn, params, x, cond)
+            out[name + suffix] = 1e3 * timeit(compiled, params, x, cond, repeats=repeats)["median_s"]
     return out
 
 
-def breakdown(task: str, repeats: int) -> dict:
+def breakdown(task: str, repeats: int, variant_batches=()) -> dict:
     graphdef, params, _, cfg, source = default_model(task, "joint")
     ms = _scans(graphdef, params, cfg, repeats)
     ms["sampler"] = latency(graphdef, params, cfg, repeats, with_world=False)["ms_per_chunk"]
     ms["sampler_world"] = latency(graphdef, params, cfg, repeats, with_world=True)["ms_per_chunk"]
     print({k: round(v, 3) for k, v in ms.items()}, flush=True)
-    return {"model": source, "evaluations": K, "ms_per_chunk": ms,
+    variants = {}
+    for b in variant_batches:
+        variants[str(b)] = _scans(graphdef, params, cfg, repeats, b, VARIANTS)
+        print(b, {k: round(v, 3) for k, v in variants[str(b)].items()}, flush=True)
+    return {"model": source, "evaluations": K, "ms_per_chunk": ms, "variants_ms_per_chunk": variants,
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "device": jax.devices()[0].device_kind}
 
 
@@ -57,9 +69,12 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="push")
     p.add_argument("--repeats", type=int, default=50)
+    p.add_argument("--variant-batches", default="",
+                   help="comma-separated batch sizes at which to time the scans' VARIANTS too (e.g. 1,1024)")
     p.add_argument("--out", default="benchmarks/results/latency_breakdown.json")
     a = p.parse_args(argv)
-    write(pathlib.Path(a.out), breakdown(a.task, a.repeats), "benchmarks.latency_breakdown")
+    batches = [int(b) for b in a.variant_batches.split(",") if b]
+    write(pathlib.Path(a.out), breakdown(a.task, a.repeats, batches), "benchmarks.latency_breakdown")
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ network is the identity on its token stream.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import jax
@@ -63,8 +64,10 @@ class DiTBlock(nnx.Module):
         out = jnp.einsum("...hqk,...khd->...qhd", attn, v).reshape(*lead, n, w)
         return self.proj(out)
 
-    def __call__(self, x: jax.Array, c: jax.Array) -> jax.Array:
-        s1, b1, g1, s2, b2, g2 = jnp.split(self.ada(jax.nn.silu(c)), 6, axis=-1)
+    def __call__(self, x: jax.Array, c: jax.Array, modulation: jax.Array | None = None) -> jax.Array:
+        """x [..., n, width], c [..., width]; `modulation` [..., 6 width] = ada(silu(c)) if precomputed."""
+        modulation = self.ada(jax.nn.silu(c)) if modulation is None else modulation
+        s1, b1, g1, s2, b2, g2 = jnp.split(modulation, 6, axis=-1)
         h = _modulate(self.norm1(x), s1, b1).astype(self.dtype)
         x = x + g1[..., None, :] * self._attention(h).astype(x.dtype)
         h = _modulate(self.norm2(x), s2, b2).astype(self.dtype)
@@ -73,7 +76,15 @@ class DiTBlock(nnx.Module):
 
 
 class Backbone(nnx.Module):
-    """Positional embedding, `depth` DiT blocks and a modulated final norm."""
+    """Positional embedding, `depth` DiT blocks and a modulated final norm.
+
+    `fused_modulation` (a Python attribute, not a parameter: set it on a merged
+    model) computes every block's and the final norm's adaLN modulation with one
+    matmul of silu(c) against their concatenated kernels instead of depth + 1
+    small ones: the same arithmetic per output column, fewer kernels at batch 1.
+    """
+
+    fused_modulation: bool = False
 
     def __init__(self, width: int, depth: int, heads: int, mlp_ratio: float, n_tokens: int, *,
                  rngs: nnx.Rngs, dtype=jnp.float32):
@@ -87,7 +98,18 @@ class Backbone(nnx.Module):
         """tokens [..., n, width], tau [...] -> [..., n, width]."""
         c = self.time(jnp.broadcast_to(tau, tokens.shape[:-2]))
         x = tokens + self.pos[...]
-        for block in self.blocks:
-            x = block(x, c)
-        shift, scale = jnp.split(self.final(jax.nn.silu(c)), 2, axis=-1)
+        mods = self._modulations(c) if self.fused_modulation else [None] * len(self.blocks)
+        for block, m in zip(self.blocks, mods):
+            x = block(x, c, m)
+        final = self.final(jax.nn.silu(c)) if not self.fused_modulation else mods[-1]
+        shift, scale = jnp.split(final, 2, axis=-1)
         return _modulate(self.norm(x), shift, scale)
+
+    def _modulations(self, c: jax.Array) -> list[jax.Array]:
+        """[ada_1(silu c), ..., ada_depth(silu c), final(silu c)] from one matmul."""
+        layers = [b.ada for b in self.blocks] + [self.final]
+        kernel = jnp.concatenate([l.kernel[...] for l in layers], axis=-1)
+        bias = jnp.concatenate([l.bias[...] for l in layers], axis=-1)
+        out = jax.nn.silu(c) @ kernel + bias
+        sizes = [l.kernel.shape[-1] for l in layers]
+        return jnp.split(out, list(itertools.accumulate(sizes))[:-1], axis=-1)

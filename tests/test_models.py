@@ -226,3 +226,29 @@ def test_truncated_latents_keep_the_first_steps_bit_for_bit(tmp_path):
     for bad in (0, 11):
         with pytest.raises(ValueError, match=r"max_steps must be in \[1, 10\]"):
             dataset.truncate_latents(str(src), str(tmp_path / "bad.npz"), bad)
+
+
+@pytest.mark.parametrize("arch", ["joint", "stagewise"])
+def test_fused_modulation_computes_the_same_field(arch):
+    # One matmul for all adaLN modulations (Backbone.fused_modulation) is the same arithmetic
+    # per output column: equal to float32 rounding, with random (non-zero) modulations.
+    cfg = WAMConfig(arch=arch, **{**TINY, "depth": 2, "action_depth": 2})
+    model = _randomize_heads(wam.build(cfg), seed=3)
+    k = jax.random.split(jax.random.PRNGKey(5), 5)
+    z, a = jax.random.normal(k[0], (3, cfg.n_slots, cfg.d_z)), jax.random.normal(k[1], (3, cfg.horizon, cfg.d_a))
+    hist, task = jax.random.normal(k[2], (3, cfg.n_hist, cfg.d_z)), jax.random.normal(k[3], (3, cfg.d_c))
+    tau = jax.random.uniform(k[4], (3,))
+    backbones = [model.backbone] if arch == "joint" else [model.state.backbone, model.action.backbone]
+
+    def outputs():
+        if arch == "joint":
+            return model(z, a, tau, hist, task)
+        return model.state(z, tau, hist, task), model.action(a, tau, hist, task, z)
+
+    plain = outputs()
+    for b in backbones:
+        b.fused_modulation = True
+    fused = outputs()
+    for p, f in zip(plain, fused):
+        assert float(jnp.abs(p).max()) > 0.1  # a non-trivial field
+        np.testing.assert_allclose(f, p, rtol=1e-5, atol=1e-5)
