@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import pathlib
 import time
 
@@ -182,11 +183,14 @@ def reference_vs_ours(graphdef, params, cfg, batch: int, repeats: int) -> dict:
             "sweep_speedup": ref_wall / ours_wall, "per_chunk_speedup": ref_step["median_s"] / ours_step["median_s"]}
 
 
-def latency(graphdef, params, cfg, repeats: int, with_world: bool = True) -> dict:
+def latency(graphdef, params, cfg, repeats: int, with_world: bool = True, native_every: int = 1) -> dict:
     """One FBFM chunk at batch 1 with the world (a replayed latent stream) inside the scan.
 
     `with_world=False` runs the same sampler without executing anything (no
     release loop), which isolates the cost of the in-scan execution.
+    `native_every = n > 1` evaluates the model at every n-th solver step and
+    reuses the native velocity and endpoint Jacobian in between (App. B; `fbfm
+    eval --native-every n`): K solver steps for ceil(K / n) model evaluations.
     """
     x, cond, target = _inputs(cfg, 1, jax.random.PRNGKey(1))
     x, cond = jax.tree.map(lambda a: a[0], (x, cond))
@@ -204,18 +208,22 @@ def latency(graphdef, params, cfg, repeats: int, with_world: bool = True) -> dic
         gp = samplers.guidance_params(mode=masks.Mode.FBFM)
         common = dict(world=samplers.replay_world(), world_state=(stream, jnp.zeros((), jnp.int32)),
                       overlap_actions=cons.action_target) if with_world else {}
+        native = solvers.native_schedule(K, math.ceil(K / native_every))
+        common["reuse"] = native_every > 1
         if cfg.arch == "joint":
-            sched = samplers.make_schedule(solvers.flow_times(K), clock.lockstep_clock(K, 8))
+            sched = samplers.make_schedule(solvers.flow_times(K), clock.lockstep_clock(K, 8), native)
             return samplers.sample_joint(lambda x_, t_: p.field(x_, t_, cond), x, cons, gp, sched, **common).x
         rz, ra = samplers.split_clock(clock.lockstep_clock(2 * K, 8), K)
-        sz, sa = samplers.make_schedule(solvers.flow_times(K), rz), samplers.make_schedule(solvers.flow_times(K), ra)
+        sz = samplers.make_schedule(solvers.flow_times(K), rz, native)
+        sa = samplers.make_schedule(solvers.flow_times(K), ra, native)
         return samplers.sample_stagewise(lambda z, t: p.state_field(z, t, cond), lambda a, t, ctx: p.action_field(
             a, t, cond, ctx), x.z, x.a, cons, gp, sz, sa, **common).x
 
     fn, c_s = compile_timed(chunk, params, x, cond, stream)
     t = timeit(fn, params, x, cond, stream, repeats=repeats * 5)
-    evals = K if cfg.arch == "joint" else 2 * K
-    return {"arch": cfg.arch, "with_world": with_world, "evaluations": evals, "ms_per_chunk": 1e3 * t["median_s"],
+    evals = (1 if cfg.arch == "joint" else 2) * math.ceil(K / native_every)
+    return {"arch": cfg.arch, "with_world": with_world, "native_every": native_every, "evaluations": evals,
+            "solver_steps": K if cfg.arch == "joint" else 2 * K, "ms_per_chunk": 1e3 * t["median_s"],
             "ms_per_guided_eval": 1e3 * t["median_s"] / evals, "compile_s": c_s}
 
 
@@ -268,7 +276,8 @@ def main(argv=None) -> None:
         record[f"{arch}_model"] = {"source": source, "config": cfg.to_dict()}
         # Written after every section: a time limit keeps what was measured.
         if "latency" in sections:
-            record["latency"].append(latency(graphdef, params, cfg, a.repeats))
+            for n in (1, 2):  # every solver step evaluates the model / every second one (Jacobian reuse)
+                record["latency"].append(latency(graphdef, params, cfg, a.repeats, native_every=n))
             write(out, record, "benchmarks.guidance")
         if "overhead" in sections:
             record["overhead"] += overhead(graphdef, params, cfg, batches, a.repeats)

@@ -119,9 +119,10 @@ def main(argv=None) -> None:
                     f"{ref['per_chunk_speedup']:.2f}x (XLA batches vmap(vjp) as well as a batched vjp: the gain is "
                     "the compiles).", ""]
         out += ["## 3. Real-time latency: one whole FBFM chunk at batch 1", "",
-                "| model | solver evaluations | ms per chunk | ms per guided evaluation |", "|---|---|---|---|"]
-        out += [f"| {r['arch']} | {r['evaluations']} | {r['ms_per_chunk']:.2f} | {r['ms_per_guided_eval']:.3f} |"
-                for r in g["latency"]] + [""]
+                "| model | solver steps | model evaluations (Jacobian reuse in between) | ms per chunk | "
+                "ms per guided evaluation |", "|---|---|---|---|---|"]
+        out += [f"| {r['arch']} | {r.get('solver_steps', r['evaluations'])} | {r['evaluations']} | "
+                f"{r['ms_per_chunk']:.2f} | {r['ms_per_guided_eval']:.3f} |" for r in g["latency"]] + [""]
     if c:
         out += ["## 4. Closed-loop throughput of the whole eval program (push, joint, FBFM)", "", _prov(c), "",
                 "| episodes | run s (compile excluded) | compile s | environment steps / s |", "|---|---|---|---|"]
@@ -176,13 +177,22 @@ def main(argv=None) -> None:
                 "`python -m benchmarks.latency_breakdown`: a scan of the native field, a scan of the guided "
                 "field, the sampler without a world and the sampler with the world executed inside the scan. "
                 "The gaps between columns are what each layer costs.", "",
-                "| device | XLA_FLAGS | unguided ms | guided ms | sampler ms | sampler + world ms | provenance |",
-                "|---|---|---|---|---|---|---|"]
+                "| device | XLA_FLAGS | unguided ms | guided ms | sampler ms | sampler + world ms | "
+                "the same, model every 2nd step (reuse) ms | provenance |",
+                "|---|---|---|---|---|---|---|---|"]
         for r in breakdowns:
             ms = r["ms_per_chunk"]
+            reuse = f"{ms['sampler_world_reuse2']:.2f}" if "sampler_world_reuse2" in ms else ""
             out += [f"| {r['device']} | `{r['xla_flags'] or 'default'}` | {ms['unguided']:.2f} | {ms['guided']:.2f} | "
-                    f"{ms['sampler']:.2f} | {ms['sampler_world']:.2f} | {_prov(r)} |"]
+                    f"{ms['sampler']:.2f} | {ms['sampler_world']:.2f} | {reuse} | {_prov(r)} |"]
         out += [""]
+        for r in breakdowns:
+            for batch, v in r.get("variants_ms_per_chunk", {}).items():
+                names = [n for n in v if n.startswith("guided")]
+                out += [f"Candidate optimisations of the 10-evaluation scans at batch {batch} on {r['device']} "
+                        "(ms per chunk; `_unroll`: the scan fully unrolled, `_fused`: one matmul for all adaLN "
+                        "modulations): " + ", ".join(f"{n} {v[n]:.2f} / unguided{n[6:]} {v['unguided' + n[6:]]:.2f}"
+                                                     for n in names) + ".", ""]
     if gc or cc:
         out += ["## CPU figures (this project's 2-core development machine)", ""]
         if gc:
