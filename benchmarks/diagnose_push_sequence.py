@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.common import write
+from fbfm_jax import rollout
 
 
 def diagnose(arch: str, episodes: int, checkpoints: str, seed: int = 0) -> dict:
@@ -38,8 +39,7 @@ def diagnose(arch: str, episodes: int, checkpoints: str, seed: int = 0) -> dict:
     # The log holds latents in model coordinates: back to observations.
     obs = np.asarray(cell.env.encoder.decode(cell.ckpt.normalizer.z_inv(res.log.z)))
     t_done = np.asarray(res.log.t)  # steps executed; later log entries are padding
-    # `rollout.episode` resets the environment with the first half of the episode key.
-    cond = np.asarray(jax.vmap(lambda k: cell.env.condition(cell.env.reset(jax.random.split(k)[0])))(keys))
+    cond = np.asarray(jax.vmap(lambda k: cell.env.condition(cell.env.reset(rollout.split_episode_key(k)[0])))(keys))
     length = cell.env.episode_length
     steps = np.arange(obs.shape[1])
     valid = steps[None, :] <= np.minimum(t_done, length)[:, None]

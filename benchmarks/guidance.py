@@ -31,6 +31,7 @@ from flax import nnx
 from benchmarks.common import compile_timed, default_model, peak_memory, timeit, write
 from fbfm_jax import clock, feedback, guidance, masks, rollout, samplers, solvers
 from fbfm_jax.masks import JointChunk
+from models import wam
 
 K = 10  # solver evaluations per chunk
 
@@ -55,8 +56,8 @@ def _fields(graphdef, params, cfg, fused: bool = False):
     `fused`: the backbones' one-matmul adaLN modulation (`Backbone.fused_modulation`).
     """
     model = nnx.merge(graphdef, params)
-    for module in (model.backbone,) if cfg.arch == "joint" else (model.state.backbone, model.action.backbone):
-        module.fused_modulation = fused
+    for backbone in wam.backbones(model):
+        backbone.fused_modulation = fused
     if cfg.arch == "joint":
         def field(x, tau, cond):
             return JointChunk(*model(x.z, x.a, tau, cond.history, cond.task))

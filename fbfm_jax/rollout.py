@@ -316,6 +316,12 @@ def _wave(policy, env: EnvFns, spec: RolloutSpec, params: RolloutParams, carry: 
     return _Carry(state, hist, res.x.a, carry.task, carry.key), record
 
 
+def split_episode_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(environment reset key, chunk noise key) of the episode with key `key`."""
+    k_env, k_noise = jax.random.split(key)
+    return k_env, k_noise
+
+
 def episode(policy, env: EnvFns, spec: RolloutSpec, params: RolloutParams, key: jax.Array) -> EpisodeResult:
     """One closed-loop episode: `lax.scan` over waves (unbatched; see `evaluate`).
 
@@ -327,7 +333,7 @@ def episode(policy, env: EnvFns, spec: RolloutSpec, params: RolloutParams, key: 
       key: episode key; the environment reset and the chunk noise derive from it,
         so episodes with the same key are paired across modes.
     """
-    k_env, k_noise = jax.random.split(key)
+    k_env, k_noise = split_episode_key(key)
     env_state = env.reset(k_env)
     z0 = env.latent(env_state)
     d_a = policy.action_size

@@ -98,16 +98,18 @@ class Backbone(nnx.Module):
         """tokens [..., n, width], tau [...] -> [..., n, width]."""
         c = self.time(jnp.broadcast_to(tau, tokens.shape[:-2]))
         x = tokens + self.pos[...]
-        mods = self._modulations(c) if self.fused_modulation else [None] * len(self.blocks)
+        *mods, final = self._modulations(c)
         for block, m in zip(self.blocks, mods):
             x = block(x, c, m)
-        final = self.final(jax.nn.silu(c)) if not self.fused_modulation else mods[-1]
         shift, scale = jnp.split(final, 2, axis=-1)
         return _modulate(self.norm(x), shift, scale)
 
     def _modulations(self, c: jax.Array) -> list[jax.Array]:
-        """[ada_1(silu c), ..., ada_depth(silu c), final(silu c)] from one matmul."""
+        """[ada_1(silu c), ..., ada_depth(silu c), final(silu c)]: one matmul if `fused_modulation`."""
         layers = [b.ada for b in self.blocks] + [self.final]
+        if not self.fused_modulation:
+            s = jax.nn.silu(c)
+            return [layer(s) for layer in layers]
         kernel = jnp.concatenate([l.kernel[...] for l in layers], axis=-1)
         bias = jnp.concatenate([l.bias[...] for l in layers], axis=-1)
         out = jax.nn.silu(c) @ kernel + bias

@@ -133,6 +133,13 @@ def build(cfg: WAMConfig, seed: int = 0) -> nnx.Module:
     return {"joint": JointWAM, "stagewise": StageWiseWAM, "world": StateWorldModel}[cfg.arch](cfg, rngs=rngs)
 
 
+def backbones(model: nnx.Module) -> list:
+    """The transformer backbones of a model (one for joint and world models, two for stage-wise)."""
+    if isinstance(model, StageWiseWAM):
+        return [model.state.backbone, model.action.backbone]
+    return [model.backbone]
+
+
 def param_count(model: nnx.Module) -> int:
     """Number of trainable scalars."""
     return sum(int(x.size) for x in jax.tree.leaves(nnx.state(model, nnx.Param)))

@@ -238,7 +238,6 @@ def test_fused_modulation_computes_the_same_field(arch):
     z, a = jax.random.normal(k[0], (3, cfg.n_slots, cfg.d_z)), jax.random.normal(k[1], (3, cfg.horizon, cfg.d_a))
     hist, task = jax.random.normal(k[2], (3, cfg.n_hist, cfg.d_z)), jax.random.normal(k[3], (3, cfg.d_c))
     tau = jax.random.uniform(k[4], (3,))
-    backbones = [model.backbone] if arch == "joint" else [model.state.backbone, model.action.backbone]
 
     def outputs():
         if arch == "joint":
@@ -246,7 +245,7 @@ def test_fused_modulation_computes_the_same_field(arch):
         return model.state(z, tau, hist, task), model.action(a, tau, hist, task, z)
 
     plain = outputs()
-    for b in backbones:
+    for b in wam.backbones(model):
         b.fused_modulation = True
     fused = outputs()
     for p, f in zip(plain, fused):
