@@ -5,7 +5,10 @@
 * Environment steps per second against the episode batch (FBFM, joint model).
 * A paper-sized evaluation: 3 methods x 800 episodes x 480 steps (push_sequence
   stretched to 480 steps), run time excluding compile.
-* Compile time of the evaluation program and peak device memory.
+* Compile time of the evaluation program and its memory: the device's peak
+  (where the backend reports one; the CPU does not) and XLA's own memory
+  analysis of the compiled program (arguments + outputs + temporaries), which
+  every backend gives.
 * bf16 model compute against float32 on the same episodes: speed and the
   change in success.
 """
@@ -18,7 +21,7 @@ import time
 
 import numpy as np
 
-from benchmarks.common import peak_memory, write
+from benchmarks.common import peak_memory, program_bytes, write
 from fbfm_jax.apps import eval as ev
 from fbfm_jax.apps import methods as M
 
@@ -43,7 +46,7 @@ def throughput(task: str, arch: str, batches) -> list[dict]:
         wall = time.perf_counter() - t0
         steps = b * cell.spec.episode_length
         out.append({"task": task, "arch": arch, "episodes": b, "run_s": wall, "compile_s": runner.compile_s - c0,
-                    "env_steps_per_s": steps / wall})
+                    "env_steps_per_s": steps / wall, "program_bytes": program_bytes(runner.last_compiled)})
         print(out[-1], flush=True)
     return out
 
@@ -60,7 +63,8 @@ def paper_sized(arch: str, episodes: int = 800, steps: int = 480) -> dict:
     wall = time.perf_counter() - t0
     return {"arch": arch, "methods": 3, "episodes_per_method": episodes, "steps": steps, "run_s": wall,
             "compile_s": runner.compile_s, "env_steps_per_s": 3 * episodes * steps / wall,
-            "success": [float(np.mean(r["success"])) for r in res], "peak_memory_bytes": peak_memory()}
+            "success": [float(np.mean(r["success"])) for r in res], "peak_memory_bytes": peak_memory(),
+            "program_bytes": program_bytes(runner.last_compiled)}
 
 
 def precision(task: str, arch: str, episodes: int) -> dict:
@@ -83,19 +87,32 @@ def precision(task: str, arch: str, episodes: int) -> dict:
             "mcnemar_p": ps.p_value, "discordant": ps.a_only + ps.b_only}
 
 
+SECTIONS = ("throughput", "paper_sized", "precision")
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="push")
     p.add_argument("--batches", default="64,256,1024,4096")
     p.add_argument("--paper-episodes", type=int, default=800)
     p.add_argument("--precision-episodes", type=int, default=1024)
+    p.add_argument("--sections", default=",".join(SECTIONS),
+                   help=f"comma-separated subset of {','.join(SECTIONS)} (e.g. throughput alone on the CPU)")
     p.add_argument("--out", default="benchmarks/results/closed_loop.json")
     a = p.parse_args(argv)
-    record = {"throughput": throughput(a.task, "joint", [int(b) for b in a.batches.split(",")])}
-    record["paper_sized"] = paper_sized("joint", a.paper_episodes)
-    print(record["paper_sized"], flush=True)
-    record["precision"] = precision(a.task, "joint", a.precision_episodes)
-    print(record["precision"], flush=True)
+    sections = a.sections.split(",")
+    unknown = sorted(set(sections) - set(SECTIONS))
+    if unknown:
+        p.error(f"--sections: unknown {unknown}; allowed: {', '.join(SECTIONS)}")
+    record = {}
+    if "throughput" in sections:
+        record["throughput"] = throughput(a.task, "joint", [int(b) for b in a.batches.split(",")])
+    if "paper_sized" in sections:
+        record["paper_sized"] = paper_sized("joint", a.paper_episodes)
+        print(record["paper_sized"], flush=True)
+    if "precision" in sections:
+        record["precision"] = precision(a.task, "joint", a.precision_episodes)
+        print(record["precision"], flush=True)
     record["peak_memory_bytes"] = peak_memory()
     write(pathlib.Path(a.out), record, "benchmarks.closed_loop")
 

@@ -64,6 +64,18 @@ def peak_memory() -> int | None:
     return stats.get("peak_bytes_in_use")
 
 
+def program_bytes(compiled) -> int | None:
+    """XLA's memory analysis of a compiled program: arguments + outputs + temporaries (aliased bytes once).
+
+    Available on every backend (the CPU reports no device peak), it is what the
+    program itself needs, without the allocator's fragmentation or other live buffers.
+    """
+    m = compiled.memory_analysis() if compiled is not None else None
+    if m is None:
+        return None
+    return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes - m.alias_size_in_bytes)
+
+
 def write(path: pathlib.Path, record: dict, module: str | None = None) -> None:
     import sys
 

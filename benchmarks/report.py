@@ -32,6 +32,24 @@ def overhead_table(g: dict) -> list[str]:
     return lines
 
 
+def _mem(n) -> str:
+    if not n:
+        return ""
+    return f"{n / 2**30:.2f} GiB" if n >= 2**30 else f"{n / 2**20:.0f} MiB"
+
+
+def _compile_rows(rec: dict) -> list[str]:
+    """Section 5 rows of one closed-loop record (its throughput and paper-sized programs)."""
+    dev = rec["provenance"]["device"]
+    rows = [f"| {dev} | push, joint, {r['episodes']} episodes | {r['compile_s']:.1f} | | "
+            f"{_mem(r.get('program_bytes'))} |" for r in rec.get("throughput", [])]
+    ps = rec.get("paper_sized")
+    if ps:
+        rows.append(f"| {dev} | push_sequence ({ps['steps']} steps), joint, 3 x {ps['episodes_per_method']} episodes | "
+                    f"{ps['compile_s']:.1f} | {_mem(ps.get('peak_memory_bytes'))} | {_mem(ps.get('program_bytes'))} |")
+    return rows
+
+
 def plot_scaling(g: dict, c: dict | None, path: pathlib.Path) -> None:
     import matplotlib
 
@@ -139,17 +157,13 @@ def main(argv=None) -> None:
                 f"{r['float32_success']:.3f} (f32) vs {r['bfloat16_success']:.3f} (bf16), {r['discordant']} discordant "
                 f"episodes, exact McNemar p = {r['mcnemar_p']:.3f}; run time {r['float32_run_s']:.2f} s vs "
                 f"{r['bfloat16_run_s']:.2f} s for {r['episodes']} episodes. " + _prov(cp), ""]
-    if c:
-        ps = c["paper_sized"]
-        out += ["## 5. Compile time and peak memory of the evaluation program", "",
-                "| device | program | compile s | peak device memory |", "|---|---|---|---|"]
-        out += [f"| {c['provenance']['device']} | push, joint, {r['episodes']} episodes | {r['compile_s']:.1f} | |"
-                for r in c["throughput"]]
-        out += [f"| {c['provenance']['device']} | push_sequence (480 steps), joint, 3 x {ps['episodes_per_method']} "
-                f"episodes | {ps['compile_s']:.1f} | {ps['peak_memory_bytes'] / 2**30:.2f} GiB |"]
-        if cc:
-            out += [f"| {cc['provenance']['device']} | push, joint, {r['episodes']} episodes | {r['compile_s']:.1f} | |"
-                    for r in cc["throughput"]]
+    if c or cc:
+        out += ["## 5. Compile time and memory of the evaluation program", "",
+                "Peak device memory is the allocator's high-water mark (the CPU reports none); program memory is "
+                "XLA's memory analysis of the compiled program (arguments + outputs + temporaries).", "",
+                "| device | program | compile s | peak device memory | program memory |", "|---|---|---|---|---|"]
+        for rec in (r for r in (c, cc) if r):
+            out += _compile_rows(rec)
         out += [""]
     if g:
         out += ["## 6. Precision: bf16 model compute, float32 guidance scalars", "",

@@ -154,6 +154,7 @@ class Runner:
         self._compiled: dict[int, object] = {}
         self.compile_s = self.run_s = 0.0
         self.compiles = 0
+        self.last_compiled = None  # the program of the latest call (benchmarks read its memory analysis)
 
     def __call__(self, rows: list, keys: jax.Array) -> list[dict]:
         """Metrics of each row (a RolloutParams) on every key: a list of {metric: [episodes]}."""
@@ -168,7 +169,8 @@ class Runner:
             self.compile_s += time.time() - t0
             self.compiles += 1
         t0 = time.time()
-        out = jax.device_get(self._compiled[padded](self.cell.ckpt.params, params, keys_b))
+        self.last_compiled = self._compiled[padded]
+        out = jax.device_get(self.last_compiled(self.cell.ckpt.params, params, keys_b))
         self.run_s += time.time() - t0
         arrays = {f: np.asarray(v)[:n] for f, v in out._asdict().items()}
         return [{f: v[i * size : (i + 1) * size] for f, v in arrays.items()} for i in range(len(rows))]
