@@ -93,8 +93,11 @@ class MjxTask:
         mj_model.opt.timestep = config.physics_dt
         self._configure_model(mj_model)
         self._mj_model = mj_model
-        self._mjx_model = mjx.put_model(mj_model, impl="jax")
-        self._template = mjx.make_data(self._mjx_model, impl="jax")
+        # This process's own first device: MJX's default, jax.devices()[0], belongs to process 0 when
+        # several processes (hosts) share one runtime.
+        device = jax.local_devices()[0]
+        self._mjx_model = mjx.put_model(mj_model, device=device, impl="jax")
+        self._template = mjx.make_data(self._mjx_model, device=device, impl="jax")
         self._encoder = encoder if encoder is not None else self._default_encoder()
 
     # ----------------------------------------------------------------- hooks

@@ -50,3 +50,69 @@ def test_sharded_equals_unsharded_and_splits_the_batch():
     assert result["diffs"]["success"] == 0.0 and result["diffs"]["length"] == 0.0
     for field, diff in result["diffs"].items():
         assert diff <= 1e-5, (field, diff)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _eval_processes(root, argv, n, devices_each, logs, timeout=600):
+    """`fbfm eval ARGV` as n processes joined by FBFM_COORDINATOR, each with `devices_each` CPU devices;
+    returns each process's stdout. Output goes to files (a full pipe would stall a process)."""
+    port = _free_port()
+    procs, files = [], []
+    for i in range(n):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices_each}",
+                   JAX_PLATFORMS="cpu", PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        if n > 1:
+            env |= {"FBFM_COORDINATOR": f"localhost:{port}", "FBFM_NUM_PROCESSES": str(n), "FBFM_PROCESS_ID": str(i)}
+        out, err = (open(logs / f"{logs.name}_{i}.{k}", "w+") for k in ("out", "err"))
+        files.append((out, err))
+        procs.append(subprocess.Popen([sys.executable, "-m", "fbfm_jax.apps.cli", "eval", *argv], env=env, cwd=root,
+                                      stdout=out, stderr=err, text=True))
+    texts = []
+    for p, (out, err) in zip(procs, files):
+        p.wait(timeout=timeout)
+        out.seek(0), err.seek(0)
+        texts.append(out.read())
+        assert p.returncode == 0, err.read()[-3000:]
+    return texts
+
+
+def test_two_processes_run_one_evaluation_equal_to_one_process(tmp_path):
+    """Two processes of 2 devices each (the multi-host path on one machine): one program over the 4
+    devices, one result store written by process 0, equal to a single-process run; a rerun resumes
+    on both processes (no compile)."""
+    import numpy as np
+
+    from tests.helpers import save_random_checkpoint
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    save_random_checkpoint(tmp_path / "ck", "push", "joint")
+    argv = ["--tasks", "push", "--methods", "rtc", "fbfm", "--episodes", "3", "--num-steps", "3",
+            "--checkpoints", str(tmp_path / "ck"), "--no-progress", "--name", "mh"]
+    logs = [tmp_path / name for name in ("two", "one", "again")]
+    for d in logs:
+        d.mkdir()
+    two = _eval_processes(root, argv + ["--out", str(tmp_path / "two")], 2, 2, logs[0])
+    one = _eval_processes(root, argv + ["--out", str(tmp_path / "one")], 1, 1, logs[1])
+    assert "successes" in two[0] and "wrote" in two[0] and "wrote" in one[0]
+    assert "successes" not in two[1] and "wrote" not in two[1]  # process 1 prints no table and writes nothing
+    rec2, rec1 = (json.loads((tmp_path / d / "mh.json").read_text()) for d in ("two", "one"))
+    assert rec2["provenance"]["device"].endswith("x4") and rec1["provenance"]["device"].endswith("x1")
+    (chunk2,), (chunk1,) = (sorted((tmp_path / d / "mh").glob("*.npz")) for d in ("two", "one"))
+    a, b = np.load(chunk2), np.load(chunk1)
+    assert sorted(a.files) == sorted(b.files)
+    for f in a.files:  # 6 episodes padded to 8 over 4 devices of 2 processes, against 1 device
+        if f.endswith(("/success", "/length")):
+            np.testing.assert_array_equal(a[f], b[f], err_msg=f)
+        else:
+            np.testing.assert_allclose(a[f], b[f], rtol=1e-5, atol=1e-6, err_msg=f)
+    again = _eval_processes(root, argv + ["--out", str(tmp_path / "two")], 2, 2, logs[2])
+    rec = json.loads((tmp_path / "two" / "mh.json").read_text())
+    assert rec["cells"]["push/joint"]["timing"]["compile_s"] == 0.0 and "wrote" not in again[1]
+    assert [r["successes"] for r in rec["rows"]] == [r["successes"] for r in rec2["rows"]]

@@ -55,10 +55,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     import tyro
 
+    from fbfm_jax.apps import sharding
+
     config_cls, run = commands[name]
     try:
         # tyro reports a config's own ValueError (its __post_init__ checks) and exits with 2.
         cfg = tyro.cli(config_cls, args=argv[1:], prog=f"fbfm {name}")
+        # Several processes (hosts) join into one runtime here, before any JAX computation (see sharding).
+        sharding.initialize_from_env()
         return int(run(cfg) or 0)
     except SystemExit as exc:
         return int(exc.code or 0) if isinstance(exc.code, int) else 2

@@ -155,22 +155,26 @@ class Runner:
         self.compile_s = self.run_s = 0.0
         self.compiles = 0
         self.last_compiled = None  # the program of the latest call (benchmarks read its memory analysis)
+        self._weights = None
 
     def __call__(self, rows: list, keys: jax.Array) -> list[dict]:
         """Metrics of each row (a RolloutParams) on every key: a list of {metric: [episodes]}."""
         size = keys.shape[0]
         params = jax.tree.map(lambda *x: jnp.repeat(jnp.stack(x), size, axis=0), *rows)
         (params, keys_b), n = sharding.pad((params, jnp.tile(keys, (len(rows), 1))), self.mesh.size)
+        batch = sharding.to_global((params, keys_b), sharding.batch_sharding(self.mesh))
+        if self._weights is None:  # the model, replicated once per runner
+            self._weights = sharding.to_global(self.cell.ckpt.params, sharding.replicated(self.mesh))
         padded = keys_b.shape[0]
         if padded not in self._compiled:
             t0 = time.time()
             fn = sharding.jit_sharded(wiring.program(self.cell, self.spec), self.mesh)
-            self._compiled[padded] = fn.lower(self.cell.ckpt.params, params, keys_b).compile()
+            self._compiled[padded] = fn.lower(self._weights, *batch).compile()
             self.compile_s += time.time() - t0
             self.compiles += 1
         t0 = time.time()
         self.last_compiled = self._compiled[padded]
-        out = jax.device_get(self.last_compiled(self.cell.ckpt.params, params, keys_b))
+        out = sharding.gather(self.last_compiled(self._weights, *batch))
         self.run_s += time.time() - t0
         arrays = {f: np.asarray(v)[:n] for f, v in out._asdict().items()}
         return [{f: v[i * size : (i + 1) * size] for f, v in arrays.items()} for i in range(len(rows))]
@@ -197,19 +201,23 @@ def run_cell(cfg: EvalConfig, task: str, arch: str, cell_dir: pathlib.Path, bar=
         runner = Runner(cell, spec, mesh)
         for start, size in chunks(cfg.episodes, cfg.batch):
             path = chunk_path(cell_dir, task, arch, group, start)
-            if not path.is_file():
+            if not sharding.agree(path.is_file()):  # process 0's store decides for every process
                 rows = [M.method_params(m, ck.horizon, **kw) for m in group]
                 outs = runner(rows, keys_all[start : start + size])
-                reporting.write_npz(path, {f"{m}/{f}": v for m, o in zip(group, outs) for f, v in o.items()})
-            loaded = np.load(path)
-            for key in loaded.files:
-                m, f = key.split("/")
-                per_method[m].setdefault(f, []).append(loaded[key])
+                if sharding.is_main():
+                    reporting.write_npz(path, {f"{m}/{f}": v for m, o in zip(group, outs) for f, v in o.items()})
+            if sharding.is_main():
+                loaded = np.load(path)
+                for key in loaded.files:
+                    m, f = key.split("/")
+                    per_method[m].setdefault(f, []).append(loaded[key])
             if bar is not None:
                 bar.update(size * len(group))
         timing["compile_s"] += runner.compile_s
         timing["run_s"] += runner.run_s
-    results = {m: {f: np.concatenate(v) for f, v in d.items()} for m, d in per_method.items()}
+    # Only process 0 holds the store; the others took part in the computation alone.
+    results = {m: {f: np.concatenate(v) for f, v in d.items()} for m, d in per_method.items()} if sharding.is_main() \
+        else {}
     return {"results": results, "timing": timing, "p_z": p_z, "spec": dataclasses.asdict(cell.spec)}
 
 
@@ -247,21 +255,22 @@ def run(cfg: EvalConfig) -> dict:
     _check_resume(cell_dir, cfg)
     t_start = time.time()
     total = len(cfg.tasks) * len(cfg.archs) * len(cfg.methods) * cfg.episodes
-    bar = reporting.progress(total, "eval episodes", cfg.progress)
+    bar = reporting.progress(total, "eval episodes", cfg.progress and sharding.is_main())
     rows, cells = [], {}
     for task in cfg.tasks:
         for arch in cfg.archs:
             cell = run_cell(cfg, task, arch, cell_dir, bar)
-            rows += summarize(task, arch, cell["results"])
+            rows += summarize(task, arch, cell["results"]) if cell["results"] else []
             cells[f"{task}/{arch}"] = {"timing": cell["timing"], "p_z": cell["p_z"], "spec": cell["spec"]}
     if bar is not None:
         bar.close()
     record = {"config": dataclasses.asdict(cfg), "provenance": provenance.record(), "seed": cfg.seed,
               "wall_s": time.time() - t_start, "cells": cells, "rows": rows,
               "methods": {m: M.DESCRIPTIONS[m] for m in cfg.methods}}
-    reporting.write_json(out / f"{cfg.name}.json", record)
-    reporting.write_csv(out / f"{cfg.name}.csv", rows)
-    reporting.plot_success(out / f"{cfg.name}.png", rows, title=f"fbfm eval ({record['provenance']['device']})")
+    if sharding.is_main():
+        reporting.write_json(out / f"{cfg.name}.json", record)
+        reporting.write_csv(out / f"{cfg.name}.csv", rows)
+        reporting.plot_success(out / f"{cfg.name}.png", rows, title=f"fbfm eval ({record['provenance']['device']})")
     return record
 
 
@@ -287,14 +296,17 @@ def _check_resume(cell_dir: pathlib.Path, cfg: EvalConfig) -> None:
     """Chunks in `cell_dir` are reused only by an identical configuration (see `resume_key`)."""
     fp = config_path(cell_dir)
     key = resume_key(cfg)
-    if fp.is_file() and json.loads(fp.read_text()) != key:
+    if not sharding.agree(not (fp.is_file() and json.loads(fp.read_text()) != key)):
         raise ValueError(f"{cell_dir} holds results of a different configuration; pass another --name "
                          f"or delete that directory")
-    fp.write_text(json.dumps(key, indent=2, sort_keys=True))
+    if sharding.is_main():
+        fp.write_text(json.dumps(key, indent=2, sort_keys=True))
 
 
 def main(cfg: EvalConfig) -> int:
     record = run(cfg)
+    if not sharding.is_main():
+        return 0
     print(reporting.table(record["rows"]))
     print(f"\nwrote {cfg.out}/{cfg.name}.json, .csv, .png  ({record['wall_s']:.0f} s, "
           f"{record['provenance']['device']}, commit {record['provenance']['commit']})")

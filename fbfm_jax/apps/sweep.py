@@ -22,7 +22,7 @@ import numpy as np
 from fbfm_jax import stats
 from fbfm_jax.apps import eval as ev
 from fbfm_jax.apps import methods as M
-from fbfm_jax.apps import provenance, reporting
+from fbfm_jax.apps import provenance, reporting, sharding
 
 PARAMS = ("kp", "p_z", "beta", "delay")
 LOG_AXES = ("kp", "p_z", "beta")
@@ -107,31 +107,38 @@ def run(cfg: SweepConfig) -> dict:
     keys = ev.episode_keys(cfg.seed, cfg.task, cfg.episodes)
     done: dict[str, dict] = {}
 
+    main = sharding.is_main()  # process 0 owns the store; on several processes its reading decides for all
+
     def evaluate(points: list[tuple[str, float | str]]) -> None:
-        todo = [(lab, v) for lab, v in points if lab not in done and not (store / f"{_safe(lab)}.npz").is_file()]
+        stored = sharding.agree(np.array([(store / f"{_safe(lab)}.npz").is_file() for lab, _ in points], bool))
+        todo = [(lab, v) for (lab, v), have in zip(points, stored) if lab not in done and not have]
         if todo:
             rows = [_row_params(cfg, cell, v)[0] for _, v in todo]
             for (lab, _), res in zip(todo, runner(rows, keys)):
-                reporting.write_npz(store / f"{_safe(lab)}.npz", res)
+                if main:
+                    reporting.write_npz(store / f"{_safe(lab)}.npz", res)
         for lab, v in points:
-            loaded = np.load(store / f"{_safe(lab)}.npz")
-            done[lab] = {"value": v, "kw": _row_params(cfg, cell, v)[1], **{f: loaded[f] for f in loaded.files}}
+            loaded = np.load(store / f"{_safe(lab)}.npz") if main else {}
+            done[lab] = {"value": v, "kw": _row_params(cfg, cell, v)[1], **{f: loaded[f] for f in loaded}}
 
     def score(points):
         evaluate(points)
-        return {lab: float(np.mean(done[lab]["success"])) for lab, _ in points}
+        # The bisection's next points follow from these scores: every process takes process 0's.
+        rates = [float(np.mean(done[lab]["success"])) if main else 0.0 for lab, _ in points]
+        return dict(zip([lab for lab, _ in points], sharding.agree(np.array(rates, np.float64)).tolist()))
 
     if cfg.bisect:
         list(bisection(cfg.lo, cfg.hi, cfg.bisect, score))
     else:
         evaluate(grid)
-    rows = summarize(cfg, done)
+    rows = summarize(cfg, done) if main else []
     record = {"config": dataclasses.asdict(cfg), "provenance": provenance.record(), "rows": rows,
               "compiles": runner.compiles, "compile_s": runner.compile_s, "run_s": runner.run_s,
               "order": list(done)}
-    reporting.write_json(out / f"{cfg.name}.json", record)
-    reporting.write_csv(out / f"{cfg.name}.csv", rows)
-    plot(out / f"{cfg.name}.png", cfg, rows)
+    if main:
+        reporting.write_json(out / f"{cfg.name}.json", record)
+        reporting.write_csv(out / f"{cfg.name}.csv", rows)
+        plot(out / f"{cfg.name}.png", cfg, rows)
     return record
 
 
@@ -218,6 +225,8 @@ def plot(path: pathlib.Path, cfg: SweepConfig, rows: list[dict]) -> None:
 
 def main(cfg: SweepConfig) -> int:
     record = run(cfg)
+    if not sharding.is_main():
+        return 0
     print(reporting.table(record["rows"], ["label", "value", "successes", "episodes", "success", "ci_low", "ci_high",
                                            "vs_best_p", "max_action_norm", "p95_action_norm", "state_error",
                                            "correction_z", "correction_a"]))
