@@ -116,3 +116,18 @@ def test_two_processes_run_one_evaluation_equal_to_one_process(tmp_path):
     rec = json.loads((tmp_path / "two" / "mh.json").read_text())
     assert rec["cells"]["push/joint"]["timing"]["compile_s"] == 0.0 and "wrote" not in again[1]
     assert [r["successes"] for r in rec["rows"]] == [r["successes"] for r in rec2["rows"]]
+
+
+def test_multi_process_environment_is_validated_before_joining():
+    import pytest
+
+    from fbfm_jax.apps import sharding
+
+    assert sharding.initialize_from_env({}) is False  # one process: nothing to join
+    assert sharding.initialize_from_env({"FBFM_DISTRIBUTED": "0"}) is False
+    with pytest.raises(ValueError, match=r"FBFM_PROCESS_ID in \[0, 2\); got 2, 2"):
+        sharding.initialize_from_env({"FBFM_COORDINATOR": "h:1", "FBFM_NUM_PROCESSES": "2", "FBFM_PROCESS_ID": "2"})
+    with pytest.raises(ValueError, match="FBFM_NUM_PROCESSES .*an integer >= 1"):
+        sharding.initialize_from_env({"FBFM_COORDINATOR": "h:1", "FBFM_PROCESS_ID": "0"})
+    with pytest.raises(ValueError, match="FBFM_DISTRIBUTED must be 0 or 1"):
+        sharding.initialize_from_env({"FBFM_DISTRIBUTED": "yes"})
