@@ -79,7 +79,9 @@ def _eval_processes(root, argv, n, devices_each, logs, timeout=600):
         p.wait(timeout=timeout)
         out.seek(0), err.seek(0)
         texts.append(out.read())
-        assert p.returncode == 0, err.read()[-3000:]
+        message = err.read()[-3000:]
+        out.close(), err.close()
+        assert p.returncode == 0, message
     return texts
 
 

@@ -160,8 +160,9 @@ class Runner:
     def __call__(self, rows: list, keys: jax.Array) -> list[dict]:
         """Metrics of each row (a RolloutParams) on every key: a list of {metric: [episodes]}."""
         size = keys.shape[0]
-        params = jax.tree.map(lambda *x: jnp.repeat(jnp.stack(x), size, axis=0), *rows)
-        (params, keys_b), n = sharding.pad((params, jnp.tile(keys, (len(rows), 1))), self.mesh.size)
+        # Built on the host: `to_global` places them on the mesh once (no device round trip).
+        params = jax.tree.map(lambda *x: np.repeat(np.stack([np.asarray(v) for v in x]), size, axis=0), *rows)
+        (params, keys_b), n = sharding.pad((params, np.tile(np.asarray(keys), (len(rows), 1))), self.mesh.size)
         batch = sharding.to_global((params, keys_b), sharding.batch_sharding(self.mesh))
         if self._weights is None:  # the model, replicated once per runner
             self._weights = sharding.to_global(self.cell.ckpt.params, sharding.replicated(self.mesh))
