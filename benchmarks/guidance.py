@@ -184,9 +184,10 @@ def reference_vs_ours(graphdef, params, cfg, batch: int, repeats: int) -> dict:
             "sweep_speedup": ref_wall / ours_wall, "per_chunk_speedup": ref_step["median_s"] / ours_step["median_s"]}
 
 
-def latency(graphdef, params, cfg, repeats: int, with_world: bool = True, native_every: int = 1) -> dict:
+def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: int = 1):
     """One FBFM chunk at batch 1 with the world (a replayed latent stream) inside the scan.
 
+    Returns `(chunk, args)`: `chunk(*args)` is the chunk's final sample.
     `with_world=False` runs the same sampler without executing anything (no
     release loop), which isolates the cost of the in-scan execution.
     `native_every = n > 1` evaluates the model at every n-th solver step and
@@ -220,8 +221,14 @@ def latency(graphdef, params, cfg, repeats: int, with_world: bool = True, native
         return samplers.sample_stagewise(lambda z, t: p.state_field(z, t, cond), lambda a, t, ctx: p.action_field(
             a, t, cond, ctx), x.z, x.a, cons, gp, sz, sa, **common).x
 
-    fn, c_s = compile_timed(chunk, params, x, cond, stream)
-    t = timeit(fn, params, x, cond, stream, repeats=repeats * 5)
+    return chunk, (params, x, cond, stream)
+
+
+def latency(graphdef, params, cfg, repeats: int, with_world: bool = True, native_every: int = 1) -> dict:
+    """Wall time of `chunk_program` (compiled once, then timed `5 * repeats` times)."""
+    chunk, args = chunk_program(graphdef, params, cfg, with_world, native_every)
+    fn, c_s = compile_timed(chunk, *args)
+    t = timeit(fn, *args, repeats=repeats * 5)
     evals = (1 if cfg.arch == "joint" else 2) * math.ceil(K / native_every)
     return {"arch": cfg.arch, "with_world": with_world, "native_every": native_every, "evaluations": evals,
             "solver_steps": K if cfg.arch == "joint" else 2 * K, "ms_per_chunk": 1e3 * t["median_s"],

@@ -207,6 +207,31 @@ def main(argv=None) -> None:
                         "(ms per chunk; `_unroll`: the scan fully unrolled, `_fused`: one matmul for all adaLN "
                         "modulations): " + ", ".join(f"{n} {v[n]:.2f} / unguided{n[6:]} {v['unguided' + n[6:]]:.2f}"
                                                      for n in names) + ".", ""]
+    kernel_profiles = [r for r in (_load(f) for f in sorted(gpu.glob("kernel_profile*.json"))) if r]
+    if kernel_profiles:
+        out += ["## 9. Kernel profile: the batch-1 programs on the device", "",
+                "`python -m benchmarks.kernel_profile` (under the XLA_FLAGS named): each program traced with "
+                "`jax.profiler`; per run, the kernels launched, the time the device computed (the union of the "
+                "kernel intervals), the device span of the run and the idle gaps inside it; the wall time is "
+                "measured untraced.", "",
+                "| device | XLA_FLAGS | program | wall ms | kernels (per evaluation) | copies | busy ms | span ms | "
+                "gap ms | median kernel us | provenance |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in kernel_profiles:
+            for name, q in r["programs"].items():
+                if not q.get("device_trace"):
+                    continue
+                out += [f"| {r['device']} | `{r['xla_flags'] or 'default'}` | {name} | {q['wall_ms']:.2f} | "
+                        f"{q['kernels']:.0f} ({q['kernels_per_evaluation']:.1f}) | {q['memcpy']:.1f} | "
+                        f"{q['busy_ms']:.2f} | {q['span_ms']:.2f} | {q['gap_ms']:.2f} | "
+                        f"{q['median_kernel_us']:.1f} | {_prov(r)} |"]
+        out += [""]
+        for r in kernel_profiles:
+            q = r["programs"].get("guided", {})
+            if q.get("device_trace") and not r["xla_flags"]:
+                out += [f"Where the guided scan's kernel time goes on {r['device']} (default flags; op, launches "
+                        "per run, mean us, share): " + "; ".join(
+                            f"`{t['op']}` {t['per_run']:.0f} x {t['mean_us']:.1f} ({100 * t['share']:.0f}%)"
+                            for t in q["top"]) + ".", ""]
     if gc or cc:
         out += ["## CPU figures (this project's 2-core development machine)", ""]
         if gc:

@@ -22,3 +22,52 @@ def test_closed_loop_rejects_unknown_sections(capsys):
         closed_loop_main(["--sections", "throughput,latency"])
     err = capsys.readouterr().err
     assert "--sections" in err and "latency" in err and "paper_sized" in err
+
+
+def _synthetic_gpu_trace():
+    """Two runs of one program on a GPU: kernels on two streams, one copy, module spans; host and op rows beside."""
+    meta = [("process_name", 1, None, "/device:GPU:0"), ("process_name", 2, None, "/host:CPU"),
+            ("thread_name", 1, 10, "Stream #1(Compute)"), ("thread_name", 1, 13, "Stream #2(Compute)"),
+            ("thread_name", 1, 11, "XLA Modules"), ("thread_name", 1, 12, "XLA Ops"), ("thread_name", 2, 20, "python")]
+    events = [{"ph": "M", "name": n, "pid": pid, **({} if tid is None else {"tid": tid}), "args": {"name": v}}
+              for n, pid, tid, v in meta]
+
+    def x(pid, tid, ts, dur, name, op=None):
+        return {"ph": "X", "pid": pid, "tid": tid, "ts": ts, "dur": dur, "name": name,
+                **({"args": {"hlo_op": op}} if op else {})}
+    events += [
+        # run 1: two kernels, a predicate copy, a module span of 25 us
+        x(1, 10, 0.0, 10.0, "gemm_a", "dot.1"), x(1, 10, 12.0, 8.0, "loop_fusion", "fusion.2"),
+        x(1, 10, 20.0, 2.0, "MemcpyDtoH"), x(1, 11, 0.0, 25.0, "jit_guided"),
+        # run 2: the same two ops overlapping on two streams, a module span of 20 us
+        x(1, 10, 100.0, 10.0, "gemm_a", "dot.1"), x(1, 13, 105.0, 10.0, "loop_fusion", "fusion.2"),
+        x(1, 11, 100.0, 20.0, "jit_guided"),
+        # rows that must not count: the per-op summary and the host
+        x(1, 12, 0.0, 25.0, "dot.1"), x(2, 20, 0.0, 500.0, "PjitFunction(guided)"),
+    ]
+    return {"traceEvents": events}
+
+
+def test_kernel_profile_counts_device_kernels_once_and_measures_gaps():
+    from benchmarks.kernel_profile import device_events, summarise
+
+    streams, modules = device_events(_synthetic_gpu_trace())
+    assert len(streams) == 5 and len(modules) == 2
+    s = summarise(streams, modules, runs=2)
+    assert s["device_trace"] and s["kernels"] == 2.0 and s["memcpy"] == 0.5
+    # busy: run 1 covers 10 + 8 + 2 us; run 2's overlapping kernels cover 100..115 = 15 us once.
+    assert s["busy_ms"] == pytest.approx((20.0 + 15.0) / 2 / 1e3)
+    assert s["span_ms"] == pytest.approx(22.5e-3) and s["span_kind"] == "module"
+    assert s["gap_ms"] == pytest.approx(22.5e-3 - 17.5e-3)
+    assert s["median_kernel_us"] == 10.0
+    top = {t["op"]: t for t in s["top"]}
+    assert top["dot.1"]["per_run"] == 1.0 and top["dot.1"]["mean_us"] == 10.0
+    assert top["fusion.2"]["mean_us"] == 9.0
+    assert sum(t["share"] for t in s["top"]) == pytest.approx(1.0)
+    # Without module rows the span is the whole stretch over the runs: an upper bound.
+    s2 = summarise(streams, [], runs=2)
+    assert s2["span_kind"] == "upper_bound" and s2["span_ms"] == pytest.approx(115.0 / 2 / 1e3)
+    # A trace with no device streams (the CPU) says so; a run count below 1 is refused by name.
+    assert summarise([], [], runs=2) == {"device_trace": False}
+    with pytest.raises(ValueError, match="runs must be >= 1"):
+        summarise(streams, modules, runs=0)
