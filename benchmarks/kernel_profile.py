@@ -6,7 +6,7 @@
 says why the floor is where it is. Each program (a scan of K unguided
 evaluations, a scan of K FBFM-guided evaluations, the whole FBFM chunk with the
 world inside the scan, optionally the scans fully unrolled) is compiled,
-warmed, then run `--repeats` times under `jax.profiler.trace`; the trace's
+warmed, then run `--runs` times under `jax.profiler.trace`; the trace's
 device events give, per run of the program:
 
 - `kernels`: kernel launches (and `memcpy`: copies, e.g. a while loop's
@@ -36,8 +36,8 @@ import tempfile
 import jax
 
 from benchmarks.common import compile_timed, default_model, timeit, write
-from benchmarks.guidance import K, _inputs, chunk_program, feedback_weight, scan_programs
-from fbfm_jax.masks import JointChunk
+from benchmarks.guidance import K, chunk_program
+from benchmarks.latency_breakdown import VARIANTS, scan_variant_programs
 
 
 def _is_copy(name: str) -> bool:
@@ -143,13 +143,8 @@ def profile(fn, args, runs: int) -> dict:
 
 def run(task: str, runs: int, repeats: int, unroll: bool) -> dict:
     graphdef, params, _, cfg, source = default_model(task, "joint")
-    x, cond, target = _inputs(cfg, 1, jax.random.PRNGKey(1))
-    programs = {}
-    variants = ((1, ""), (K, "_unroll")) if unroll else ((1, ""),)
-    for n_unroll, suffix in variants:
-        unguided, guided = scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(1.0, 1.0), n_unroll)
-        programs["unguided" + suffix] = (unguided, (params, x, cond))
-        programs["guided" + suffix] = (guided, (params, x, cond))
+    # The rolled scans and, with `unroll`, the fully unrolled ones of benchmarks.latency_breakdown.
+    programs = scan_variant_programs(graphdef, params, cfg, 1, VARIANTS[:2] if unroll else VARIANTS[:1])
     programs["chunk"] = chunk_program(graphdef, params, cfg, with_world=True)
     out = {}
     for name, (fn, a) in programs.items():

@@ -42,14 +42,22 @@ from fbfm_jax.masks import JointChunk
 VARIANTS = (("", 1, False), ("_unroll", K, False), ("_fused", 1, True), ("_fused_unroll", K, True))
 
 
-def _scans(graphdef, params, cfg, repeats: int, batch: int = 1, variants=VARIANTS[:1]) -> dict:
+def scan_variant_programs(graphdef, params, cfg, batch: int = 1, variants=VARIANTS[:1]) -> dict:
+    """`{name: (fn, args)}`: the unguided and guided 10-evaluation scans of each variant, `fn(*args)` a sample."""
     x, cond, target = _inputs(cfg, batch, jax.random.PRNGKey(1))
-    out = {}
+    programs = {}
     for suffix, unroll, fused in variants:
-        programs = scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(1.0, 1.0), unroll, fused)
-        for name, fn in zip(("unguided", "guided"), programs):
-            compiled, _ = compile_timed(fn, params, x, cond)
-            out[name + suffix] = 1e3 * timeit(compiled, params, x, cond, repeats=repeats)["median_s"]
+        fns = scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(1.0, 1.0), unroll, fused)
+        for name, fn in zip(("unguided", "guided"), fns):
+            programs[name + suffix] = (fn, (params, x, cond))
+    return programs
+
+
+def _scans(graphdef, params, cfg, repeats: int, batch: int = 1, variants=VARIANTS[:1]) -> dict:
+    out = {}
+    for name, (fn, args) in scan_variant_programs(graphdef, params, cfg, batch, variants).items():
+        compiled, _ = compile_timed(fn, *args)
+        out[name] = 1e3 * timeit(compiled, *args, repeats=repeats)["median_s"]
     return out
 
 
