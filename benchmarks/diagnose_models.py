@@ -94,7 +94,8 @@ def wam_prediction(task: str, demo, env, windows: int, seed: int) -> dict:
     ck = checkpoint.load(ROOT / "checkpoints" / f"{task}_joint.ckpt")
     cfg, norm = ck.config, ck.normalizer
     z = np.asarray(env.encode(jnp.asarray(demo["obs"])))
-    demos = dataset.to_demos(z, demo["label"], demo["condition"], norm, cfg.horizon, demo["disturb_time"])
+    demos = dataset.to_demos(z, demo["label"], demo["condition"], norm, cfg.horizon, demo["disturb_time"],
+                             cfg.condition_map)
     idx = demos.index[jax.random.randint(jax.random.PRNGKey(seed), (windows,), 0, demos.index.shape[0])]
     batch = jax.vmap(lambda et: dataset.window(demos, cfg, et[0], et[1]))(idx)
     raw_task = jnp.asarray(demo["condition"])[idx[:, 0]]

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from models import condition_map
+
 ARCHS = ("joint", "stagewise", "world")
 
 
@@ -30,6 +32,7 @@ class WAMConfig:
     mlp_ratio: float = 4.0
     action_depth: int = 3  # stage-wise action network depth (the state network uses `depth`)
     dtype: str = "float32"  # compute dtype ("bfloat16" for the precision benchmark); params stay float32
+    condition_map: str = "identity"  # how the task condition is read (models.condition_map)
 
     def __post_init__(self):
         if self.arch not in ARCHS:
@@ -48,6 +51,7 @@ class WAMConfig:
             raise ValueError(f"heads must divide width={self.width}; got {self.heads}")
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dtype must be 'float32' or 'bfloat16'; got {self.dtype!r}")
+        condition_map.check(self.condition_map, self.d_z, self.d_c)
 
     @property
     def n_slots(self) -> int:

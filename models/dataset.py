@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from models import condition_map as cmap
 from models.config import WAMConfig
 from models.normalize import Normalizer
 
@@ -24,7 +25,7 @@ class Demos(NamedTuple):
 
     z: jax.Array  # [E, T + 1, d_z]
     a: jax.Array  # [E, T, d_a]
-    c: jax.Array  # [E, d_c]
+    c: jax.Array  # [E, T + 1, d_c] the condition the model sees at each step (models.condition_map)
     index: jax.Array  # [N, 2] int32: (episode, start) of every usable window
 
 
@@ -57,15 +58,21 @@ def window_index(n_episodes: int, n_steps: int, horizon: int, disturb_time: np.n
 
 
 def to_demos(z: np.ndarray, a: np.ndarray, c: np.ndarray, norm: Normalizer, horizon: int,
-             disturb_time: np.ndarray | None = None) -> Demos:
-    """Normalises raw latents z [E, T+1, d_z], labels a [E, T, d_a], conditions c [E, d_c]."""
+             disturb_time: np.ndarray | None = None, condition_map: str = "identity") -> Demos:
+    """Normalises raw latents z [E, T+1, d_z], labels a [E, T, d_a], conditions c [E, d_c].
+
+    The condition of a window at time t is `condition_map` applied to c and
+    z_t in environment units, exactly as the policy applies it to the
+    rollout's condition and current latent (models.policy).
+    """
     if z.ndim != 3 or a.ndim != 3 or c.ndim != 2 or z.shape[1] != a.shape[1] + 1 or len({len(z), len(a), len(c)}) != 1:
         raise ValueError(
             f"demonstrations must be z [E, T+1, d_z], a [E, T, d_a], c [E, d_c]; got {z.shape}, {a.shape}, {c.shape}"
         )
     index = window_index(z.shape[0], z.shape[1] - 1, horizon, disturb_time)
-    return Demos(norm.z(jnp.asarray(z, jnp.float32)), norm.a(jnp.asarray(a, jnp.float32)),
-                 norm.c(jnp.asarray(c, jnp.float32)), jnp.asarray(index))
+    z, c = jnp.asarray(z, jnp.float32), jnp.asarray(c, jnp.float32)
+    c_t = cmap.apply(condition_map, jnp.broadcast_to(c[:, None], (*z.shape[:2], c.shape[-1])), z)
+    return Demos(norm.z(z), norm.a(jnp.asarray(a, jnp.float32)), norm.c(c_t), jnp.asarray(index))
 
 
 def window(demos: Demos, cfg: WAMConfig, e, t) -> Batch:
@@ -74,7 +81,7 @@ def window(demos: Demos, cfg: WAMConfig, e, t) -> Batch:
     slot_t = t + cfg.state_stride * (1 + jnp.arange(cfg.n_slots))
     ze = demos.z[e]
     a = jax.lax.dynamic_slice_in_dim(demos.a[e], t, cfg.horizon, axis=0) if cfg.d_a else demos.a[e, : cfg.horizon]
-    return Batch(history=ze[hist_t], task=demos.c[e], z=ze[slot_t], a=a)
+    return Batch(history=ze[hist_t], task=demos.c[e, t], z=ze[slot_t], a=a)
 
 
 def sample(demos: Demos, cfg: WAMConfig, key: jax.Array, batch_size: int) -> Batch:

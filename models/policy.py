@@ -18,11 +18,14 @@ from flax import nnx
 
 from fbfm_jax.masks import JointChunk
 from fbfm_jax.rollout import Condition, JointPolicy, StagewisePolicy
+from models import condition_map as cmap
 from models.normalize import Normalizer
 
 
-def _task(norm: Normalizer, cond: Condition) -> jax.Array:
-    return norm.c(cond.task)
+def _task(norm: Normalizer, cond: Condition, condition_map: str) -> jax.Array:
+    """The normalised task token input: the condition as the model reads it at the current latent."""
+    z_t = norm.z_inv(cond.history[..., -1, :])
+    return norm.c(cmap.apply(condition_map, cond.task, z_t))
 
 
 def policy(graphdef, params: nnx.State, norm: Normalizer):
@@ -32,16 +35,16 @@ def policy(graphdef, params: nnx.State, norm: Normalizer):
     decode = norm.a_inv
     if cfg.arch == "joint":
         def field(x: JointChunk, tau, cond: Condition) -> JointChunk:
-            v_z, v_a = model(x.z, x.a, tau, cond.history, _task(norm, cond))
+            v_z, v_a = model(x.z, x.a, tau, cond.history, _task(norm, cond, cfg.condition_map))
             return JointChunk(v_z, v_a)
 
         return JointPolicy(field=field, decode_action=decode, action_size=cfg.d_a)
     if cfg.arch == "stagewise":
         def state_field(z, tau, cond: Condition):
-            return model.state(z, tau, cond.history, _task(norm, cond))
+            return model.state(z, tau, cond.history, _task(norm, cond, cfg.condition_map))
 
         def action_field(a, tau, cond: Condition, context):
-            return model.action(a, tau, cond.history, _task(norm, cond), context)
+            return model.action(a, tau, cond.history, _task(norm, cond, cfg.condition_map), context)
 
         return StagewisePolicy(state_field=state_field, action_field=action_field, decode_action=decode,
                                action_size=cfg.d_a)
@@ -55,7 +58,7 @@ def world_field(graphdef, params: nnx.State, norm: Normalizer) -> Callable:
         raise ValueError(f"world_field needs a world-model checkpoint; got arch {model.cfg.arch!r}")
 
     def field(z, tau, cond: Condition):
-        return model(z, tau, cond.history, _task(norm, cond))
+        return model(z, tau, cond.history, _task(norm, cond, model.cfg.condition_map))
 
     return field
 

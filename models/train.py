@@ -26,7 +26,7 @@ import numpy as np
 import optax
 from flax import nnx, serialization
 
-from models import checkpoint, dataset, objective, wam
+from models import checkpoint, condition_map, dataset, objective, wam
 from models.config import GPU_SCALE, WAMConfig
 from models.normalize import fit
 
@@ -60,6 +60,7 @@ class TrainConfig:
     horizon: int = 0  # 0: the architecture's default (24 actions; world model 120)
     width: int = 0  # 0: the scale's default
     depth: int = 0
+    condition_map: str = ""  # "" = the init checkpoint's (identity from scratch) | identity | goal_queue
     progress: bool = True
 
     def __post_init__(self):
@@ -71,6 +72,9 @@ class TrainConfig:
         if not (self.lr > 0 and 0 <= self.ema_decay < 1 and self.grad_clip > 0):
             raise ValueError("lr and grad_clip must be > 0 and ema_decay in [0, 1)")
         objective.sample_tau(jax.random.PRNGKey(0), (1,), self.tau_sampling)  # validates the name
+        if self.condition_map and self.condition_map not in condition_map.CONDITION_MAPS:
+            raise ValueError(f"condition_map must be '' (the init checkpoint's) or one of "
+                             f"{condition_map.CONDITION_MAPS}; got {self.condition_map!r}")
 
 
 def model_config(cfg: TrainConfig, d_z: int, d_a: int, d_c: int) -> WAMConfig:
@@ -81,7 +85,8 @@ def model_config(cfg: TrainConfig, d_z: int, d_a: int, d_c: int) -> WAMConfig:
     if cfg.depth:
         size["depth"] = cfg.depth
     horizon = cfg.horizon or (120 if cfg.arch == "world" else 24)
-    return WAMConfig(arch=cfg.arch, d_z=d_z, d_a=0 if cfg.arch == "world" else d_a, d_c=d_c, horizon=horizon, **size)
+    return WAMConfig(arch=cfg.arch, d_z=d_z, d_a=0 if cfg.arch == "world" else d_a, d_c=d_c, horizon=horizon,
+                     condition_map=cfg.condition_map or "identity", **size)
 
 
 def optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
@@ -219,19 +224,23 @@ def train(cfg: TrainConfig) -> dict:
     z, a, c, kick, data_meta = _load_demos(cfg)
     train_idx, val_idx = dataset.split_episodes(len(z), cfg.val_fraction, cfg.seed)
     mcfg = model_config(cfg, z.shape[-1], a.shape[-1], c.shape[-1])
-    graphdef, params = nnx.split(wam.build(mcfg, cfg.seed), nnx.Param)
-    params = nnx.to_pure_dict(params)
+    start = None
     if cfg.init:  # warm start from a checkpoint of the same architecture (its normalisation is kept)
         start = checkpoint.load(cfg.init, task=cfg.task, arch=cfg.arch)
-        if start.config != mcfg:
+        # A warm start may change how the condition is read (the weights have the same shapes); nothing else.
+        mcfg = dataclasses.replace(mcfg, condition_map=cfg.condition_map or start.config.condition_map)
+        if start.config != dataclasses.replace(mcfg, condition_map=start.config.condition_map):
             raise ValueError(f"init checkpoint {cfg.init} has config {start.config}, the run needs {mcfg}")
+    graphdef, params = nnx.split(wam.build(mcfg, cfg.seed), nnx.Param)
+    params = nnx.to_pure_dict(params)
+    if start is not None:
         params, norm = start.params, start.normalizer
     else:
         norm = fit(z[train_idx], a[train_idx], c[train_idx])
     kick = kick if cfg.exclude_kick_futures else np.full(len(z), -1)
 
     def demos_of(idx):
-        return dataset.to_demos(z[idx], a[idx], c[idx], norm, mcfg.horizon, kick[idx])
+        return dataset.to_demos(z[idx], a[idx], c[idx], norm, mcfg.horizon, kick[idx], mcfg.condition_map)
 
     demos, val = demos_of(train_idx), demos_of(val_idx)
     tx = optimizer(cfg)

@@ -9,7 +9,8 @@
 # wall-time budget, default 480), STEPS (planned steps; the budget shortens the
 # schedule, never lengthens it), BATCH (default 1024), TASKS, ARCHS, EXTRA (a
 # suffix: also train on $LATENTS/<task>$EXTRA.latents.npz, e.g. EXTRA=_clean for
-# noise-free demonstrations) and TAG (suffix of the run and output names).
+# noise-free demonstrations), TAG (suffix of the run and output names) and FLAGS
+# (more `fbfm train` flags for every run, e.g. "--condition-map goal_queue --lr 1e-4").
 # Warm starts keep the checkpoint's normalisation; the optimiser state, warm-up
 # and cosine schedule start afresh.
 set -u
@@ -31,7 +32,7 @@ for t in ${TASKS:-push ball_stop push_sequence}; do
     python3 -m fbfm_jax.apps.cli train --task "$t" --arch "$a" --steps "${STEPS:-100000}" \
       --batch-size "${BATCH:-1024}" --data "$data" "${init[@]}" \
       --time-budget-s "${BUDGET_S:-480}" --steps-per-call 100 --val-every 1000 --no-progress \
-      --out "runs/train_all_$name" > "$OUT/log_train_$name.txt" 2>&1 &
+      --out "runs/train_all_$name" ${FLAGS:-} > "$OUT/log_train_$name.txt" 2>&1 &
   done
 done
 wait
