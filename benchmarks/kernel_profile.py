@@ -31,6 +31,7 @@ import gzip
 import json
 import os
 import pathlib
+import re
 import tempfile
 
 import jax
@@ -112,6 +113,14 @@ def summarise(streams: list[dict], modules: list[dict], runs: int, top: int = 12
         by_op[key][0] += 1
         by_op[key][1] += e["dur"]
     ranked = sorted(by_op.items(), key=lambda kv: -kv[1][1])[:top]
+    # Kinds: the op name without XLA's numeric suffix (gemm_fusion_dot.17 -> gemm_fusion_dot), so that a
+    # program of many small distinct fusions still shows which kind of kernel holds the time.
+    by_kind = collections.defaultdict(lambda: [0, 0.0])
+    for k, (n, t) in by_op.items():
+        kind = re.sub(r"[._]\d+$", "", k)
+        by_kind[kind][0] += n
+        by_kind[kind][1] += t
+    kinds = sorted(by_kind.items(), key=lambda kv: -kv[1][1])[:top]
     durs = sorted(e["dur"] for e in kernels)
     return {
         "device_trace": True,
@@ -123,6 +132,7 @@ def summarise(streams: list[dict], modules: list[dict], runs: int, top: int = 12
         "gap_ms": max(span - busy, 0.0) / 1e3,
         "median_kernel_us": durs[len(durs) // 2],
         "top": [{"op": k, "per_run": n / runs, "mean_us": t / n, "share": t / kernel_us} for k, (n, t) in ranked],
+        "kinds": [{"kind": k, "per_run": n / runs, "share": t / kernel_us} for k, (n, t) in kinds],
     }
 
 

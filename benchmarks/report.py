@@ -225,13 +225,32 @@ def main(argv=None) -> None:
                         f"{q['busy_ms']:.2f} | {q['span_ms']:.2f} | {q['gap_ms']:.2f} | "
                         f"{q['median_kernel_us']:.1f} | {_prov(r)} |"]
         out += [""]
+        by_flags = {r["xla_flags"].strip(): r for r in kernel_profiles}
+        base, no_cb = by_flags.get(""), by_flags.get("--xla_gpu_enable_command_buffer=")
         for r in kernel_profiles:
             q = r["programs"].get("guided", {})
-            if q.get("device_trace") and not r["xla_flags"]:
-                out += [f"Where the guided scan's kernel time goes on {r['device']} (default flags; op, launches "
-                        "per run, mean us, share): " + "; ".join(
-                            f"`{t['op']}` {t['per_run']:.0f} x {t['mean_us']:.1f} ({100 * t['share']:.0f}%)"
-                            for t in q["top"]) + ".", ""]
+            # Inside a command buffer (CUDA graph) kernels carry the buffer's name: read the ops from a run without.
+            if q.get("device_trace") and r is no_cb:
+                covered = sum(t["share"] for t in q["top"])
+                out += [f"Where the guided scan's kernel time goes on {r['device']} (command buffers off, so kernels "
+                        f"keep their op names; op, launches per run, mean us, share): " + "; ".join(
+                            f"`{t['op']}` {t['per_run']:.0f} x {t['mean_us']:.1f} ({100 * t['share']:.1f}%)"
+                            for t in q["top"]) + f". These {len(q['top'])} largest ops hold "
+                        f"{100 * covered:.0f}% of the kernel time.", ""]
+                if q.get("kinds"):
+                    out += ["By kind of kernel (numeric suffixes stripped; launches per run, share): " + "; ".join(
+                        f"`{k['kind']}` {k['per_run']:.0f} ({100 * k['share']:.0f}%)" for k in q["kinds"]) + ".", ""]
+        if base and base["programs"].get("chunk", {}).get("device_trace"):
+            c = base["programs"]["chunk"]
+            line = (f"Reading, on {base['device']} with default flags: the whole FBFM chunk launches {c['kernels']:.0f} "
+                    f"kernels ({c['kernels_per_evaluation']:.0f} per solver evaluation, median {c['median_kernel_us']:.1f} "
+                    f"us each); the device computes for {c['busy_ms']:.2f} ms of the {c['wall_ms']:.2f} ms wall time "
+                    f"({100 * c['busy_ms'] / c['wall_ms']:.0f}%), the rest is launch and dependency latency between "
+                    f"kernels.")
+            if no_cb and no_cb["programs"].get("chunk", {}).get("device_trace"):
+                line += (f" Without command buffers the same chunk takes {no_cb['programs']['chunk']['wall_ms']:.2f} ms: "
+                         f"XLA's CUDA graphs already remove most of the per-launch host cost.")
+            out += [line, ""]
     if gc or cc:
         out += ["## CPU figures (this project's 2-core development machine)", ""]
         if gc:

@@ -64,6 +64,12 @@ def test_kernel_profile_counts_device_kernels_once_and_measures_gaps():
     assert top["dot.1"]["per_run"] == 1.0 and top["dot.1"]["mean_us"] == 10.0
     assert top["fusion.2"]["mean_us"] == 9.0
     assert sum(t["share"] for t in s["top"]) == pytest.approx(1.0)
+    # Kinds group ops by name without XLA's numeric suffix: dot.1 and dot.7 are one kind.
+    ev = [{"ts": float(i), "dur": d, "name": "k", "args": {"hlo_op": op}}
+          for i, (op, d) in enumerate([("dot.1", 3.0), ("dot.7", 5.0), ("fusion_2", 2.0)])]
+    kinds = {k["kind"]: k for k in summarise(ev, [], runs=1)["kinds"]}
+    assert set(kinds) == {"dot", "fusion"} and kinds["dot"]["per_run"] == 2.0
+    assert kinds["dot"]["share"] == pytest.approx(0.8) and kinds["fusion"]["share"] == pytest.approx(0.2)
     # Without module rows the span is the whole stretch over the runs: an upper bound.
     s2 = summarise(streams, [], runs=2)
     assert s2["span_kind"] == "upper_bound" and s2["span_ms"] == pytest.approx(115.0 / 2 / 1e3)
