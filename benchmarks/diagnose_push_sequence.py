@@ -7,7 +7,12 @@ push_sequence checkpoint and reads the realized states back from the episode
 log: the fraction that reaches goal A (the stage flag), the step at which it
 does, the success rate, and for those that reach A the puck's distance to goal
 B at the moment of reaching A and 100 steps later. A second leg that moves the
-puck away from B says the model, not the first leg, is the bottleneck.
+puck away from B says the model, not the first leg, is the bottleneck. For the
+episodes that reach A and still fail it reports how they end: the fraction
+with the puck at rest (speed < 1 cm/s), the median pusher-puck distance (the
+expert parks 0.115 m from the puck centre once it judges the puck on target),
+and the puck's median offset from B across the A->B line and along it
+(positive: short of B, on A's side).
 """
 
 from __future__ import annotations
@@ -21,6 +26,22 @@ import numpy as np
 
 from benchmarks.common import write
 from fbfm_jax import rollout
+
+
+def ending_stats(final: np.ndarray, cond: np.ndarray) -> dict:
+    """How failed episodes end: final observations [n, 9] and conditions [n, 4] (goal A xy, goal B xy)."""
+    if not len(final):
+        return {k: None for k in ("failed_fraction_puck_at_rest", "failed_median_pusher_to_puck_m",
+                                  "failed_median_puck_to_b_m", "failed_median_offset_across_ab_m",
+                                  "failed_median_offset_along_ab_m")}
+    ab = cond[:, 0:2] - cond[:, 2:4]
+    ab = ab / np.linalg.norm(ab, axis=-1, keepdims=True)
+    off = final[:, 2:4] - cond[:, 2:4]  # puck minus goal B
+    return {"failed_fraction_puck_at_rest": float(np.mean(np.linalg.norm(final[:, 6:8], axis=-1) < 0.01)),
+            "failed_median_pusher_to_puck_m": float(np.median(np.linalg.norm(final[:, 0:2] - final[:, 2:4], axis=-1))),
+            "failed_median_puck_to_b_m": float(np.median(np.linalg.norm(off, axis=-1))),
+            "failed_median_offset_across_ab_m": float(np.median(np.abs(off[:, 0] * ab[:, 1] - off[:, 1] * ab[:, 0]))),
+            "failed_median_offset_along_ab_m": float(np.median(np.sum(off * ab, -1)))}
 
 
 def diagnose(arch: str, episodes: int, checkpoints: str, seed: int = 0) -> dict:
@@ -51,13 +72,19 @@ def diagnose(arch: str, episodes: int, checkpoints: str, seed: int = 0) -> dict:
     idx = np.where(reached)[0]
     later = np.minimum(t_a[idx] + 100, np.minimum(t_done[idx], length))
     at_a, after = to_b[idx, t_a[idx]], to_b[idx, later]
+    success = np.asarray(metrics.success) > 0.5
+    fail = np.where(reached & ~success)[0]
+    end = np.minimum(t_done, length)[fail]
+    ending = ending_stats(obs[fail, end], cond[fail])
     return {"task": task, "arch": arch, "checkpoints": checkpoints, "episodes": episodes,
             "success": float(np.mean(np.asarray(metrics.success))),
             "reached_goal_a": float(reached.mean()),
             "median_step_goal_a": float(np.median(t_a[idx])) if len(idx) else None,
             "median_puck_to_b_at_goal_a_m": float(np.median(at_a)) if len(idx) else None,
             "median_puck_to_b_100_steps_later_m": float(np.median(after)) if len(idx) else None,
-            "fraction_moved_closer_to_b": float(np.mean(after < at_a)) if len(idx) else None}
+            "fraction_moved_closer_to_b": float(np.mean(after < at_a)) if len(idx) else None,
+            "failed_after_goal_a": int(len(fail)),
+            **ending}
 
 
 def main(argv=None) -> None:

@@ -2,6 +2,7 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from benchmarks.closed_loop import main as closed_loop_main
@@ -77,3 +78,23 @@ def test_kernel_profile_counts_device_kernels_once_and_measures_gaps():
     assert summarise([], [], runs=2) == {"device_trace": False}
     with pytest.raises(ValueError, match="runs must be >= 1"):
         summarise(streams, modules, runs=0)
+
+
+def test_push_sequence_ending_stats_closed_form():
+    from benchmarks.diagnose_push_sequence import ending_stats
+
+    # Goal A at (0.3, 0), goal B at the origin: the A->B line is the x axis, "along" points from B towards A.
+    cond = np.array([[0.3, 0.0, 0.0, 0.0], [0.3, 0.0, 0.0, 0.0]])
+    final = np.zeros((2, 9))
+    final[0, 2:4] = [0.03, 0.12]  # puck 3 cm short of B along the line, 12 cm across it, at rest
+    final[0, 0:2] = [0.03, 0.235]  # pusher 0.115 m from the puck
+    final[1, 2:4] = [-0.05, -0.04]  # puck past B (negative along), 4 cm across, still moving
+    final[1, 0:2] = [-0.05, 0.06]
+    final[1, 6:8] = [0.02, 0.0]
+    s = ending_stats(final, cond)
+    assert s["failed_fraction_puck_at_rest"] == 0.5
+    assert s["failed_median_pusher_to_puck_m"] == pytest.approx((0.115 + 0.10) / 2)
+    assert s["failed_median_offset_across_ab_m"] == pytest.approx((0.12 + 0.04) / 2)
+    assert s["failed_median_offset_along_ab_m"] == pytest.approx((0.03 - 0.05) / 2)
+    assert s["failed_median_puck_to_b_m"] == pytest.approx((np.hypot(0.03, 0.12) + np.hypot(0.05, 0.04)) / 2)
+    assert all(v is None for v in ending_stats(np.zeros((0, 9)), np.zeros((0, 4))).values())
