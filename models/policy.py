@@ -24,6 +24,8 @@ from models.normalize import Normalizer
 
 def _task(norm: Normalizer, cond: Condition, condition_map: str) -> jax.Array:
     """The normalised task token input: the condition as the model reads it at the current latent."""
+    if condition_map == "identity":  # static: no work on z_t inside every solver evaluation
+        return norm.c(cond.task)
     z_t = norm.z_inv(cond.history[..., -1, :])
     return norm.c(cmap.apply(condition_map, cond.task, z_t))
 
