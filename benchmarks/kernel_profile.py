@@ -18,6 +18,10 @@ device events give, per run of the program:
 - the kernels that take the most time, with their HLO op names.
 
 `wall_ms` is measured without the profiler, as everywhere in `benchmarks/`.
+`--batch N` profiles the two scans at N episodes instead (no chunk program):
+with command buffers off, the per-kind kernel times of the guided and the
+unguided scan say which ops make the guided / unguided ratio exceed 2.
+
 On a backend whose trace has no device streams (the CPU) the record says so
 and carries only the wall times. Run it under different `XLA_FLAGS` to see
 what command buffers or GEMM back-ends change; the flags are recorded.
@@ -151,11 +155,14 @@ def profile(fn, args, runs: int) -> dict:
     return summarise(*device_events(trace), runs)
 
 
-def run(task: str, runs: int, repeats: int, unroll: bool) -> dict:
+def run(task: str, runs: int, repeats: int, unroll: bool, batch: int = 1) -> dict:
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
     graphdef, params, _, cfg, source = default_model(task, "joint")
     # The rolled scans and, with `unroll`, the fully unrolled ones of benchmarks.latency_breakdown.
-    programs = scan_variant_programs(graphdef, params, cfg, 1, VARIANTS[:2] if unroll else VARIANTS[:1])
-    programs["chunk"] = chunk_program(graphdef, params, cfg, with_world=True)
+    programs = scan_variant_programs(graphdef, params, cfg, batch, VARIANTS[:2] if unroll else VARIANTS[:1])
+    if batch == 1:  # the chunk program (world in the scan) exists at batch 1 only: the latency target's setting
+        programs["chunk"] = chunk_program(graphdef, params, cfg, with_world=True)
     out = {}
     for name, (fn, a) in programs.items():
         compiled, c_s = compile_timed(fn, *a)
@@ -167,7 +174,7 @@ def run(task: str, runs: int, repeats: int, unroll: bool) -> dict:
         out[name] = rec
         print(name, {k: (round(v, 3) if isinstance(v, float) else v) for k, v in rec.items() if k != "top"},
               flush=True)
-    return {"model": source, "evaluations": K, "runs": runs, "programs": out,
+    return {"model": source, "evaluations": K, "runs": runs, "batch": batch, "programs": out,
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "device": jax.devices()[0].device_kind}
 
 
@@ -177,12 +184,14 @@ def main(argv=None) -> None:
     p.add_argument("--runs", type=int, default=20, help="traced runs per program (>= 1)")
     p.add_argument("--repeats", type=int, default=100, help="untraced timed runs per program (>= 1)")
     p.add_argument("--no-unroll", action="store_true", help="skip the fully unrolled scans")
+    p.add_argument("--batch", type=int, default=1,
+                   help="episodes per program (>= 1); above 1 the scans only: where the guided / unguided excess goes")
     p.add_argument("--out", default="benchmarks/results/kernel_profile.json")
     a = p.parse_args(argv)
-    for name in ("runs", "repeats"):
+    for name in ("runs", "repeats", "batch"):
         if getattr(a, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(a, name)}")
-    write(pathlib.Path(a.out), run(a.task, a.runs, a.repeats, not a.no_unroll), "benchmarks.kernel_profile")
+    write(pathlib.Path(a.out), run(a.task, a.runs, a.repeats, not a.no_unroll, a.batch), "benchmarks.kernel_profile")
 
 
 if __name__ == "__main__":
