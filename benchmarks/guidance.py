@@ -50,14 +50,17 @@ def feedback_weight(cfg):
                                masks.prefix_weights(8, 8, cfg.horizon, "zeros"), cfg.d_z, cfg.d_a)
 
 
-def _fields(graphdef, params, cfg, fused: bool = False):
+def _fields(graphdef, params, cfg, fused: bool = False, lean: bool = False):
     """Batched native fields of the model: the joint field or the stage-wise action field.
 
-    `fused`: the backbones' one-matmul adaLN modulation (`Backbone.fused_modulation`).
+    `fused`: the backbones' one-matmul adaLN modulation (`Backbone.fused_modulation`);
+    `lean`: the blocks' hand-written GELU and softmax derivatives (`DiTBlock.lean_vjp`).
     """
     model = nnx.merge(graphdef, params)
     for backbone in wam.backbones(model):
         backbone.fused_modulation = fused
+        for block in backbone.blocks:
+            block.lean_vjp = lean
     if cfg.arch == "joint":
         def field(x, tau, cond):
             return JointChunk(*model(x.z, x.a, tau, cond.history, cond.task))
@@ -68,15 +71,16 @@ def _fields(graphdef, params, cfg, fused: bool = False):
     return action_field
 
 
-def scan_programs(graphdef, cfg, target, weight, precond, unroll: int = 1, fused: bool = False):
+def scan_programs(graphdef, cfg, target, weight, precond, unroll: int = 1, fused: bool = False,
+                  lean: bool = False):
     """K Euler steps of the native field and of the FBFM-guided field: `(params, x, cond) -> x`.
 
-    `unroll` is `lax.scan`'s (K: straight-line code, no loop); `fused` as in `_fields`.
+    `unroll` is `lax.scan`'s (K: straight-line code, no loop); `fused` and `lean` as in `_fields`.
     """
     taus = solvers.flow_times(K)
 
     def unguided(params, x, cond):
-        field = _fields(graphdef, params, cfg, fused)
+        field = _fields(graphdef, params, cfg, fused, lean)
 
         def step(x, k):
             v = field(x, taus[k], cond)
@@ -84,7 +88,7 @@ def scan_programs(graphdef, cfg, target, weight, precond, unroll: int = 1, fused
         return jax.lax.scan(step, x, jnp.arange(K), unroll=unroll)[0]
 
     def guided(params, x, cond):
-        field = _fields(graphdef, params, cfg, fused)
+        field = _fields(graphdef, params, cfg, fused, lean)
 
         def step(x, k):
             v, _ = guidance.guided_velocity(lambda x_, t_: field(x_, t_, cond), x, taus[k], target, weight,

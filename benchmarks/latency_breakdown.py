@@ -20,7 +20,7 @@ the evaluation uses:
 The gaps between consecutive rows say what each layer costs. With
 `--variant-batches` the two scans are also timed with candidate optimisations
 (`VARIANTS`: the scan fully unrolled, the adaLN modulations fused into one
-matmul, both). Run it under
+matmul, both, and the lean VJP of GELU and softmax). Run it under
 different `XLA_FLAGS` (e.g. command buffers for loops) to compare backends'
 handling of the in-scan control flow; the flags are recorded.
 """
@@ -38,16 +38,18 @@ from benchmarks.guidance import K, _inputs, feedback_weight, latency, scan_progr
 from fbfm_jax.masks import JointChunk
 
 
-# Candidate optimisations of the scans, timed side by side: (suffix, scan unroll, fused adaLN modulation).
-VARIANTS = (("", 1, False), ("_unroll", K, False), ("_fused", 1, True), ("_fused_unroll", K, True))
+# Candidate optimisations of the scans, timed side by side: (suffix, scan unroll, fused adaLN modulation,
+# lean VJP: GELU and softmax with hand-written derivatives, `models.layers.DiTBlock.lean_vjp`).
+VARIANTS = (("", 1, False, False), ("_unroll", K, False, False), ("_fused", 1, True, False),
+            ("_fused_unroll", K, True, False), ("_lean", 1, False, True))
 
 
 def scan_variant_programs(graphdef, params, cfg, batch: int = 1, variants=VARIANTS[:1]) -> dict:
     """`{name: (fn, args)}`: the unguided and guided 10-evaluation scans of each variant, `fn(*args)` a sample."""
     x, cond, target = _inputs(cfg, batch, jax.random.PRNGKey(1))
     programs = {}
-    for suffix, unroll, fused in variants:
-        fns = scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(1.0, 1.0), unroll, fused)
+    for suffix, unroll, fused, lean in variants:
+        fns = scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(1.0, 1.0), unroll, fused, lean)
         for name, fn in zip(("unguided", "guided"), fns):
             programs[name + suffix] = (fn, (params, x, cond))
     return programs

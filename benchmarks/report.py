@@ -205,7 +205,7 @@ def main(argv=None) -> None:
                 names = [n for n in v if n.startswith("guided")]
                 out += [f"Candidate optimisations of the 10-evaluation scans at batch {batch} on {r['device']} "
                         "(ms per chunk; `_unroll`: the scan fully unrolled, `_fused`: one matmul for all adaLN "
-                        "modulations): " + ", ".join(f"{n} {v[n]:.2f} / unguided{n[6:]} {v['unguided' + n[6:]]:.2f}"
+                        "modulations, `_lean`: GELU and softmax with hand-written derivatives): " + ", ".join(f"{n} {v[n]:.2f} / unguided{n[6:]} {v['unguided' + n[6:]]:.2f}"
                                                      for n in names) + ".", ""]
     kernel_profiles = [r for r in (_load(f) for f in sorted(gpu.glob("kernel_profile*.json"))) if r]
     if kernel_profiles:

@@ -37,12 +37,63 @@ class TimeEmbedding(nnx.Module):
         return self.fc2(jax.nn.silu(self.fc1(time_features(tau, self.width))))
 
 
+_GELU_C = math.sqrt(2.0 / math.pi)
+
+
+@jax.custom_jvp
+def gelu(x: jax.Array) -> jax.Array:
+    """tanh-approximate GELU (bitwise `jax.nn.gelu(x, approximate=True)`) with a derivative from x alone.
+
+    Differentiating `jax.nn.gelu` through its primitives keeps five
+    hidden-width intermediates per block alive for the pullback (x^3, tanh,
+    products); this rule keeps only x, the fc1 output, which exists anyway,
+    and recomputes gelu'(x) where the pullback needs it. The guided field's
+    VJP (eq. fbfm-guided-field) then moves fewer bytes; values agree with
+    autodiff to float rounding (tests/test_models.py).
+    """
+    return jax.nn.gelu(x, approximate=True)
+
+
+@gelu.defjvp
+def _gelu_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    th = jnp.tanh(_GELU_C * (x + 0.044715 * x**3))
+    d = 0.5 * (1.0 + th) + 0.5 * x * (1.0 - th * th) * _GELU_C * (1.0 + 3 * 0.044715 * x * x)
+    return gelu(x), t * d.astype(t.dtype)
+
+
+@jax.custom_jvp
+def softmax(x: jax.Array) -> jax.Array:
+    """Softmax over the last axis (bitwise `jax.nn.softmax(x, axis=-1)`) with the derivative from its output.
+
+    JAX's default softmax is differentiated through exp, sum and divide
+    (`jax_softmax_custom_jvp` is off by default), which keeps several
+    [.., heads, n, n] intermediates; y (dx - <y, dx>) needs y alone.
+    """
+    return jax.nn.softmax(x, axis=-1)
+
+
+@softmax.defjvp
+def _softmax_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    y = softmax(x)
+    return y, y * (t - jnp.sum(y * t, axis=-1, keepdims=True))
+
+
 def _modulate(x, shift, scale):
     return x * (1.0 + scale[..., None, :]) + shift[..., None, :]
 
 
 class DiTBlock(nnx.Module):
-    """Pre-norm transformer block with adaLN-Zero conditioning on c."""
+    """Pre-norm transformer block with adaLN-Zero conditioning on c.
+
+    `lean_vjp` (a Python attribute, not a parameter; `Backbone.lean_vjp` sets
+    it on every block): GELU and softmax with the hand-written derivatives
+    above instead of autodiff through their primitives. The forward pass is
+    bitwise the same; only what a VJP keeps and recomputes changes.
+    """
+
+    lean_vjp: bool = False
 
     def __init__(self, width: int, heads: int, mlp_ratio: float, *, rngs: nnx.Rngs, dtype=jnp.float32):
         self.heads, self.dtype = heads, dtype
@@ -60,7 +111,8 @@ class DiTBlock(nnx.Module):
         qkv = self.qkv(x).reshape(*lead, n, 3, self.heads, w // self.heads)
         q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
         logits = jnp.einsum("...qhd,...khd->...hqk", q, k) / math.sqrt(w // self.heads)
-        attn = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
+        sm = softmax if self.lean_vjp else (lambda u: jax.nn.softmax(u, axis=-1))
+        attn = sm(logits.astype(jnp.float32)).astype(v.dtype)
         out = jnp.einsum("...hqk,...khd->...qhd", attn, v).reshape(*lead, n, w)
         return self.proj(out)
 
@@ -71,7 +123,8 @@ class DiTBlock(nnx.Module):
         h = _modulate(self.norm1(x), s1, b1).astype(self.dtype)
         x = x + g1[..., None, :] * self._attention(h).astype(x.dtype)
         h = _modulate(self.norm2(x), s2, b2).astype(self.dtype)
-        x = x + g2[..., None, :] * self.fc2(jax.nn.gelu(self.fc1(h))).astype(x.dtype)
+        act = gelu if self.lean_vjp else jax.nn.gelu
+        x = x + g2[..., None, :] * self.fc2(act(self.fc1(h))).astype(x.dtype)
         return x
 
 
