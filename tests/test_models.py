@@ -251,3 +251,52 @@ def test_fused_modulation_computes_the_same_field(arch):
     for p, f in zip(plain, fused):
         assert float(jnp.abs(p).max()) > 0.1  # a non-trivial field
         np.testing.assert_allclose(f, p, rtol=1e-5, atol=1e-5)
+
+
+def test_lean_gelu_and_softmax_match_autodiff_and_are_bitwise_forward():
+    from models import layers
+    x = 3.0 * jax.random.normal(jax.random.PRNGKey(0), (4, 5, 9))
+    assert jnp.array_equal(layers.gelu(x), jax.nn.gelu(x, approximate=True))
+    assert jnp.array_equal(layers.softmax(x), jax.nn.softmax(x, axis=-1))
+    for lean, ref in ((layers.gelu, lambda u: jax.nn.gelu(u, approximate=True)),
+                      (layers.softmax, lambda u: jax.nn.softmax(u, axis=-1))):
+        row = x[0, 0]
+        np.testing.assert_allclose(jax.jacrev(lean)(row), jax.jacrev(ref)(row), rtol=1e-5, atol=1e-6)
+        ct = jax.random.normal(jax.random.PRNGKey(1), x.shape)
+        np.testing.assert_allclose(jax.vjp(lean, x)[1](ct)[0], jax.vjp(ref, x)[1](ct)[0], rtol=1e-5, atol=1e-5)
+    # gelu'(0) = 1/2 and softmax's Jacobian at equal logits is (I - 1/n)/n, in closed form.
+    assert float(jax.grad(layers.gelu)(0.0)) == 0.5
+    n = 4
+    np.testing.assert_allclose(jax.jacrev(layers.softmax)(jnp.zeros(n)), (np.eye(n) - 1.0 / n) / n, atol=1e-7)
+
+
+@pytest.mark.parametrize("arch", ["joint", "stagewise"])
+def test_lean_vjp_blocks_keep_the_field_and_its_pullback(arch):
+    # DiTBlock.lean_vjp changes only the derivative rules: the field is bitwise the same and
+    # the VJP that FBFM guidance takes (eq. fbfm-guided-field) agrees to float32 rounding.
+    cfg = WAMConfig(arch=arch, **{**TINY, "depth": 2, "action_depth": 2})
+    model = _randomize_heads(wam.build(cfg), seed=4)
+    k = jax.random.split(jax.random.PRNGKey(6), 6)
+    z, a = jax.random.normal(k[0], (3, cfg.n_slots, cfg.d_z)), jax.random.normal(k[1], (3, cfg.horizon, cfg.d_a))
+    hist, task = jax.random.normal(k[2], (3, cfg.n_hist, cfg.d_z)), jax.random.normal(k[3], (3, cfg.d_c))
+    tau = jax.random.uniform(k[4], (3,))
+
+    def field(x):
+        if arch == "joint":
+            return model(x[0], x[1], tau, hist, task)
+        return model.state(x[0], tau, hist, task), model.action(x[1], tau, hist, task, x[0])
+
+    def pulled(lean):
+        for b in wam.backbones(model):
+            for blk in b.blocks:
+                blk.lean_vjp = lean
+        v, pull = jax.vjp(field, (z, a))
+        ct = jax.tree.map(lambda u: jax.random.normal(k[5], u.shape), v)
+        return v, pull(ct)[0]
+
+    (v0, g0), (v1, g1) = pulled(False), pulled(True)
+    for p, q in zip(v0, v1):
+        assert jnp.array_equal(p, q)
+    for p, q in zip(g0, g1):
+        assert float(jnp.abs(p).max()) > 0.01
+        np.testing.assert_allclose(q, p, rtol=1e-4, atol=1e-5)
