@@ -63,7 +63,7 @@ def _scans(graphdef, params, cfg, repeats: int, batch: int = 1, variants=VARIANT
     return out
 
 
-def breakdown(task: str, repeats: int, variant_batches=()) -> dict:
+def breakdown(task: str, repeats: int, variant_batches=(), variants=VARIANTS) -> dict:
     graphdef, params, _, cfg, source = default_model(task, "joint")
     ms = _scans(graphdef, params, cfg, repeats)
     ms["sampler"] = latency(graphdef, params, cfg, repeats, with_world=False)["ms_per_chunk"]
@@ -72,11 +72,11 @@ def breakdown(task: str, repeats: int, variant_batches=()) -> dict:
     ms["sampler_world_reuse2"] = latency(graphdef, params, cfg, repeats, with_world=True,
                                          native_every=2)["ms_per_chunk"]
     print({k: round(v, 3) for k, v in ms.items()}, flush=True)
-    variants = {}
+    timed = {}
     for b in variant_batches:
-        variants[str(b)] = _scans(graphdef, params, cfg, repeats, b, VARIANTS)
-        print(b, {k: round(v, 3) for k, v in variants[str(b)].items()}, flush=True)
-    return {"model": source, "evaluations": K, "ms_per_chunk": ms, "variants_ms_per_chunk": variants,
+        timed[str(b)] = _scans(graphdef, params, cfg, repeats, b, variants)
+        print(b, {k: round(v, 3) for k, v in timed[str(b)].items()}, flush=True)
+    return {"model": source, "evaluations": K, "ms_per_chunk": ms, "variants_ms_per_chunk": timed,
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "device": jax.devices()[0].device_kind}
 
 
@@ -86,10 +86,17 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=50)
     p.add_argument("--variant-batches", default="",
                    help="comma-separated batch sizes at which to time the scans' VARIANTS too (e.g. 1,1024)")
+    p.add_argument("--variants", default=",".join(v[0] or "plain" for v in VARIANTS),
+                   help="which VARIANTS to time at --variant-batches ('plain' is the unsuffixed scan)")
     p.add_argument("--out", default="benchmarks/results/latency_breakdown.json")
     a = p.parse_args(argv)
     batches = [int(b) for b in a.variant_batches.split(",") if b]
-    write(pathlib.Path(a.out), breakdown(a.task, a.repeats, batches), "benchmarks.latency_breakdown")
+    names = {"" if n == "plain" else n for n in a.variants.split(",")}
+    unknown = names - {v[0] for v in VARIANTS}
+    if unknown:
+        p.error(f"--variants must name some of {[v[0] or 'plain' for v in VARIANTS]}; got {sorted(unknown)}")
+    chosen = tuple(v for v in VARIANTS if v[0] in names)
+    write(pathlib.Path(a.out), breakdown(a.task, a.repeats, batches, chosen), "benchmarks.latency_breakdown")
 
 
 if __name__ == "__main__":
