@@ -17,8 +17,9 @@ XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" python3 -m benchmark
 XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_triton_gemm=false" python3 -m benchmarks.kernel_profile \
   --out "$OUT/kernel_profile_cublas.json" > "$OUT/log_kernel_profile_cublas.txt" 2>&1
 # Large batch (command buffers off, so kernels keep op names): where the guided scan's excess over
-# twice the unguided one goes (RESULTS.md section 1's ratio at >= 1024).
+# twice the unguided one goes (RESULTS.md section 1's ratio at >= 1024), with the blocks' hand-written
+# GELU / softmax derivatives (the default) and with JAX's own (--autodiff).
 XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" python3 -m benchmarks.kernel_profile \
-  --batch "${BIG_BATCH:-4096}" --no-unroll --runs 5 --repeats 20 \
+  --batch "${BIG_BATCH:-4096}" --no-unroll --autodiff --runs 5 --repeats 20 \
   --out "$OUT/kernel_profile_b${BIG_BATCH:-4096}.json" > "$OUT/log_kernel_profile_b${BIG_BATCH:-4096}.txt" 2>&1
 echo "done after $(( $(date +%s) - start )) s"

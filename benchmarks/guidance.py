@@ -50,16 +50,17 @@ def feedback_weight(cfg):
                                masks.prefix_weights(8, 8, cfg.horizon, "zeros"), cfg.d_z, cfg.d_a)
 
 
-def _fields(graphdef, params, cfg, fused: bool = False, lean: bool = False):
+def _fields(graphdef, params, cfg, fused: bool = False, lean: bool | None = None):
     """Batched native fields of the model: the joint field or the stage-wise action field.
 
     `fused`: the backbones' one-matmul adaLN modulation (`Backbone.fused_modulation`);
-    `lean`: the blocks' hand-written GELU and softmax derivatives (`DiTBlock.lean_vjp`).
+    `lean`: the blocks' hand-written GELU and softmax derivatives (`DiTBlock.lean_vjp`; None: the
+    model's default, which is on).
     """
     model = nnx.merge(graphdef, params)
     for backbone in wam.backbones(model):
         backbone.fused_modulation = fused
-        for block in backbone.blocks:
+        for block in backbone.blocks if lean is not None else ():
             block.lean_vjp = lean
     if cfg.arch == "joint":
         def field(x, tau, cond):
@@ -72,7 +73,7 @@ def _fields(graphdef, params, cfg, fused: bool = False, lean: bool = False):
 
 
 def scan_programs(graphdef, cfg, target, weight, precond, unroll: int = 1, fused: bool = False,
-                  lean: bool = False):
+                  lean: bool | None = None):
     """K Euler steps of the native field and of the FBFM-guided field: `(params, x, cond) -> x`.
 
     `unroll` is `lax.scan`'s (K: straight-line code, no loop); `fused` and `lean` as in `_fields`.

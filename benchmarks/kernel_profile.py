@@ -155,12 +155,12 @@ def profile(fn, args, runs: int) -> dict:
     return summarise(*device_events(trace), runs)
 
 
-def run(task: str, runs: int, repeats: int, unroll: bool, batch: int = 1, lean: bool = False) -> dict:
+def run(task: str, runs: int, repeats: int, unroll: bool, batch: int = 1, autodiff: bool = False) -> dict:
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
     graphdef, params, _, cfg, source = default_model(task, "joint")
     # The rolled scans and, with `unroll`, the fully unrolled ones of benchmarks.latency_breakdown.
-    variants = [v for v in VARIANTS if v[0] == "" or (unroll and v[0] == "_unroll") or (lean and v[0] == "_lean")]
+    variants = [v for v in VARIANTS if v[0] == "" or (unroll and v[0] == "_unroll") or (autodiff and v[0] == "_autodiff")]
     programs = scan_variant_programs(graphdef, params, cfg, batch, variants)
     if batch == 1:  # the chunk program (world in the scan) exists at batch 1 only: the latency target's setting
         programs["chunk"] = chunk_program(graphdef, params, cfg, with_world=True)
@@ -185,7 +185,8 @@ def main(argv=None) -> None:
     p.add_argument("--runs", type=int, default=20, help="traced runs per program (>= 1)")
     p.add_argument("--repeats", type=int, default=100, help="untraced timed runs per program (>= 1)")
     p.add_argument("--no-unroll", action="store_true", help="skip the fully unrolled scans")
-    p.add_argument("--lean", action="store_true", help="also the scans with the lean GELU / softmax VJP")
+    p.add_argument("--autodiff", action="store_true",
+                   help="also the scans with JAX's own GELU / softmax derivatives (DiTBlock.lean_vjp off)")
     p.add_argument("--batch", type=int, default=1,
                    help="episodes per program (>= 1); above 1 the scans only: where the guided / unguided excess goes")
     p.add_argument("--out", default="benchmarks/results/kernel_profile.json")
@@ -193,7 +194,7 @@ def main(argv=None) -> None:
     for name in ("runs", "repeats", "batch"):
         if getattr(a, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(a, name)}")
-    write(pathlib.Path(a.out), run(a.task, a.runs, a.repeats, not a.no_unroll, a.batch, a.lean), "benchmarks.kernel_profile")
+    write(pathlib.Path(a.out), run(a.task, a.runs, a.repeats, not a.no_unroll, a.batch, a.autodiff), "benchmarks.kernel_profile")
 
 
 if __name__ == "__main__":

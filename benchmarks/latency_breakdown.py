@@ -20,7 +20,8 @@ the evaluation uses:
 The gaps between consecutive rows say what each layer costs. With
 `--variant-batches` the two scans are also timed with candidate optimisations
 (`VARIANTS`: the scan fully unrolled, the adaLN modulations fused into one
-matmul, both, and the lean VJP of GELU and softmax). Run it under
+matmul, both, and JAX's own GELU and softmax derivatives instead of the
+blocks' hand-written ones). Run it under
 different `XLA_FLAGS` (e.g. command buffers for loops) to compare backends'
 handling of the in-scan control flow; the flags are recorded.
 """
@@ -39,9 +40,11 @@ from fbfm_jax.masks import JointChunk
 
 
 # Candidate optimisations of the scans, timed side by side: (suffix, scan unroll, fused adaLN modulation,
-# lean VJP: GELU and softmax with hand-written derivatives, `models.layers.DiTBlock.lean_vjp`).
-VARIANTS = (("", 1, False, False), ("_unroll", K, False, False), ("_fused", 1, True, False),
-            ("_fused_unroll", K, True, False), ("_lean", 1, False, True))
+# lean VJP: `models.layers.DiTBlock.lean_vjp`, None = the model's default, on; `_autodiff` turns it off:
+# GELU and softmax differentiated by JAX through their primitives, as before 2026-12-14, whose records
+# name the hand-written derivatives `_lean` instead).
+VARIANTS = (("", 1, False, None), ("_unroll", K, False, None), ("_fused", 1, True, None),
+            ("_fused_unroll", K, True, None), ("_autodiff", 1, False, False))
 
 
 def scan_variant_programs(graphdef, params, cfg, batch: int = 1, variants=VARIANTS[:1]) -> dict:

@@ -173,7 +173,9 @@ def main(argv=None) -> None:
                 f"{r['speedup']:.2f} | {r['rms_change_states']:.4f} / {r['rms_change_actions']:.4f} (of RMS "
                 f"{r['rms_states']:.2f} / {r['rms_actions']:.2f}) |" for r in g["precision"]] + [""]
     breakdowns = [r for r in (_load(gpu / "latency_breakdown.json"), _load(gpu / "latency_breakdown_cmdbuf.json"),
-                              _load(cpu / "latency_breakdown.json")) if r]
+                              _load(gpu / "latency_breakdown_lean.json"), _load(cpu / "latency_breakdown.json"),
+                              _load(cpu / "latency_breakdown_lean.json"), _load(cpu / "latency_breakdown_autodiff.json"))
+                  if r]
     if profiles:
         out += ["## 7. Profile: XLA's cost model of one unguided and one guided evaluation", "",
                 "The compiled programs' own flop and byte counts (`compiled.cost_analysis()`), next to their "
@@ -203,11 +205,15 @@ def main(argv=None) -> None:
         for r in breakdowns:
             for batch, v in r.get("variants_ms_per_chunk", {}).items():
                 names = [n for n in v if n.startswith("guided")]
+                timed = ", ".join(f"{n} {v[n]:.2f} / unguided{n[6:]} {v['unguided' + n[6:]]:.2f}" for n in names)
                 out += [f"Candidate optimisations of the 10-evaluation scans at batch {batch} on {r['device']} "
                         "(ms per chunk; `_unroll`: the scan fully unrolled, `_fused`: one matmul for all adaLN "
-                        "modulations, `_lean`: GELU and softmax with hand-written derivatives): " + ", ".join(f"{n} {v[n]:.2f} / unguided{n[6:]} {v['unguided' + n[6:]]:.2f}"
-                                                     for n in names) + ".", ""]
-    kernel_profiles = [r for r in (_load(f) for f in sorted(gpu.glob("kernel_profile*.json"))) if r]
+                        "modulations; `_lean` (records before 2026-12-14): GELU and softmax with hand-written "
+                        "derivatives, `_autodiff` (later records, where those are the default): with JAX's own): "
+                        + timed + ".", ""]
+    all_profiles = [r for r in (_load(f) for f in sorted(gpu.glob("kernel_profile*.json"))) if r]
+    kernel_profiles = [r for r in all_profiles if r.get("batch", 1) == 1]
+    large_batch = [r for r in all_profiles if r.get("batch", 1) > 1]
     if kernel_profiles:
         out += ["## 9. Kernel profile: the batch-1 programs on the device", "",
                 "`python -m benchmarks.kernel_profile` (under the XLA_FLAGS named): each program traced with "
@@ -251,6 +257,17 @@ def main(argv=None) -> None:
                 line += (f" Without command buffers the same chunk takes {no_cb['programs']['chunk']['wall_ms']:.2f} ms: "
                          f"XLA's CUDA graphs already remove most of the per-launch host cost.")
             out += [line, ""]
+    for r in large_batch:
+        progs = {n: q for n, q in r["programs"].items() if q.get("device_trace")}
+        if not progs:
+            continue
+        out += [f"At batch {r['batch']} on {r['device']} (`{r['xla_flags'] or 'default'}`; {_prov(r)}): "
+                + "; ".join(f"{n} {q['wall_ms']:.2f} ms wall, {q['busy_ms']:.2f} ms busy, {q['kernels']:.0f} kernels"
+                            for n, q in progs.items()) + ".", ""]
+        for n, q in progs.items():
+            if q.get("kinds"):
+                out += [f"{n}, by kind (launches per run, share of kernel time): " + "; ".join(
+                    f"`{k['kind']}` {k['per_run']:.0f} ({100 * k['share']:.0f}%)" for k in q["kinds"]) + ".", ""]
     if gc or cc:
         out += ["## CPU figures (this project's 2-core development machine)", ""]
         if gc:

@@ -87,13 +87,17 @@ def _modulate(x, shift, scale):
 class DiTBlock(nnx.Module):
     """Pre-norm transformer block with adaLN-Zero conditioning on c.
 
-    `lean_vjp` (a Python attribute, not a parameter; `Backbone.lean_vjp` sets
-    it on every block): GELU and softmax with the hand-written derivatives
-    above instead of autodiff through their primitives. The forward pass is
-    bitwise the same; only what a VJP keeps and recomputes changes.
+    `lean_vjp` (a Python attribute, not a parameter; on by default): GELU and
+    softmax with the hand-written derivatives above instead of autodiff
+    through their primitives. The forward pass is bitwise the same either way;
+    only what a VJP (guidance's, or training's gradient) keeps and recomputes
+    changes, and its values agree to float32 rounding. On this project's CPU
+    it cut a batch-1 guided chunk from 15.2 to 11.6 ms and one at batch 256
+    from 2618 to 2464 ms (benchmarks/RESULTS.md section 8). Set it False on a
+    merged model to get JAX's own derivatives (`_autodiff` in benchmarks).
     """
 
-    lean_vjp: bool = False
+    lean_vjp: bool = True
 
     def __init__(self, width: int, heads: int, mlp_ratio: float, *, rngs: nnx.Rngs, dtype=jnp.float32):
         self.heads, self.dtype = heads, dtype

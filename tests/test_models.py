@@ -276,6 +276,7 @@ def test_lean_vjp_blocks_keep_the_field_and_its_pullback(arch):
     # the VJP that FBFM guidance takes (eq. fbfm-guided-field) agrees to float32 rounding.
     cfg = WAMConfig(arch=arch, **{**TINY, "depth": 2, "action_depth": 2})
     model = _randomize_heads(wam.build(cfg), seed=4)
+    assert all(blk.lean_vjp for b in wam.backbones(model) for blk in b.blocks)  # the default
     k = jax.random.split(jax.random.PRNGKey(6), 6)
     z, a = jax.random.normal(k[0], (3, cfg.n_slots, cfg.d_z)), jax.random.normal(k[1], (3, cfg.horizon, cfg.d_a))
     hist, task = jax.random.normal(k[2], (3, cfg.n_hist, cfg.d_z)), jax.random.normal(k[3], (3, cfg.d_c))
