@@ -278,6 +278,18 @@ def main(argv=None) -> None:
             out += [_prov(cc), "", "| episodes | run s | compile s | environment steps / s |", "|---|---|---|---|"]
             out += [f"| {r['episodes']} | {r['run_s']:.2f} | {r['compile_s']:.1f} | {r['env_steps_per_s']:,.0f} |"
                     for r in cc["throughput"]] + [""]
+    lean = [r for r in (_load(f) for d in (gpu, cpu) for f in sorted(d.glob("lean_vjp*.json"))) if r]
+    if lean:
+        out += ["## The hand-written GELU / softmax derivatives in the closed loop", "",
+                "`python -m benchmarks.lean_vjp`: the same `fbfm eval` with `DiTBlock.lean_vjp` on (the default) and "
+                "off (JAX's derivatives), paired episode by episode.", "",
+                "| task / arch | method | kp | episodes | JAX's derivatives | hand-written | only hand-written solved | "
+                "only JAX's solved | exact McNemar p | provenance |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in lean:
+            c = r["comparison"]
+            out += [f"| {c['cell']} | {r['method']} | {r['kp']:g} | {c['episodes']} | {c['a']['rate']:.3f} | "
+                    f"{c['b']['rate']:.3f} | {c['b_only']} | {c['a_only']} | {c['p_value']:.3g} | {_prov(r)} |"]
+        out += [""]
     pathlib.Path(a.out).write_text("\n".join(out) + "\n")
     print(f"wrote {a.out}")
 
