@@ -60,8 +60,9 @@ def _fields(graphdef, params, cfg, fused: bool = False, lean: bool | None = None
     model = nnx.merge(graphdef, params)
     for backbone in wam.backbones(model):
         backbone.fused_modulation = fused
-        for block in backbone.blocks if lean is not None else ():
-            block.lean_vjp = lean
+        if lean is not None:
+            for block in backbone.blocks:
+                block.lean_vjp = lean
     if cfg.arch == "joint":
         def field(x, tau, cond):
             return JointChunk(*model(x.z, x.a, tau, cond.history, cond.task))

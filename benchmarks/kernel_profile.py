@@ -160,7 +160,8 @@ def run(task: str, runs: int, repeats: int, unroll: bool, batch: int = 1, autodi
         raise ValueError(f"batch must be >= 1, got {batch}")
     graphdef, params, _, cfg, source = default_model(task, "joint")
     # The rolled scans and, with `unroll`, the fully unrolled ones of benchmarks.latency_breakdown.
-    variants = [v for v in VARIANTS if v[0] == "" or (unroll and v[0] == "_unroll") or (autodiff and v[0] == "_autodiff")]
+    wanted = {""} | ({"_unroll"} if unroll else set()) | ({"_autodiff"} if autodiff else set())
+    variants = [v for v in VARIANTS if v[0] in wanted]
     programs = scan_variant_programs(graphdef, params, cfg, batch, variants)
     if batch == 1:  # the chunk program (world in the scan) exists at batch 1 only: the latency target's setting
         programs["chunk"] = chunk_program(graphdef, params, cfg, with_world=True)
@@ -194,7 +195,8 @@ def main(argv=None) -> None:
     for name in ("runs", "repeats", "batch"):
         if getattr(a, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(a, name)}")
-    write(pathlib.Path(a.out), run(a.task, a.runs, a.repeats, not a.no_unroll, a.batch, a.autodiff), "benchmarks.kernel_profile")
+    write(pathlib.Path(a.out), run(a.task, a.runs, a.repeats, not a.no_unroll, a.batch, a.autodiff),
+          "benchmarks.kernel_profile")
 
 
 if __name__ == "__main__":

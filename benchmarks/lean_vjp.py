@@ -21,7 +21,8 @@ import sys
 from benchmarks.common import write
 from fbfm_jax.apps import compare
 
-_RUN = "import models.layers as L; L.DiTBlock.lean_vjp = {lean}; from fbfm_jax.apps import cli; raise SystemExit(cli.main({argv}))"
+_RUN = ("import models.layers as L; L.DiTBlock.lean_vjp = {lean}; "
+        "from fbfm_jax.apps import cli; raise SystemExit(cli.main({argv}))")
 
 
 def run(task: str, arch: str, method: str, episodes: int, kp: float, store_dir: pathlib.Path) -> dict:
