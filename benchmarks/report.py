@@ -172,10 +172,8 @@ def main(argv=None) -> None:
         out += [f"| {r['arch']} | {r['batch']} | {r['float32_ms_per_eval']:.3f} | {r['bfloat16_ms_per_eval']:.3f} | "
                 f"{r['speedup']:.2f} | {r['rms_change_states']:.4f} / {r['rms_change_actions']:.4f} (of RMS "
                 f"{r['rms_states']:.2f} / {r['rms_actions']:.2f}) |" for r in g["precision"]] + [""]
-    breakdowns = [r for r in (_load(gpu / "latency_breakdown.json"), _load(gpu / "latency_breakdown_cmdbuf.json"),
-                              _load(gpu / "latency_breakdown_lean.json"), _load(cpu / "latency_breakdown.json"),
-                              _load(cpu / "latency_breakdown_lean.json"), _load(cpu / "latency_breakdown_autodiff.json"))
-                  if r]
+    # Every latency_breakdown*.json of each directory (other flags, other variants), GPU first.
+    breakdowns = [r for r in (_load(f) for d in (gpu, cpu) for f in sorted(d.glob("latency_breakdown*.json"))) if r]
     if profiles:
         out += ["## 7. Profile: XLA's cost model of one unguided and one guided evaluation", "",
                 "The compiled programs' own flop and byte counts (`compiled.cost_analysis()`), next to their "
