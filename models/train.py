@@ -120,15 +120,21 @@ def _atomic_write(path: pathlib.Path, blob: bytes) -> None:
     os.replace(tmp, path)
 
 
-def _fit_budget(cfg: TrainConfig, total: int, step: int, timed_steps: int, timed_s: float, elapsed_s: float) -> int:
-    """Shortens the schedule so that training ends within `cfg.time_budget_s` (never lengthens it)."""
+def _fit_budget(cfg: TrainConfig, step: int, timed_steps: int, timed_s: float, elapsed_s: float) -> int:
+    """The schedule's length that ends training within `cfg.time_budget_s`: at most `cfg.steps`, at least `step`.
+
+    Re-fitted after every call from the mean rate since the first (compiled) call, and free to grow back: a
+    slow early call (the first validation batch compiles its loss) must not shorten the whole run, as it did
+    when the fit could only shrink (GPU runs of 2026-12-15 stopped after ~250 s of a 470 s budget). The
+    cosine schedule takes the total as a traced value, so a new length costs no recompilation.
+    """
     if timed_steps <= 0 or timed_s <= 0:
-        return total
+        return cfg.steps
     rate = timed_steps / timed_s
     reachable = step + int(rate * max(0.0, 0.95 * cfg.time_budget_s - elapsed_s))
     reachable -= reachable % cfg.steps_per_call
     # `step` itself when the budget is spent: the loop then ends after this call.
-    return max(step, min(total, reachable))
+    return max(step, min(cfg.steps, reachable))
 
 
 def _save_state(path: pathlib.Path, state, step: int, fingerprint: str, history: list, total: int) -> None:
@@ -267,7 +273,7 @@ def train(cfg: TrainConfig) -> dict:
         if t_warm is None:  # the first call includes compilation
             t_warm, warm_steps = time.time(), steps_done
         elif cfg.time_budget_s:
-            total = _fit_budget(cfg, total, step, steps_done - warm_steps, time.time() - t_warm, time.time() - t_start)
+            total = _fit_budget(cfg, step, steps_done - warm_steps, time.time() - t_warm, time.time() - t_start)
         if bar is not None:
             bar.total = total
             bar.update(cfg.steps_per_call)
