@@ -200,15 +200,16 @@ def main(argv=None) -> None:
             out += [f"| {r['device']} | `{r['xla_flags'] or 'default'}` | {ms['unguided']:.2f} | {ms['guided']:.2f} | "
                     f"{ms['sampler']:.2f} | {ms['sampler_world']:.2f} | {reuse} | {_prov(r)} |"]
         out += [""]
-        for r in breakdowns:
-            for batch, v in r.get("variants_ms_per_chunk", {}).items():
-                names = [n for n in v if n.startswith("guided")]
-                timed = ", ".join(f"{n} {v[n]:.2f} / unguided{n[6:]} {v['unguided' + n[6:]]:.2f}" for n in names)
-                out += [f"Candidate optimisations of the 10-evaluation scans at batch {batch} on {r['device']} "
-                        "(ms per chunk; `_unroll`: the scan fully unrolled, `_fused`: one matmul for all adaLN "
-                        "modulations; `_lean` (records before 2026-12-14): GELU and softmax with hand-written "
-                        "derivatives, `_autodiff` (later records, where those are the default): with JAX's own): "
-                        + timed + ".", ""]
+        variant_lines = [
+            f"- batch {batch} on {r['device']} (commit {r['provenance']['commit'].split()[0]}): "
+            + ", ".join(f"{n} {v[n]:.2f} / unguided{n[6:]} {v['unguided' + n[6:]]:.2f}"
+                        for n in v if n.startswith("guided"))
+            for r in breakdowns for batch, v in r.get("variants_ms_per_chunk", {}).items()]
+        if variant_lines:
+            out += ["Candidate optimisations of the 10-evaluation scans, ms per chunk, guided / unguided (`_unroll`: "
+                    "the scan fully unrolled, `_fused`: one matmul for all adaLN modulations; `_lean` (records before "
+                    "2026-12-14): GELU and softmax with hand-written derivatives, `_autodiff` (later records, where "
+                    "those are the default): with JAX's own):", ""] + variant_lines + [""]
     all_profiles = [r for r in (_load(f) for f in sorted(gpu.glob("kernel_profile*.json"))) if r]
     kernel_profiles = [r for r in all_profiles if r.get("batch", 1) == 1]
     large_batch = [r for r in all_profiles if r.get("batch", 1) > 1]

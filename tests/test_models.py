@@ -172,14 +172,15 @@ def test_config_validation():
 
 def test_time_budget_fit_recovers_from_a_slow_early_call():
     cfg = train.TrainConfig(steps=10_000, time_budget_s=100.0, steps_per_call=100, progress=False)
-    # A slow second call (10 steps/s: the first validation's compile) then the true rate (100 steps/s).
-    early = train._fit_budget(cfg, step=200, timed_steps=100, timed_s=10.0, elapsed_s=20.0)
-    assert early == 900  # 200 + 10 steps/s x (0.95 x 100 s - 20 s) = 950, down to a multiple of steps_per_call
-    later = train._fit_budget(cfg, step=1000, timed_steps=900, timed_s=18.0, elapsed_s=28.0)
-    assert later == 1000 + (50 * 67 // 100) * 100  # the mean rate, 50 steps/s, over the 67 s left: grows back
-    assert train._fit_budget(cfg, step=1000, timed_steps=900, timed_s=0.9, elapsed_s=28.0) == cfg.steps  # capped
-    assert train._fit_budget(cfg, step=3000, timed_steps=2900, timed_s=90.0, elapsed_s=99.0) == 3000  # spent
-    assert train._fit_budget(cfg, step=100, timed_steps=0, timed_s=0.0, elapsed_s=5.0) == cfg.steps  # untimed
+    fit = train._fit_budget
+    # A slow second call (10 steps/s: the first validation's compile), then the true rate.
+    # 200 + 10 steps/s x (0.95 x 100 s - 20 s) = 950, down to a multiple of steps_per_call.
+    assert fit(cfg, step=200, timed_steps=100, timed_s=10.0, elapsed_s=20.0) == 900
+    # 1000 + the mean rate (50 steps/s) x the 67 s left = 4350, down to 4300: it grows back.
+    assert fit(cfg, step=1000, timed_steps=900, timed_s=18.0, elapsed_s=28.0) == 4300
+    assert fit(cfg, step=1000, timed_steps=900, timed_s=0.9, elapsed_s=28.0) == cfg.steps  # capped
+    assert fit(cfg, step=3000, timed_steps=2900, timed_s=90.0, elapsed_s=99.0) == 3000  # spent
+    assert fit(cfg, step=100, timed_steps=0, timed_s=0.0, elapsed_s=5.0) == cfg.steps  # untimed
 
 
 def test_windows_skip_futures_holding_a_kick():
