@@ -31,6 +31,7 @@ from flax import nnx
 from benchmarks.common import compile_timed, default_model, peak_memory, timeit, write
 from fbfm_jax import clock, feedback, guidance, masks, rollout, samplers, solvers
 from fbfm_jax.masks import JointChunk
+from models import fused as fused_kernels
 from models import wam
 
 K = 10  # solver evaluations per chunk
@@ -50,14 +51,17 @@ def feedback_weight(cfg):
                                masks.prefix_weights(8, 8, cfg.horizon, "zeros"), cfg.d_z, cfg.d_a)
 
 
-def _fields(graphdef, params, cfg, fused: bool = False, lean: bool | None = None):
+def _fields(graphdef, params, cfg, fused: bool = False, lean: bool | None = None, kernels: str = "xla"):
     """Batched native fields of the model: the joint field or the stage-wise action field.
 
     `fused`: the backbones' one-matmul adaLN modulation (`Backbone.fused_modulation`);
     `lean`: the blocks' hand-written GELU and softmax derivatives (`DiTBlock.lean_vjp`; None: the
-    model's default, which is on).
+    model's default, which is on); `kernels="pallas"`: one Pallas kernel per block and one per block
+    pullback (`models.fused`).
     """
     model = nnx.merge(graphdef, params)
+    if kernels == "pallas":
+        fused_kernels.enable(model)
     for backbone in wam.backbones(model):
         backbone.fused_modulation = fused
         if lean is not None:
@@ -74,15 +78,15 @@ def _fields(graphdef, params, cfg, fused: bool = False, lean: bool | None = None
 
 
 def scan_programs(graphdef, cfg, target, weight, precond, unroll: int = 1, fused: bool = False,
-                  lean: bool | None = None):
+                  lean: bool | None = None, kernels: str = "xla"):
     """K Euler steps of the native field and of the FBFM-guided field: `(params, x, cond) -> x`.
 
-    `unroll` is `lax.scan`'s (K: straight-line code, no loop); `fused` and `lean` as in `_fields`.
+    `unroll` is `lax.scan`'s (K: straight-line code, no loop); `fused`, `lean` and `kernels` as in `_fields`.
     """
     taus = solvers.flow_times(K)
 
     def unguided(params, x, cond):
-        field = _fields(graphdef, params, cfg, fused, lean)
+        field = _fields(graphdef, params, cfg, fused, lean, kernels)
 
         def step(x, k):
             v = field(x, taus[k], cond)
@@ -90,7 +94,7 @@ def scan_programs(graphdef, cfg, target, weight, precond, unroll: int = 1, fused
         return jax.lax.scan(step, x, jnp.arange(K), unroll=unroll)[0]
 
     def guided(params, x, cond):
-        field = _fields(graphdef, params, cfg, fused, lean)
+        field = _fields(graphdef, params, cfg, fused, lean, kernels)
 
         def step(x, k):
             v, _ = guidance.guided_velocity(lambda x_, t_: field(x_, t_, cond), x, taus[k], target, weight,
@@ -101,15 +105,16 @@ def scan_programs(graphdef, cfg, target, weight, precond, unroll: int = 1, fused
     return unguided, guided
 
 
-def overhead(graphdef, params, cfg, batches, repeats) -> list[dict]:
+def overhead(graphdef, params, cfg, batches, repeats, kernels: str = "xla") -> list[dict]:
     rows = []
     for b in batches:
         x, cond, target = _inputs(cfg, b, jax.random.PRNGKey(b))
-        unguided, guided = scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(0.5, 1.0))
+        unguided, guided = scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(0.5, 1.0),
+                                         kernels=kernels)
         fu, cu = compile_timed(unguided, params, x, cond)
         fg, cg = compile_timed(guided, params, x, cond)
         tu, tg = timeit(fu, params, x, cond, repeats=repeats), timeit(fg, params, x, cond, repeats=repeats)
-        rows.append({"arch": cfg.arch, "batch": b, "unguided_ms_per_eval": 1e3 * tu["median_s"] / K,
+        rows.append({"arch": cfg.arch, "batch": b, "kernels": kernels, "unguided_ms_per_eval": 1e3 * tu["median_s"] / K,
                      "guided_ms_per_eval": 1e3 * tg["median_s"] / K, "ratio": tg["median_s"] / tu["median_s"],
                      "compile_s": cu + cg})
         print(rows[-1], flush=True)
@@ -190,7 +195,7 @@ def reference_vs_ours(graphdef, params, cfg, batch: int, repeats: int) -> dict:
             "sweep_speedup": ref_wall / ours_wall, "per_chunk_speedup": ref_step["median_s"] / ours_step["median_s"]}
 
 
-def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: int = 1):
+def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: int = 1, kernels: str = "xla"):
     """One FBFM chunk at batch 1 with the world (a replayed latent stream) inside the scan.
 
     Returns `(chunk, args)`: `chunk(*args)` is the chunk's final sample.
@@ -199,6 +204,7 @@ def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: 
     `native_every = n > 1` evaluates the model at every n-th solver step and
     reuses the native velocity and endpoint Jacobian in between (App. B; `fbfm
     eval --native-every n`): K solver steps for ceil(K / n) model evaluations.
+    `kernels` as in `models.policy.policy`.
     """
     x, cond, target = _inputs(cfg, 1, jax.random.PRNGKey(1))
     x, cond = jax.tree.map(lambda a: a[0], (x, cond))
@@ -210,7 +216,7 @@ def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: 
         from models.policy import policy as make_policy
 
         z, a, c = jnp.zeros(cfg.d_z), jnp.zeros(cfg.d_a), jnp.zeros(cfg.d_c)
-        p = make_policy(graphdef, params, Normalizer(z - 1, z + 1, a - 1, a + 1, c - 1, c + 1))
+        p = make_policy(graphdef, params, Normalizer(z - 1, z + 1, a - 1, a + 1, c - 1, c + 1), kernels)
         cons = samplers.Constraints(jnp.zeros((cfg.horizon, cfg.d_a)), masks.action_weights(8, 8, cfg.horizon),
                                     feedback.feedback_init(jnp.zeros(cfg.d_z), cfg.n_slots, cfg.d_z, cfg.horizon), offsets)
         gp = samplers.guidance_params(mode=masks.Mode.FBFM)
@@ -230,13 +236,15 @@ def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: 
     return chunk, (params, x, cond, stream)
 
 
-def latency(graphdef, params, cfg, repeats: int, with_world: bool = True, native_every: int = 1) -> dict:
+def latency(graphdef, params, cfg, repeats: int, with_world: bool = True, native_every: int = 1,
+            kernels: str = "xla") -> dict:
     """Wall time of `chunk_program` (compiled once, then timed `5 * repeats` times)."""
-    chunk, args = chunk_program(graphdef, params, cfg, with_world, native_every)
+    chunk, args = chunk_program(graphdef, params, cfg, with_world, native_every, kernels)
     fn, c_s = compile_timed(chunk, *args)
     t = timeit(fn, *args, repeats=repeats * 5)
     evals = (1 if cfg.arch == "joint" else 2) * math.ceil(K / native_every)
-    return {"arch": cfg.arch, "with_world": with_world, "native_every": native_every, "evaluations": evals,
+    return {"arch": cfg.arch, "with_world": with_world, "native_every": native_every, "kernels": kernels,
+            "evaluations": evals,
             "solver_steps": K if cfg.arch == "joint" else 2 * K, "ms_per_chunk": 1e3 * t["median_s"],
             "ms_per_guided_eval": 1e3 * t["median_s"] / evals, "compile_s": c_s}
 
@@ -279,11 +287,14 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--sections", default="overhead,latency,reference,precision")
     p.add_argument("--archs", default="joint,stagewise")
+    p.add_argument("--kernels", default="xla", choices=("xla", "pallas"),
+                   help="the model's blocks as XLA compiles them, or fused Pallas kernels (models.fused); "
+                        "applies to the overhead and latency sections")
     p.add_argument("--out", default="benchmarks/results/guidance.json")
     a = p.parse_args(argv)
     sections = set(a.sections.split(","))
     batches = [int(b) for b in a.batches.split(",")]
-    record = {"task": a.task, "K": K, "overhead": [], "latency": [], "precision": []}
+    record = {"task": a.task, "K": K, "kernels": a.kernels, "overhead": [], "latency": [], "precision": []}
     out = pathlib.Path(a.out)
     for arch in a.archs.split(","):
         graphdef, params, _, cfg, source = default_model(a.task, arch)
@@ -291,10 +302,10 @@ def main(argv=None) -> None:
         # Written after every section: a time limit keeps what was measured.
         if "latency" in sections:
             for n in (1, 2):  # every solver step evaluates the model / every second one (Jacobian reuse)
-                record["latency"].append(latency(graphdef, params, cfg, a.repeats, native_every=n))
+                record["latency"].append(latency(graphdef, params, cfg, a.repeats, native_every=n, kernels=a.kernels))
             write(out, record, "benchmarks.guidance")
         if "overhead" in sections:
-            record["overhead"] += overhead(graphdef, params, cfg, batches, a.repeats)
+            record["overhead"] += overhead(graphdef, params, cfg, batches, a.repeats, a.kernels)
             write(out, record, "benchmarks.guidance")
         if arch == "joint" and "reference" in sections:
             record["reference"] = reference_vs_ours(graphdef, params, cfg, a.reference_batch, a.repeats)

@@ -155,16 +155,20 @@ def profile(fn, args, runs: int) -> dict:
     return summarise(*device_events(trace), runs)
 
 
-def run(task: str, runs: int, repeats: int, unroll: bool, batch: int = 1, autodiff: bool = False) -> dict:
+def run(task: str, runs: int, repeats: int, unroll: bool, batch: int = 1, autodiff: bool = False,
+        pallas: bool = False) -> dict:
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
     graphdef, params, _, cfg, source = default_model(task, "joint")
     # The rolled scans and, with `unroll`, the fully unrolled ones of benchmarks.latency_breakdown.
-    wanted = {""} | ({"_unroll"} if unroll else set()) | ({"_autodiff"} if autodiff else set())
+    wanted = ({""} | ({"_unroll"} if unroll else set()) | ({"_autodiff"} if autodiff else set())
+              | ({"_pallas"} if pallas else set()))
     variants = [v for v in VARIANTS if v[0] in wanted]
     programs = scan_variant_programs(graphdef, params, cfg, batch, variants)
     if batch == 1:  # the chunk program (world in the scan) exists at batch 1 only: the latency target's setting
         programs["chunk"] = chunk_program(graphdef, params, cfg, with_world=True)
+        if pallas:
+            programs["chunk_pallas"] = chunk_program(graphdef, params, cfg, with_world=True, kernels="pallas")
     out = {}
     for name, (fn, a) in programs.items():
         compiled, c_s = compile_timed(fn, *a)
@@ -188,6 +192,8 @@ def main(argv=None) -> None:
     p.add_argument("--no-unroll", action="store_true", help="skip the fully unrolled scans")
     p.add_argument("--autodiff", action="store_true",
                    help="also the scans with JAX's own GELU / softmax derivatives (DiTBlock.lean_vjp off)")
+    p.add_argument("--pallas", action="store_true",
+                   help="also the scans and the chunk with the fused Pallas blocks (models.fused)")
     p.add_argument("--batch", type=int, default=1,
                    help="episodes per program (>= 1); above 1 the scans only: where the guided / unguided excess goes")
     p.add_argument("--out", default="benchmarks/results/kernel_profile.json")
@@ -195,7 +201,8 @@ def main(argv=None) -> None:
     for name in ("runs", "repeats", "batch"):
         if getattr(a, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(a, name)}")
-    write(pathlib.Path(a.out), run(a.task, a.runs, a.repeats, not a.no_unroll, a.batch, a.autodiff),
+    write(pathlib.Path(a.out), run(a.task, a.runs, a.repeats, not a.no_unroll, a.batch, a.autodiff,
+                                   a.pallas),
           "benchmarks.kernel_profile")
 
 

@@ -33,6 +33,7 @@ import os
 import pathlib
 
 import jax
+import jax.numpy as jnp
 
 from benchmarks.common import compile_timed, default_model, timeit, write
 from benchmarks.guidance import K, _inputs, feedback_weight, latency, scan_programs
@@ -42,27 +43,38 @@ from fbfm_jax.masks import JointChunk
 # Candidate optimisations of the scans, timed side by side: (suffix, scan unroll, fused adaLN modulation,
 # lean VJP: `models.layers.DiTBlock.lean_vjp`, None = the model's default, on; `_autodiff` turns it off:
 # GELU and softmax differentiated by JAX through their primitives, as before 2026-12-14, whose records
-# name the hand-written derivatives `_lean` instead).
-VARIANTS = (("", 1, False, None), ("_unroll", K, False, None), ("_fused", 1, True, None),
-            ("_fused_unroll", K, True, None), ("_autodiff", 1, False, False))
+# name the hand-written derivatives `_lean` instead; kernels: "pallas" = `models.fused`, one kernel per
+# block and one per block pullback).
+VARIANTS = (("", 1, False, None, "xla"), ("_unroll", K, False, None, "xla"), ("_fused", 1, True, None, "xla"),
+            ("_fused_unroll", K, True, None, "xla"), ("_autodiff", 1, False, False, "xla"),
+            ("_pallas", 1, False, None, "pallas"))
 
 
 def scan_variant_programs(graphdef, params, cfg, batch: int = 1, variants=VARIANTS[:1]) -> dict:
     """`{name: (fn, args)}`: the unguided and guided 10-evaluation scans of each variant, `fn(*args)` a sample."""
     x, cond, target = _inputs(cfg, batch, jax.random.PRNGKey(1))
     programs = {}
-    for suffix, unroll, fused, lean in variants:
-        fns = scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(1.0, 1.0), unroll, fused, lean)
+    for suffix, unroll, fused, lean, kernels in variants:
+        fns = scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(1.0, 1.0), unroll, fused, lean,
+                            kernels)
         for name, fn in zip(("unguided", "guided"), fns):
             programs[name + suffix] = (fn, (params, x, cond))
     return programs
 
 
-def _scans(graphdef, params, cfg, repeats: int, batch: int = 1, variants=VARIANTS[:1]) -> dict:
-    out = {}
+def _scans(graphdef, params, cfg, repeats: int, batch: int = 1, variants=VARIANTS[:1], changes=None) -> dict:
+    """ms per chunk of each program; `changes`, if a dict, gets each variant's largest |sample - plain sample|."""
+    out, samples = {}, {}
     for name, (fn, args) in scan_variant_programs(graphdef, params, cfg, batch, variants).items():
         compiled, _ = compile_timed(fn, *args)
         out[name] = 1e3 * timeit(compiled, *args, repeats=repeats)["median_s"]
+        samples[name] = compiled(*args)
+    if changes is not None:
+        for name, x in samples.items():
+            plain = samples.get(name.split("_")[0])  # "guided_pallas" -> "guided"
+            if plain is not None and plain is not x:
+                changes[name] = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(x),
+                                                                                     jax.tree.leaves(plain)))
     return out
 
 
@@ -74,12 +86,18 @@ def breakdown(task: str, repeats: int, variant_batches=(), variants=VARIANTS) ->
     # The same chunk with every second model evaluation replaced by Jacobian reuse (App. B).
     ms["sampler_world_reuse2"] = latency(graphdef, params, cfg, repeats, with_world=True,
                                          native_every=2)["ms_per_chunk"]
+    if any(v[4] == "pallas" for v in variants):  # the whole chunk with the fused blocks too
+        for world in (False, True):
+            ms["sampler_world_pallas" if world else "sampler_pallas"] = latency(
+                graphdef, params, cfg, repeats, with_world=world, kernels="pallas")["ms_per_chunk"]
     print({k: round(v, 3) for k, v in ms.items()}, flush=True)
-    timed = {}
+    timed, changes = {}, {}
     for b in variant_batches:
-        timed[str(b)] = _scans(graphdef, params, cfg, repeats, b, variants)
-        print(b, {k: round(v, 3) for k, v in timed[str(b)].items()}, flush=True)
+        changes[str(b)] = {}
+        timed[str(b)] = _scans(graphdef, params, cfg, repeats, b, variants, changes[str(b)])
+        print(b, {k: round(v, 3) for k, v in timed[str(b)].items()}, changes[str(b)], flush=True)
     return {"model": source, "evaluations": K, "ms_per_chunk": ms, "variants_ms_per_chunk": timed,
+            "variants_max_abs_change": changes,
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "device": jax.devices()[0].device_kind}
 
 

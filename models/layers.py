@@ -142,6 +142,7 @@ class Backbone(nnx.Module):
     """
 
     fused_modulation: bool = False
+    fused = None  # a `models.fused.Packed`, set on a merged model by `models.fused.enable`: Pallas blocks
 
     def __init__(self, width: int, depth: int, heads: int, mlp_ratio: float, n_tokens: int, *,
                  rngs: nnx.Rngs, dtype=jnp.float32):
@@ -156,8 +157,13 @@ class Backbone(nnx.Module):
         c = self.time(jnp.broadcast_to(tau, tokens.shape[:-2]))
         x = tokens + self.pos[...]
         *mods, final = self._modulations(c)
-        for block, m in zip(self.blocks, mods):
-            x = block(x, c, m)
+        if self.fused is not None:
+            from models import fused  # Pallas kernels load only where asked for
+
+            x = fused.run_blocks(self.fused, x, mods)
+        else:
+            for block, m in zip(self.blocks, mods):
+                x = block(x, c, m)
         shift, scale = jnp.split(final, 2, axis=-1)
         return _modulate(self.norm(x), shift, scale)
 

@@ -30,9 +30,22 @@ def _task(norm: Normalizer, cond: Condition, condition_map: str) -> jax.Array:
     return norm.c(cmap.apply(condition_map, cond.task, z_t))
 
 
-def policy(graphdef, params: nnx.State, norm: Normalizer):
-    """A JointPolicy or StagewisePolicy for a joint or stage-wise checkpoint."""
+KERNELS = ("xla", "pallas")
+
+
+def policy(graphdef, params: nnx.State, norm: Normalizer, kernels: str = "xla"):
+    """A JointPolicy or StagewisePolicy for a joint or stage-wise checkpoint.
+
+    `kernels`: "xla" (the model as written) or "pallas": each transformer block one fused kernel and
+    its token pullback another (`models.fused`; inference only, float32), fewer launches at small batch.
+    """
+    if kernels not in KERNELS:
+        raise ValueError(f"kernels must be one of {KERNELS}; got {kernels!r}")
     model = nnx.merge(graphdef, params)
+    if kernels == "pallas":
+        from models import fused
+
+        fused.enable(model)
     cfg = model.cfg
     decode = norm.a_inv
     if cfg.arch == "joint":
