@@ -243,12 +243,17 @@ def _pullback_kernel(x_ref, gy_ref, mod_ref, *refs, g: Geometry):
 
 # ----------------------------------------------------------------------------------------------------------
 
+def _on_gpu() -> bool:
+    """Compile for Triton (else interpret); read when a kernel is traced."""
+    return jax.default_backend() == "gpu"
+
+
 def _call(kernel, g: Geometry, streams, mod, w: BlockWeights):
     """Run `kernel` over a grid of one program per sample; `streams` are [B, Tp, Wp] arrays."""
     b = streams[0].shape[0]
     tile = pl.BlockSpec((None, g.tp, g.wp), lambda i: (i, 0, 0))
     whole = [pl.BlockSpec(a.shape, lambda i, nd=a.ndim: (0,) * nd) for a in w]
-    on_gpu = jax.default_backend() == "gpu"
+    on_gpu = _on_gpu()
     return pl.pallas_call(
         functools.partial(kernel, g=g),
         out_shape=jax.ShapeDtypeStruct((b, g.tp, g.wp), jnp.float32),
