@@ -90,6 +90,18 @@ def test_eval_resumes_finished_chunks(ckpts, tmp_path, monkeypatch):
         ev.run(dataclasses.replace(cfg, checkpoints=str(moved)))
 
 
+def test_eval_with_fused_kernels_matches_xla(ckpts, tmp_path):
+    """`--kernels pallas` (models.fused, Pallas' interpreter on the CPU) runs the same closed loop."""
+    cfg = _cfg(ckpts, tmp_path)  # test_eval_invariants' run: its program is compiled already
+    xla = ev.run(cfg)["rows"]
+    fused = ev.run(dataclasses.replace(cfg, kernels="pallas", name="fused"))["rows"]
+    for a, b in zip(xla, fused):
+        assert (a["arch"], a["method"], a["successes"]) == (b["arch"], b["method"], b["successes"])
+        for key in ("state_error", "prefix_error", "correction_a", "correction_z", "max_action_norm"):
+            assert b[key] == pytest.approx(a[key], rel=1e-3, abs=1e-6), (a["arch"], a["method"], key)
+    assert any(r["correction_z"] > 0 for r in fused)  # guidance acted on the states through the fused VJP
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [
@@ -98,6 +110,8 @@ def test_eval_resumes_finished_chunks(ckpts, tmp_path, monkeypatch):
         (["eval", "--methods", "magic"], "methods must be a non-empty subset"),
         (["eval", "--disturb", "sometimes"], "disturb must be"),
         (["eval", "--beta", "0"], "beta must be > 0"),
+        (["eval", "--kernels", "triton"], "kernels must be xla or pallas"),
+        (["eval", "--kernels", "pallas", "--dtype", "bfloat16"], "pallas with dtype float32"),
         (["sweep", "--param", "kp", "--values", "0.1", "-1"], "log axis and must be > 0"),
         (["sweep", "--param", "gamma"], "param must be one of"),
         (["sweep", "--bisect", "3", "--lo", "1", "--hi", "0.1"], "0 < lo < hi"),

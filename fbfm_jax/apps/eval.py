@@ -45,6 +45,7 @@ class RunFlags:
     clock: str = "lockstep"  # lockstep | uniform
     native_every: int = 1  # evaluate the model every n-th solver step (Jacobian reuse in between)
     dtype: str = "float32"  # model compute: float32 | bfloat16 (guidance scalars stay float32)
+    kernels: str = "xla"  # transformer blocks: xla | pallas (one fused kernel per block, float32; models.fused)
     seed: int = 0
     name: str = "eval"
     out: str = "results"
@@ -65,6 +66,9 @@ class RunFlags:
         env_overrides(self.disturb)
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dtype must be float32 or bfloat16; got {self.dtype!r}")
+        if self.kernels not in ("xla", "pallas") or (self.kernels == "pallas" and self.dtype != "float32"):
+            raise ValueError(f"kernels must be xla or pallas (pallas with dtype float32); got {self.kernels!r} "
+                             f"with dtype {self.dtype!r}")
 
     @property
     def s(self) -> int:
@@ -185,7 +189,8 @@ def load_eval_cell(cfg, task: str, arch: str) -> wiring.Cell:
     """The cell of `task`/`arch` with the solver and clock flags of an eval-like config."""
     return wiring.load_cell(task, arch, checkpoints=cfg.checkpoints, env_overrides=env_overrides(cfg.disturb),
                             num_steps=cfg.num_steps, action_steps=cfg.action_steps, solver=cfg.solver,
-                            clock=cfg.clock, native_every=cfg.native_every, min_execution=cfg.s, dtype=cfg.dtype)
+                            clock=cfg.clock, native_every=cfg.native_every, min_execution=cfg.s, dtype=cfg.dtype,
+                            kernels=cfg.kernels)
 
 
 def run_cell(cfg: EvalConfig, task: str, arch: str, cell_dir: pathlib.Path, bar=None, mesh=None) -> dict:
@@ -286,6 +291,8 @@ def resume_key(cfg) -> dict:
     location (the store's own place), with the checkpoints named by content (so a clone elsewhere
     resumes, and a retrained model never does)."""
     key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("progress", "out")}
+    if key.get("kernels") == "xla":  # the default, and the only kind before the flag: older stores still resume
+        del key["kernels"]
     tasks = key["tasks"] if "tasks" in key else (key["task"],)
     archs = key["archs"] if "archs" in key else (key["arch"],)
     key["checkpoints"] = {f"{t}_{a}": _file_digest(wiring.checkpoint_path(cfg.checkpoints, t, a))

@@ -30,6 +30,7 @@ class Cell(NamedTuple):
     env_fns: rollout.EnvFns
     ckpt: Any  # models.checkpoint.Checkpoint
     spec: rollout.RolloutSpec
+    kernels: str = "xla"  # the model's blocks: "xla" or "pallas" (models.fused), see models.policy.policy
 
 
 def checkpoint_path(directory: str | pathlib.Path, task: str, arch: str) -> pathlib.Path:
@@ -48,7 +49,8 @@ def env_fns(env, latent: Callable) -> rollout.EnvFns:
 
 
 def load_cell(task: str, arch: str, *, checkpoints: str | pathlib.Path = DEFAULT_CHECKPOINTS,
-              env_overrides: dict | None = None, dtype: str = "float32", **spec_overrides) -> Cell:
+              env_overrides: dict | None = None, dtype: str = "float32", kernels: str = "xla",
+              **spec_overrides) -> Cell:
     """Loads the task and its checkpoint and derives the rollout spec.
 
     Args:
@@ -57,11 +59,16 @@ def load_cell(task: str, arch: str, *, checkpoints: str | pathlib.Path = DEFAULT
       checkpoints: directory holding `<task>_<arch>.ckpt`.
       env_overrides: task config overrides (e.g. disturbance settings).
       dtype: model compute dtype ("float32" or "bfloat16"; parameters stay float32).
+      kernels: "xla" or "pallas" (fused transformer blocks, float32 only; `models.policy.policy`).
       spec_overrides: RolloutSpec fields (num_steps, solver, clock, min_execution, ...).
     """
     from models import checkpoint, policy
     from sim import registry
 
+    if kernels not in policy.KERNELS:
+        raise ValueError(f"kernels must be one of {policy.KERNELS}; got {kernels!r}")
+    if kernels == "pallas" and dtype != "float32":
+        raise ValueError(f"kernels 'pallas' computes in float32; got dtype {dtype!r}")
     path = checkpoint_path(checkpoints, task, arch)
     if not path.is_file():
         raise ValueError(f"no checkpoint for task {task!r} and arch {arch!r} at {path}; "
@@ -80,7 +87,7 @@ def load_cell(task: str, arch: str, *, checkpoints: str | pathlib.Path = DEFAULT
                   hist_stride=cfg.hist_stride, episode_length=env.episode_length, min_execution=cfg.horizon // 3)
     fields.update(spec_overrides)
     spec = rollout.RolloutSpec(**fields)
-    return Cell(task, arch, env, env_fns(env, policy.latent_fn(env.encode, ckpt.normalizer)), ckpt, spec)
+    return Cell(task, arch, env, env_fns(env, policy.latent_fn(env.encode, ckpt.normalizer)), ckpt, spec, kernels)
 
 
 class EpisodeMetrics(NamedTuple):
@@ -127,7 +134,7 @@ def program(cell: Cell, spec: rollout.RolloutSpec | None = None, keep: bool = Fa
     spec = spec or cell.spec
 
     def run(params, rparams, keys):
-        pol = policy(cell.ckpt.graphdef, params, cell.ckpt.normalizer)
+        pol = policy(cell.ckpt.graphdef, params, cell.ckpt.normalizer, cell.kernels)
         res = rollout.evaluate(pol, cell.env_fns, spec, rparams, keys)
         metrics = jax.vmap(lambda r: episode_metrics(r, spec))(res)
         return (metrics, res) if keep else metrics
