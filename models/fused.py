@@ -57,6 +57,7 @@ class Geometry:
     heads: int
     hidden: int  # MLP width F
     eps: float  # layer-norm epsilon
+    num_warps: int = 4  # Triton warps per program (one program per sample)
 
     @property
     def tp(self) -> int:
@@ -261,7 +262,7 @@ def _call(kernel, g: Geometry, streams, mod, w: BlockWeights):
         in_specs=[tile] * len(streams) + [pl.BlockSpec((None, 8, g.wp), lambda i: (i, 0, 0))] + whole,
         out_specs=tile,
         interpret=not on_gpu,
-        compiler_params=plt.CompilerParams(num_warps=4, num_stages=1) if on_gpu else None,
+        compiler_params=plt.CompilerParams(num_warps=g.num_warps, num_stages=1) if on_gpu else None,
         name=kernel.__name__.strip("_"),
     )(*streams, mod, *w)
 
@@ -304,12 +305,14 @@ class Packed:
     blocks: tuple  # of BlockWeights
 
 
-def pack(backbone) -> Packed:
+def pack(backbone, num_warps: int = 4) -> Packed:
     """A `models.layers.Backbone`'s blocks in the kernels' layout."""
+    if num_warps not in (1, 2, 4, 8, 16):
+        raise ValueError(f"num_warps must be a power of two in [1, 16]; got {num_warps}")
     blk = backbone.blocks[0]
     width = blk.qkv.kernel.shape[0]
     g = Geometry(n=backbone.pos.shape[0], width=width, heads=blk.heads, hidden=blk.fc1.kernel.shape[1],
-                 eps=float(blk.norm1.epsilon))
+                 eps=float(blk.norm1.epsilon), num_warps=num_warps)
     return Packed(g, tuple(pack_block(b, g) for b in backbone.blocks))
 
 
@@ -325,7 +328,7 @@ def run_blocks(packed: Packed, x: jax.Array, mods) -> jax.Array:
     return xp[:, :g.n, :g.width].reshape(*lead, g.n, g.width)
 
 
-def enable(model) -> None:
+def enable(model, num_warps: int = 4) -> None:
     """Switch every backbone of a merged model to the fused kernels (call outside the solver scan).
 
     The padded weights are computed here, once; a later `nnx.split` of the model is not supported.
@@ -333,4 +336,4 @@ def enable(model) -> None:
     from models import wam
 
     for bb in wam.backbones(model):
-        bb.fused = pack(bb)
+        bb.fused = pack(bb, num_warps)
