@@ -106,6 +106,44 @@ def _dispatch_note(profile: dict, breakdowns: list) -> list[str]:
             f"with each other (batch {big}: {at_big}).", ""]
 
 
+def _fused_section(gpu: pathlib.Path, cpu: pathlib.Path, breakdowns: list) -> list[str]:
+    """Section 10: the fused Pallas blocks (`models.fused`) against XLA's, per block and in the whole chunk."""
+    blocks = [r for r in (_load(f) for d in (gpu, cpu) for f in sorted(d.glob("fused_blocks*.json"))) if r]
+    guided = [r for r in (_load(f) for f in sorted(gpu.glob("bench_guidance_pallas*.json"))) if r]
+    chunks = [r for r in breakdowns if "sampler_world_pallas" in r["ms_per_chunk"]]
+    if not (blocks or guided or chunks):
+        return []
+    out = ["## 10. Fused Pallas blocks (`models.fused`, `--kernels pallas`)", "",
+           "Each DiT block one Triton kernel (one program per sample) and its token pullback another, "
+           "against the same block as XLA compiles it.", ""]
+    for r in blocks:
+        b = r["block"]
+        out += [f"One block ({b['tokens']} tokens, width {b['width']}, {b['heads']} heads, MLP {b['hidden']}), "
+                f"applied {r['applications']} times in a scan, us per application; `guided` = forward + pullback "
+                f"(`python -m benchmarks.fused_blocks`). {_prov(r)}", "",
+                "| batch | implementation | unguided us | guided us | guided: largest change vs XLA |",
+                "|---|---|---|---|---|"]
+        cells = {}
+        for row in r["rows"]:
+            cells.setdefault((row["batch"], row["impl"]), {})[row["program"]] = row
+        for (batch, impl), c in cells.items():
+            change = c["guided"].get("max_abs_change")
+            out += [f"| {batch} | {impl} | {c['unguided']['us_per_block']:.1f} | {c['guided']['us_per_block']:.1f} | "
+                    f"{'' if change is None else f'{change:.1e}'} |"]
+        out += [""]
+    for g in guided:
+        out += ["The guidance benchmark with the fused blocks (`--kernels pallas`). " + _prov(g), ""]
+        out += overhead_table(g) + [""]
+        out += ["Whole FBFM chunk at batch 1 with the fused blocks: " + ", ".join(
+            f"{r['arch']} {r['ms_per_chunk']:.2f} ms ({r['evaluations']} evaluations)" for r in g["latency"]), ""]
+    for r in chunks:
+        ms = r["ms_per_chunk"]
+        out += [f"Batch-1 chunk on {r['device']} (commit {r['provenance']['commit'].split()[0]}): sampler "
+                f"{ms['sampler']:.2f} ms XLA / {ms['sampler_pallas']:.2f} ms Pallas, with the world inside "
+                f"{ms['sampler_world']:.2f} / {ms['sampler_world_pallas']:.2f} ms.", ""]
+    return out
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--gpu", default=str(ROOT / "results" / "gpu"))
@@ -209,7 +247,8 @@ def main(argv=None) -> None:
             out += ["Candidate optimisations of the 10-evaluation scans, ms per chunk, guided / unguided (`_unroll`: "
                     "the scan fully unrolled, `_fused`: one matmul for all adaLN modulations; `_lean` (records before "
                     "2026-12-14): GELU and softmax with hand-written derivatives, `_autodiff` (later records, where "
-                    "those are the default): with JAX's own):", ""] + variant_lines + [""]
+                    "those are the default): with JAX's own; `_pallas`: the fused Pallas blocks of `models.fused`, "
+                    "section 10):", ""] + variant_lines + [""]
     all_profiles = [r for r in (_load(f) for f in sorted(gpu.glob("kernel_profile*.json"))) if r]
     kernel_profiles = [r for r in all_profiles if r.get("batch", 1) == 1]
     large_batch = [r for r in all_profiles if r.get("batch", 1) > 1]
@@ -277,6 +316,7 @@ def main(argv=None) -> None:
             out += [_prov(cc), "", "| episodes | run s | compile s | environment steps / s |", "|---|---|---|---|"]
             out += [f"| {r['episodes']} | {r['run_s']:.2f} | {r['compile_s']:.1f} | {r['env_steps_per_s']:,.0f} |"
                     for r in cc["throughput"]] + [""]
+    out += _fused_section(gpu, cpu, breakdowns)
     lean = [r for r in (_load(f) for d in (gpu, cpu) for f in sorted(d.glob("lean_vjp*.json"))) if r]
     if lean:
         out += ["## The hand-written GELU / softmax derivatives in the closed loop", "",
