@@ -185,3 +185,32 @@ def test_kernels_lower_to_triton(block_case, monkeypatch):
     text = exp.mlir_module()
     assert text.count("__gpu$xla.gpu.triton") == 2
     assert 'name = "forward_kernel"' in text and 'name = "pullback_kernel"' in text
+
+
+def test_guided_field_runs_two_kernels_per_block():
+    """One forward and one pullback kernel per block in the guided field's program; no other Pallas calls."""
+    cfg, graphdef, params = _tiny_joint()
+    x = JointChunk(jnp.zeros((1, cfg.n_slots, cfg.d_z)), jnp.zeros((1, cfg.horizon, cfg.d_a)))
+    cond = Condition(jnp.zeros((1, cfg.n_hist, cfg.d_z)), jnp.zeros((1, cfg.d_c)))
+    z, a, c = jnp.zeros(cfg.d_z), jnp.zeros(cfg.d_a), jnp.zeros(cfg.d_c)
+    norm = Normalizer(z - 1, z + 1, a - 1, a + 1, c - 1, c + 1)
+    weight = masks.joint_weights(jnp.ones(cfg.n_slots), jnp.ones(cfg.horizon), cfg.d_z, cfg.d_a)
+
+    def guided(params):
+        p = policy(graphdef, params, norm, "pallas")
+        return guidance.guided_velocity(lambda x_, t_: p.field(x_, t_, cond), x, 0.5, x, weight)
+
+    names = []
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "pallas_call":
+                names.append(str(eqn.params.get("name") or eqn.params.get("name_and_src_info")).split()[0])
+            for v in eqn.params.values():
+                for sub in (v if isinstance(v, (tuple, list)) else (v,)):
+                    inner = getattr(sub, "jaxpr", sub)  # ClosedJaxpr -> Jaxpr
+                    if hasattr(inner, "eqns"):
+                        walk(inner)
+
+    walk(jax.make_jaxpr(guided)(params).jaxpr)
+    assert sorted(names) == sorted(["forward_kernel"] * cfg.depth + ["pullback_kernel"] * cfg.depth), names
