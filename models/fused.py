@@ -269,7 +269,8 @@ def _call(kernel, g: Geometry, streams, mod, w: BlockWeights):
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def block(g: Geometry, x: jax.Array, mod: jax.Array, w: BlockWeights) -> jax.Array:
-    """One fused DiT block: x [B, Tp, Wp] (padded rows and columns zero), mod [B, 8, Wp] -> [B, Tp, Wp].
+    """One fused DiT block: x [B, Tp, Wp] (padded columns zero; padded rows are masked as keys, so any
+    value there is ignored), mod [B, 8, Wp] -> [B, Tp, Wp].
 
     `mod` rows 0-5 are the block's adaLN (shift1, scale1, gate1, shift2, scale2, gate2), padded with zeros.
     """
