@@ -25,7 +25,7 @@ from models import fused
 K = 10
 
 
-def programs(block, packed, n_tokens: int, width: int):
+def programs(block, packed):
     def apply(x, mod):
         if packed is None:
             return block(x, None, mod)
@@ -59,7 +59,7 @@ def run(task: str, batches, warps, repeats: int) -> dict:
             if impl != "xla":
                 p = fused.pack(backbone, int(impl.split("_w")[1]))
                 packed = fused.Packed(p.geometry, p.blocks[:1])
-            for name, fn in programs(block, packed, n, cfg.width).items():
+            for name, fn in programs(block, packed).items():
                 compiled, c_s = compile_timed(fn, x, mod)
                 out = compiled(x, mod)
                 t = timeit(compiled, x, mod, repeats=repeats)

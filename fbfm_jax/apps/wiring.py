@@ -59,16 +59,13 @@ def load_cell(task: str, arch: str, *, checkpoints: str | pathlib.Path = DEFAULT
       checkpoints: directory holding `<task>_<arch>.ckpt`.
       env_overrides: task config overrides (e.g. disturbance settings).
       dtype: model compute dtype ("float32" or "bfloat16"; parameters stay float32).
-      kernels: "xla" or "pallas" (fused transformer blocks, float32 only; `models.policy.policy`).
+      kernels: "xla" or "pallas" (fused transformer blocks, float32 only); checked where the program is
+        traced, by `models.policy.policy` and `models.fused.pack_block`.
       spec_overrides: RolloutSpec fields (num_steps, solver, clock, min_execution, ...).
     """
     from models import checkpoint, policy
     from sim import registry
 
-    if kernels not in policy.KERNELS:
-        raise ValueError(f"kernels must be one of {policy.KERNELS}; got {kernels!r}")
-    if kernels == "pallas" and dtype != "float32":
-        raise ValueError(f"kernels 'pallas' computes in float32; got dtype {dtype!r}")
     path = checkpoint_path(checkpoints, task, arch)
     if not path.is_file():
         raise ValueError(f"no checkpoint for task {task!r} and arch {arch!r} at {path}; "
