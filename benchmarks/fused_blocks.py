@@ -6,7 +6,8 @@ The first block of the default joint model, applied K = 10 times in a
 `lax.scan` (so dispatch is paid once): `unguided` is x <- block(x), `guided`
 is what a guided evaluation asks of each block, x <- x + eps (y + J^T y) with
 (y, J^T) from one `jax.vjp`. Timed for XLA's block and for the fused kernels
-at several Triton warp counts; the largest |difference| of the final x from
+at several Triton warp counts and row tilings (`--rows`: 0 = one program per
+sample, R = row tiles of R query rows); the largest |difference| of the final x from
 XLA's says the kernels compute the same thing (TF32 matmuls on the GPU).
 """
 
@@ -43,7 +44,7 @@ def programs(block, packed):
     return {"unguided": unguided, "guided": guided}
 
 
-def run(task: str, batches, warps, repeats: int) -> dict:
+def run(task: str, batches, warps, repeats: int, row_tiles=(0,)) -> dict:
     graphdef, params, _, cfg, source = default_model(task, "joint")
     model = nnx.merge(graphdef, params)
     backbone = model.backbone
@@ -54,10 +55,14 @@ def run(task: str, batches, warps, repeats: int) -> dict:
         x = jax.random.normal(jax.random.PRNGKey(0), (b, n, cfg.width))
         mod = 0.1 * jax.random.normal(jax.random.PRNGKey(1), (b, 6 * cfg.width))
         ref = {}
-        for impl in ["xla"] + [f"pallas_w{w}" for w in warps]:
+        impls = {"xla": None}
+        for r in row_tiles:
+            for w in warps:
+                impls[f"pallas_w{w}" + (f"_rows{r}" if r else "")] = (w, r)
+        for impl, setting in impls.items():
             packed = None
-            if impl != "xla":
-                p = fused.pack(backbone, int(impl.split("_w")[1]))
+            if setting is not None:
+                p = fused.pack(backbone, *setting)
                 packed = fused.Packed(p.geometry, p.blocks[:1])
             for name, fn in programs(block, packed).items():
                 compiled, c_s = compile_timed(fn, x, mod)
@@ -81,13 +86,16 @@ def main(argv=None) -> None:
     p.add_argument("--task", default="push")
     p.add_argument("--batches", default="1,64,1024,4096")
     p.add_argument("--warps", default="4,8", help="Triton warps per program to time (powers of two)")
+    p.add_argument("--rows", default="0,16",
+                   help="row tilings to time: 0 = one program per sample, R = tiles of R query rows (models.fused.pack)")
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--out", default="benchmarks/results/fused_blocks.json")
     a = p.parse_args(argv)
     if a.repeats < 1:
         p.error(f"--repeats must be >= 1, got {a.repeats}")
     write(pathlib.Path(a.out), run(a.task, [int(b) for b in a.batches.split(",")],
-                                   [int(w) for w in a.warps.split(",")], a.repeats), "benchmarks.fused_blocks")
+                                   [int(w) for w in a.warps.split(",")], a.repeats,
+                                   [int(r) for r in a.rows.split(",")]), "benchmarks.fused_blocks")
 
 
 if __name__ == "__main__":

@@ -31,8 +31,8 @@ from flax import nnx
 from benchmarks.common import compile_timed, default_model, peak_memory, timeit, write
 from fbfm_jax import clock, feedback, guidance, masks, rollout, samplers, solvers
 from fbfm_jax.masks import JointChunk
-from models import fused as fused_kernels
 from models import wam
+from models.policy import KERNELS, use_kernels
 
 K = 10  # solver evaluations per chunk
 
@@ -56,12 +56,11 @@ def _fields(graphdef, params, cfg, fused: bool = False, lean: bool | None = None
 
     `fused`: the backbones' one-matmul adaLN modulation (`Backbone.fused_modulation`);
     `lean`: the blocks' hand-written GELU and softmax derivatives (`DiTBlock.lean_vjp`; None: the
-    model's default, which is on); `kernels="pallas"`: one Pallas kernel per block and one per block
-    pullback (`models.fused`).
+    model's default, which is on); `kernels`: one of `models.policy.KERNELS` ("pallas...": one Pallas
+    kernel per block and one per block pullback, `models.fused`).
     """
     model = nnx.merge(graphdef, params)
-    if kernels == "pallas":
-        fused_kernels.enable(model)
+    use_kernels(model, kernels)
     for backbone in wam.backbones(model):
         backbone.fused_modulation = fused
         if lean is not None:
@@ -287,7 +286,7 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--sections", default="overhead,latency,reference,precision")
     p.add_argument("--archs", default="joint,stagewise")
-    p.add_argument("--kernels", default="xla", choices=("xla", "pallas"),
+    p.add_argument("--kernels", default="xla", choices=KERNELS,
                    help="the model's blocks as XLA compiles them, or fused Pallas kernels (models.fused); "
                         "applies to the overhead and latency sections")
     p.add_argument("--out", default="benchmarks/results/guidance.json")

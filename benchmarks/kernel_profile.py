@@ -162,13 +162,14 @@ def run(task: str, runs: int, repeats: int, unroll: bool, batch: int = 1, autodi
     graphdef, params, _, cfg, source = default_model(task, "joint")
     # The rolled scans and, with `unroll`, the fully unrolled ones of benchmarks.latency_breakdown.
     wanted = ({""} | ({"_unroll"} if unroll else set()) | ({"_autodiff"} if autodiff else set())
-              | ({"_pallas"} if pallas else set()))
+              | ({"_pallas", "_pallas_rows16"} if pallas else set()))
     variants = [v for v in VARIANTS if v[0] in wanted]
     programs = scan_variant_programs(graphdef, params, cfg, batch, variants)
     if batch == 1:  # the chunk program (world in the scan) exists at batch 1 only: the latency target's setting
         programs["chunk"] = chunk_program(graphdef, params, cfg, with_world=True)
-        if pallas:
-            programs["chunk_pallas"] = chunk_program(graphdef, params, cfg, with_world=True, kernels="pallas")
+        for suffix, *_, kernels in variants:
+            if kernels != "xla":
+                programs["chunk" + suffix] = chunk_program(graphdef, params, cfg, with_world=True, kernels=kernels)
     out = {}
     for name, (fn, a) in programs.items():
         compiled, c_s = compile_timed(fn, *a)
@@ -193,7 +194,7 @@ def main(argv=None) -> None:
     p.add_argument("--autodiff", action="store_true",
                    help="also the scans with JAX's own GELU / softmax derivatives (DiTBlock.lean_vjp off)")
     p.add_argument("--pallas", action="store_true",
-                   help="also the scans and the chunk with the fused Pallas blocks (models.fused)")
+                   help="also the scans and the chunk with the fused Pallas blocks (models.fused), whole samples and row tiles of 16")
     p.add_argument("--batch", type=int, default=1,
                    help="episodes per program (>= 1); above 1 the scans only: where the guided / unguided excess goes")
     p.add_argument("--out", default="benchmarks/results/kernel_profile.json")

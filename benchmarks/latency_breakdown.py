@@ -43,11 +43,11 @@ from fbfm_jax.masks import JointChunk
 # Candidate optimisations of the scans, timed side by side: (suffix, scan unroll, fused adaLN modulation,
 # lean VJP: `models.layers.DiTBlock.lean_vjp`, None = the model's default, on; `_autodiff` turns it off:
 # GELU and softmax differentiated by JAX through their primitives, as before 2026-12-14, whose records
-# name the hand-written derivatives `_lean` instead; kernels: "pallas" = `models.fused`, one kernel per
-# block and one per block pullback).
+# name the hand-written derivatives `_lean` instead; kernels: one of `models.policy.KERNELS`, "pallas" =
+# `models.fused`, one kernel per block and one per block pullback, "pallas_rows16": with row tiles of 16).
 VARIANTS = (("", 1, False, None, "xla"), ("_unroll", K, False, None, "xla"), ("_fused", 1, True, None, "xla"),
             ("_fused_unroll", K, True, None, "xla"), ("_autodiff", 1, False, False, "xla"),
-            ("_pallas", 1, False, None, "pallas"))
+            ("_pallas", 1, False, None, "pallas"), ("_pallas_rows16", 1, False, None, "pallas_rows16"))
 
 
 def scan_variant_programs(graphdef, params, cfg, batch: int = 1, variants=VARIANTS[:1]) -> dict:
@@ -86,10 +86,11 @@ def breakdown(task: str, repeats: int, variant_batches=(), variants=VARIANTS) ->
     # The same chunk with every second model evaluation replaced by Jacobian reuse (App. B).
     ms["sampler_world_reuse2"] = latency(graphdef, params, cfg, repeats, with_world=True,
                                          native_every=2)["ms_per_chunk"]
-    if any(v[4] == "pallas" for v in variants):  # the whole chunk with the fused blocks too
-        for world in (False, True):
-            ms["sampler_world_pallas" if world else "sampler_pallas"] = latency(
-                graphdef, params, cfg, repeats, with_world=world, kernels="pallas")["ms_per_chunk"]
+    for suffix, *_, kernels in variants:  # the whole chunk with the fused blocks too
+        if kernels != "xla":
+            for world in (False, True):
+                ms[("sampler_world" if world else "sampler") + suffix] = latency(
+                    graphdef, params, cfg, repeats, with_world=world, kernels=kernels)["ms_per_chunk"]
     print({k: round(v, 3) for k, v in ms.items()}, flush=True)
     timed, changes = {}, {}
     for b in variant_batches:

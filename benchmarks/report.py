@@ -110,7 +110,7 @@ def _fused_section(gpu: pathlib.Path, cpu: pathlib.Path, breakdowns: list) -> li
     """Section 10: the fused Pallas blocks (`models.fused`) against XLA's, per block and in the whole chunk."""
     blocks = [r for r in (_load(f) for d in (gpu, cpu) for f in sorted(d.glob("fused_blocks*.json"))) if r]
     guided = [r for r in (_load(f) for f in sorted(gpu.glob("bench_guidance_pallas*.json"))) if r]
-    chunks = [r for r in breakdowns if "sampler_world_pallas" in r["ms_per_chunk"]]
+    chunks = [r for r in breakdowns if any(k.startswith("sampler_world_pallas") for k in r["ms_per_chunk"])]
     if not (blocks or guided or chunks):
         return []
     out = ["## 10. Fused Pallas blocks (`models.fused`, `--kernels pallas`)", "",
@@ -138,9 +138,11 @@ def _fused_section(gpu: pathlib.Path, cpu: pathlib.Path, breakdowns: list) -> li
             f"{r['arch']} {r['ms_per_chunk']:.2f} ms ({r['evaluations']} evaluations)" for r in g["latency"]), ""]
     for r in chunks:
         ms = r["ms_per_chunk"]
-        out += [f"Batch-1 chunk on {r['device']} (commit {r['provenance']['commit'].split()[0]}): sampler "
-                f"{ms['sampler']:.2f} ms XLA / {ms['sampler_pallas']:.2f} ms Pallas, with the world inside "
-                f"{ms['sampler_world']:.2f} / {ms['sampler_world_pallas']:.2f} ms.", ""]
+        fused = [k.removeprefix("sampler_world") for k in ms if k.startswith("sampler_world_pallas")]
+        out += [f"Batch-1 chunk on {r['device']} (commit {r['provenance']['commit'].split()[0]}), ms: sampler "
+                f"{ms['sampler']:.2f} XLA, " + ", ".join(f"{ms['sampler' + f]:.2f} {f[1:]}" for f in fused)
+                + f"; with the world inside {ms['sampler_world']:.2f} XLA, "
+                + ", ".join(f"{ms['sampler_world' + f]:.2f} {f[1:]}" for f in fused) + ".", ""]
     return out
 
 
@@ -247,7 +249,7 @@ def main(argv=None) -> None:
             out += ["Candidate optimisations of the 10-evaluation scans, ms per chunk, guided / unguided (`_unroll`: "
                     "the scan fully unrolled, `_fused`: one matmul for all adaLN modulations; `_lean` (records before "
                     "2026-12-14): GELU and softmax with hand-written derivatives, `_autodiff` (later records, where "
-                    "those are the default): with JAX's own; `_pallas`: the fused Pallas blocks of `models.fused`, "
+                    "those are the default): with JAX's own; `_pallas`: the fused Pallas blocks of `models.fused`, `_pallas_rows16` the same in row tiles of 16, "
                     "section 10):", ""] + variant_lines + [""]
     all_profiles = [r for r in (_load(f) for f in sorted(gpu.glob("kernel_profile*.json"))) if r]
     kernel_profiles = [r for r in all_profiles if r.get("batch", 1) == 1]

@@ -57,7 +57,27 @@ class Geometry:
     heads: int
     hidden: int  # MLP width F
     eps: float  # layer-norm epsilon
-    num_warps: int = 4  # Triton warps per program (one program per sample)
+    num_warps: int = 4  # Triton warps per program
+    rows: int = 0  # query rows per program: 0 = a whole sample per program, else a power of two < tp
+
+    def __post_init__(self):
+        if self.rows and not (self.rows >= 16 and self.rows < self.tp and self.rows & (self.rows - 1) == 0):
+            raise ValueError(f"rows must be 0 (a whole sample per program) or a power of two in [16, {self.tp // 2}] "
+                             f"for {self.n} tokens (padded to {self.tp}); got {self.rows}")
+
+    @property
+    def split(self) -> bool:
+        """Several programs per sample, each owning `r` query rows (the keys and values of all tokens)."""
+        return self.rows != 0
+
+    @property
+    def r(self) -> int:
+        return self.rows if self.split else self.tp
+
+    @property
+    def tiles(self) -> int:
+        """Programs per sample: row tiles that hold a real token (rows past the last such tile are never written)."""
+        return -(-self.n // self.r)
 
     @property
     def tp(self) -> int:
@@ -143,18 +163,28 @@ def _masks(g: Geometry):
     return cols, keys
 
 
+def _real_rows(x, first: int | jax.Array, g: Geometry):
+    """x [R, Wp] holding token rows first.. first+R-1, its padded rows (>= n) set to 0: whatever a padded row
+    holds (a row tile past the last real token is never written, so it may hold anything, NaN included)
+    then reaches no real output, not even as 0 * NaN through the attention matmuls."""
+    row = first + jax.lax.broadcasted_iota(jnp.int32, (x.shape[0], 1), 0)
+    return jnp.where(row < g.n, x, 0.0)
+
+
 def _norm(x, cols, g: Geometry):
-    """Layer norm over the W real columns: (x_hat [Tp, Wp], 1 / sigma [Tp, 1]); padded columns of x_hat are 0."""
-    mean = jnp.sum(x, axis=1)[:, None] / g.width
+    """Layer norm over the W real columns: (x_hat [..., Wp], 1 / sigma [..., 1]); padded columns of x_hat are 0."""
+    ax = x.ndim - 1
+    mean = jnp.sum(x, axis=ax)[..., None] / g.width
     xc = (x - mean) * cols
-    rstd = jax.lax.rsqrt(jnp.sum(xc * xc, axis=1)[:, None] / g.width + g.eps)
+    rstd = jax.lax.rsqrt(jnp.sum(xc * xc, axis=ax)[..., None] / g.width + g.eps)
     return xc * rstd, rstd
 
 
 def _norm_pullback(gn, x_hat, rstd, cols, g: Geometry):
     """d/dx of layer norm applied to the cotangent gn of x_hat: rstd (gn - <gn> - x_hat <gn x_hat>)."""
-    m1 = jnp.sum(gn, axis=1)[:, None] / g.width
-    m2 = jnp.sum(gn * x_hat, axis=1)[:, None] / g.width
+    ax = gn.ndim - 1
+    m1 = jnp.sum(gn, axis=ax)[..., None] / g.width
+    m2 = jnp.sum(gn * x_hat, axis=ax)[..., None] / g.width
     return (gn - m1 - x_hat * m2) * rstd * cols
 
 
@@ -171,56 +201,86 @@ def _gelu_prime(u):
     return 0.5 * (1.0 + th) + 0.5 * u * (1.0 - th * th) * _GELU_C * (1.0 + 3 * 0.044715 * u * u)
 
 
-def _head(h1, w, h, keys, g: Geometry):
-    """q, k, v [Tp, dp] and attention probabilities p [Tp, Tp] of head h (padded keys get p = 0)."""
-    q = _dot(h1, w.wq[h, :, :]) + _row(w.bq, h)
-    k = _dot(h1, w.wk[h, :, :]) + _row(w.bk, h)
-    v = _dot(h1, w.wv[h, :, :]) + _row(w.bv, h)
+def _head(hq, hkv, w, h, keys, g: Geometry):
+    """Head h: q [R, dp] of the query rows hq [R, Wp], k, v [Tp, dp] of every token's hkv [Tp, Wp], and the
+    attention probabilities p [R, Tp] (padded keys get p = 0)."""
+    q = _dot(hq, w.wq[h, :, :]) + _row(w.bq, h)
+    k = _dot(hkv, w.wk[h, :, :]) + _row(w.bk, h)
+    v = _dot(hkv, w.wv[h, :, :]) + _row(w.bv, h)
     s = jnp.where(keys, _dot(q, k, trans_b=True) * (1.0 / math.sqrt(g.d)), _NEG)
     e = jnp.exp(s - jnp.max(s, axis=1)[:, None])
     return q, k, v, e / jnp.sum(e, axis=1)[:, None]
 
 
-def _attention_half(x, mod, w, cols, keys, g: Geometry):
-    """x -> (x_hat1, rstd1, h1, x2 = x + g1 * attn(h1)): the first residual branch."""
-    x_hat1, rstd1 = _norm(x, cols, g)
-    h1 = x_hat1 * (1.0 + _row(mod, 1)) + _row(mod, 0)
-    a = jnp.zeros((g.tp, g.wp), jnp.float32)
+def _modulated_norm(x, mod, shift: int, cols, g: Geometry):
+    """adaLN: (x_hat, rstd, x_hat (1 + mod[shift + 1]) + mod[shift])."""
+    x_hat, rstd = _norm(x, cols, g)
+    return x_hat, rstd, x_hat * (1.0 + _row(mod, shift + 1)) + _row(mod, shift)
+
+
+def _attention_half(x, xr, mod, w, cols, keys, g: Geometry):
+    """The first residual branch for this program's query rows xr [R, Wp] (x [Tp, Wp] is every token, for the
+    keys and values; xr is x when the program holds the whole sample):
+    (x_hat1, rstd1, h1 of the rows, hkv = h1 of every token, x2 = xr + g1 * attn(h1))."""
+    x_hat1, rstd1, h1 = _modulated_norm(xr, mod, 0, cols, g)
+    hkv = h1 if xr is x else _modulated_norm(x, mod, 0, cols, g)[2]
+    a = jnp.zeros((g.r, g.wp), jnp.float32)
     for h in range(g.heads):
-        _, _, v, p = _head(h1, w, h, keys, g)
+        _, _, v, p = _head(h1, hkv, w, h, keys, g)
         a += _dot(_dot(p, v), w.wo[h, :, :])
     a += w.bo[...][None, :]
-    return x_hat1, rstd1, h1, x + _row(mod, 2) * a
+    return x_hat1, rstd1, h1, hkv, xr + _row(mod, 2) * a
 
 
-def _mlp_input(x2, mod, cols, g: Geometry):
-    x_hat2, rstd2 = _norm(x2, cols, g)
-    return x_hat2, rstd2, x_hat2 * (1.0 + _row(mod, 4)) + _row(mod, 3)
+def _streams(x_ref, xr_ref, g: Geometry):
+    """(every token [Tp, Wp], this program's query rows [R, Wp]), padded rows zeroed."""
+    x = _real_rows(x_ref[...], 0, g)
+    if xr_ref is None:
+        return x, x
+    return x, _real_rows(xr_ref[...], pl.program_id(1) * g.r, g)
 
 
-def _forward_kernel(x_ref, mod_ref, *refs, g: Geometry):
+def _forward_kernel(*refs, g: Geometry):
+    if g.split:
+        x_ref, xr_ref, mod_ref, *refs = refs
+    else:
+        (x_ref, mod_ref, *refs), xr_ref = refs, None
     *wrefs, y_ref = refs
     w = BlockWeights(*wrefs)
     cols, keys = _masks(g)
-    _, _, _, x2 = _attention_half(x_ref[...], mod_ref, w, cols, keys, g)
-    _, _, h2 = _mlp_input(x2, mod_ref, cols, g)
-    m = jnp.zeros((g.tp, g.wp), jnp.float32)
+    x, xr = _streams(x_ref, xr_ref, g)
+    *_, x2 = _attention_half(x, xr, mod_ref, w, cols, keys, g)
+    _, _, h2 = _modulated_norm(x2, mod_ref, 3, cols, g)
+    m = jnp.zeros((g.r, g.wp), jnp.float32)
     for j in range(g.n_chunks):
         m += _dot(_gelu(_dot(h2, w.w1[j, :, :]) + _row(w.b1, j)), w.w2[j, :, :])
     y_ref[...] = x2 + _row(mod_ref, 5) * (m + w.b2[...][None, :])
 
 
-def _pullback_kernel(x_ref, gy_ref, mod_ref, *refs, g: Geometry):
-    """gx = (dy/dx)^T gy for one sample, the forward pass recomputed on the way."""
-    *wrefs, gx_ref = refs
+def _pullback_kernel(*refs, g: Geometry):
+    """gx = (dy/dx)^T gy for this program's rows, the forward pass recomputed on the way.
+
+    A whole sample per program: writes gx. Row tiles (g.split): the keys and values of every token depend on
+    every row tile's queries, so the program writes its rows' gx2 (the cotangent of x2 pulled through the MLP
+    branch plus gy), gh1 (of h1 through the queries) and its share of every token's gh1 through the keys and
+    values [Tp, Wp]; `_rows_epilogue` sums the shares and pulls gh1 through the first layer norm.
+    """
+    if g.split:
+        x_ref, xr_ref, gy_ref, mod_ref, *refs = refs
+        *wrefs, gx2_ref, gh1_ref, gkv_ref = refs
+        first = pl.program_id(1) * g.r
+    else:
+        (x_ref, gy_ref, mod_ref, *refs), xr_ref, first = refs, None, 0
+        *wrefs, gx_ref = refs
     w = BlockWeights(*wrefs)
     cols, keys = _masks(g)
-    x_hat1, rstd1, h1, x2 = _attention_half(x_ref[...], mod_ref, w, cols, keys, g)
-    x_hat2, rstd2, h2 = _mlp_input(x2, mod_ref, cols, g)
-    gy = gy_ref[...]
+    x, xr = _streams(x_ref, xr_ref, g)
+    x_hat1, rstd1, h1, hkv, x2 = _attention_half(x, xr, mod_ref, w, cols, keys, g)
+    x_hat2, rstd2, h2 = _modulated_norm(x2, mod_ref, 3, cols, g)
+    gy = _real_rows(gy_ref[...], first, g)  # a padded row's output is discarded: its cotangent is 0
     # y = x2 + g2 * mlp(h2): through the MLP, chunk by chunk.
     gm = gy * _row(mod_ref, 5)
-    gh2 = jnp.zeros((g.tp, g.wp), jnp.float32)
+    gh2 = jnp.zeros((g.r, g.wp), jnp.float32)
     for j in range(g.n_chunks):
         u = _dot(h2, w.w1[j, :, :]) + _row(w.b1, j)
         gu = _dot(gm, w.w2[j, :, :], trans_b=True) * _gelu_prime(u)
@@ -228,18 +288,36 @@ def _pullback_kernel(x_ref, gy_ref, mod_ref, *refs, g: Geometry):
     gx2 = gy + _norm_pullback(gh2 * (1.0 + _row(mod_ref, 4)), x_hat2, rstd2, cols, g)
     # x2 = x + g1 * attn(h1): through the attention, head by head.
     ga = gx2 * _row(mod_ref, 2)
-    gh1 = jnp.zeros((g.tp, g.wp), jnp.float32)
+    gh1 = jnp.zeros((g.r, g.wp), jnp.float32)
+    gkv = jnp.zeros((g.tp, g.wp), jnp.float32)  # every token's gh1 through keys and values (row tiles only)
     for h in range(g.heads):
-        q, k, v, p = _head(h1, w, h, keys, g)
-        go = _dot(ga, w.wo[h, :, :], trans_b=True)  # [Tp, dp]
-        gp = _dot(go, v, trans_b=True)  # [Tp, Tp]
-        gv = _dot(p, go, trans_a=True)
+        q, k, v, p = _head(h1, hkv, w, h, keys, g)
+        go = _dot(ga, w.wo[h, :, :], trans_b=True)  # [R, dp]
+        gp = _dot(go, v, trans_b=True)  # [R, Tp]
+        gv = _dot(p, go, trans_a=True)  # [Tp, dp]
         gs = p * (gp - jnp.sum(gp * p, axis=1)[:, None]) * (1.0 / math.sqrt(g.d))  # softmax pullback
         gq = _dot(gs, k)
         gk = _dot(gs, q, trans_a=True)
-        gh1 += (_dot(gq, w.wq[h, :, :], trans_b=True) + _dot(gk, w.wk[h, :, :], trans_b=True)
-                + _dot(gv, w.wv[h, :, :], trans_b=True))
-    gx_ref[...] = gx2 + _norm_pullback(gh1 * (1.0 + _row(mod_ref, 1)), x_hat1, rstd1, cols, g)
+        through_kv = _dot(gk, w.wk[h, :, :], trans_b=True) + _dot(gv, w.wv[h, :, :], trans_b=True)
+        gh1 += _dot(gq, w.wq[h, :, :], trans_b=True)
+        if g.split:
+            gkv += through_kv
+        else:
+            gh1 += through_kv
+    if g.split:
+        gx2_ref[...], gh1_ref[...], gkv_ref[...] = gx2, gh1, gkv
+    else:
+        gx_ref[...] = gx2 + _norm_pullback(gh1 * (1.0 + _row(mod_ref, 1)), x_hat1, rstd1, cols, g)
+
+
+def _rows_epilogue(g: Geometry, x, mod, gx2, gh1, gkv):
+    """Row tiles: gx = gx2 + (first layer norm)^T ((gh1 + sum of the tiles' gkv) (1 + scale1)), in XLA (one
+    fusion). x, gx2, gh1 [B, Tp, Wp] (rows past the last tile unwritten), gkv [B, tiles, Tp, Wp]."""
+    cols, _ = _masks(g)
+    real = (jnp.arange(g.tp) < g.n)[None, :, None]
+    x_hat1, rstd1 = _norm(jnp.where(real, x, 0.0), cols, g)
+    gh = (gh1 + jnp.sum(gkv, axis=1)) * (1.0 + mod[:, 1:2, :])
+    return jnp.where(real, gx2 + _norm_pullback(gh, x_hat1, rstd1, cols, g), 0.0)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -249,32 +327,41 @@ def _on_gpu() -> bool:
     return jax.default_backend() == "gpu"
 
 
-def _call(kernel, g: Geometry, streams, mod, w: BlockWeights):
-    """Run `kernel` over a grid of one program per sample; `streams` are [B, Tp, Wp] arrays."""
-    b = streams[0].shape[0]
-    tile = pl.BlockSpec((None, g.tp, g.wp), lambda i: (i, 0, 0))
-    whole = [pl.BlockSpec(a.shape, lambda i, nd=a.ndim: (0,) * nd) for a in w]
+def _call(kernel, g: Geometry, x, rows, mod, w: BlockWeights, outs):
+    """Run `kernel` over a grid of (sample, row tile): x [B, Tp, Wp] whole per program (when row tiles
+    split the sample it also comes first as the rows of the program's tile), then the row-tiled `rows`
+    arrays; `outs` names each output "rows" ([B, Tp, Wp] by row tile) or "tiles" ([B, tiles, Tp, Wp])."""
+    b = x.shape[0]
+    whole_x = pl.BlockSpec((None, g.tp, g.wp), lambda i, t: (i, 0, 0))
+    tile = pl.BlockSpec((None, g.r, g.wp), lambda i, t: (i, t, 0))
+    per_tile = pl.BlockSpec((None, None, g.tp, g.wp), lambda i, t: (i, t, 0, 0))
+    whole = [pl.BlockSpec(a.shape, lambda i, t, nd=a.ndim: (0,) * nd) for a in w]
+    streams = (x, x, *rows) if g.split else (x, *rows)
+    specs = [whole_x] + [tile] * (len(streams) - 1)
+    shapes = {"rows": (b, g.tp, g.wp), "tiles": (b, g.tiles, g.tp, g.wp)}
     on_gpu = _on_gpu()
-    return pl.pallas_call(
+    out = pl.pallas_call(
         functools.partial(kernel, g=g),
-        out_shape=jax.ShapeDtypeStruct((b, g.tp, g.wp), jnp.float32),
-        grid=(b,),
-        in_specs=[tile] * len(streams) + [pl.BlockSpec((None, 8, g.wp), lambda i: (i, 0, 0))] + whole,
-        out_specs=tile,
+        out_shape=tuple(jax.ShapeDtypeStruct(shapes[o], jnp.float32) for o in outs),
+        grid=(b, g.tiles),
+        in_specs=specs + [pl.BlockSpec((None, 8, g.wp), lambda i, t: (i, 0, 0))] + whole,
+        out_specs=tuple(tile if o == "rows" else per_tile for o in outs),
         interpret=not on_gpu,
         compiler_params=plt.CompilerParams(num_warps=g.num_warps, num_stages=1) if on_gpu else None,
         name=kernel.__name__.strip("_"),
     )(*streams, mod, *w)
+    return out if len(outs) > 1 else out[0]
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def block(g: Geometry, x: jax.Array, mod: jax.Array, w: BlockWeights) -> jax.Array:
-    """One fused DiT block: x [B, Tp, Wp] (padded columns zero; padded rows are masked as keys, so any
-    value there is ignored), mod [B, 8, Wp] -> [B, Tp, Wp].
+    """One fused DiT block: x [B, Tp, Wp] (padded columns zero; padded rows are read as zeros, so any value
+    there is ignored), mod [B, 8, Wp] -> [B, Tp, Wp].
 
     `mod` rows 0-5 are the block's adaLN (shift1, scale1, gate1, shift2, scale2, gate2), padded with zeros.
+    With row tiles (`g.rows`) the output's rows past the last tile that holds a real token are not written.
     """
-    return _call(_forward_kernel, g, (x,), mod, w)
+    return _call(_forward_kernel, g, x, (), mod, w, ("rows",))
 
 
 def _block_fwd(g, x, mod, w):
@@ -283,14 +370,17 @@ def _block_fwd(g, x, mod, w):
                          "for inference); got a derivative with respect to the modulation or the weights. "
                          "Train with the unfused model.")
     w = BlockWeights(*(leaf.value for leaf in w))
-    return _call(_forward_kernel, g, (x.value,), mod.value, w), (x.value, mod.value, w)
+    return _call(_forward_kernel, g, x.value, (), mod.value, w, ("rows",)), (x.value, mod.value, w)
 
 
 def _block_bwd(g, res, gy):
     x, mod, w = res
     if isinstance(gy, jax.custom_derivatives.SymbolicZero):
         return jnp.zeros_like(x), None, None
-    return _call(_pullback_kernel, g, (x, gy), mod, w), None, None
+    if not g.split:
+        return _call(_pullback_kernel, g, x, (gy,), mod, w, ("rows",)), None, None
+    parts = _call(_pullback_kernel, g, x, (gy,), mod, w, ("rows", "rows", "tiles"))
+    return _rows_epilogue(g, x, mod, *parts), None, None
 
 
 block.defvjp(_block_fwd, _block_bwd, symbolic_zeros=True)
@@ -306,14 +396,20 @@ class Packed:
     blocks: tuple  # of BlockWeights
 
 
-def pack(backbone, num_warps: int = 4) -> Packed:
-    """A `models.layers.Backbone`'s blocks in the kernels' layout."""
+def pack(backbone, num_warps: int = 4, rows: int = 0) -> Packed:
+    """A `models.layers.Backbone`'s blocks in the kernels' layout.
+
+    `num_warps`: Triton warps per program. `rows`: 0 runs one program per sample; a power of two R >= 16
+    splits each sample into row tiles of R query rows, one program each (every program recomputes the keys
+    and values of all tokens): more programs to spread a small batch over the GPU's multiprocessors, and
+    ceil(n / R) R rows of queries and MLP instead of the power of two above n.
+    """
     if num_warps not in (1, 2, 4, 8, 16):
         raise ValueError(f"num_warps must be a power of two in [1, 16]; got {num_warps}")
     blk = backbone.blocks[0]
     width = blk.qkv.kernel.shape[0]
     g = Geometry(n=backbone.pos.shape[0], width=width, heads=blk.heads, hidden=blk.fc1.kernel.shape[1],
-                 eps=float(blk.norm1.epsilon), num_warps=num_warps)
+                 eps=float(blk.norm1.epsilon), num_warps=num_warps, rows=rows)
     return Packed(g, tuple(pack_block(b, g) for b in backbone.blocks))
 
 
@@ -329,7 +425,7 @@ def run_blocks(packed: Packed, x: jax.Array, mods) -> jax.Array:
     return xp[:, :g.n, :g.width].reshape(*lead, g.n, g.width)
 
 
-def enable(model, num_warps: int = 4) -> None:
+def enable(model, num_warps: int = 4, rows: int = 0) -> None:
     """Switch every backbone of a merged model to the fused kernels (call outside the solver scan).
 
     The padded weights are computed here, once; a later `nnx.split` of the model is not supported.
@@ -337,4 +433,4 @@ def enable(model, num_warps: int = 4) -> None:
     from models import wam
 
     for bb in wam.backbones(model):
-        bb.fused = pack(bb, num_warps)
+        bb.fused = pack(bb, num_warps, rows)

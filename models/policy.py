@@ -30,22 +30,29 @@ def _task(norm: Normalizer, cond: Condition, condition_map: str) -> jax.Array:
     return norm.c(cmap.apply(condition_map, cond.task, z_t))
 
 
-KERNELS = ("xla", "pallas")
+# "xla": the model as written. "pallas": each transformer block one fused kernel (one program per sample)
+# and its token pullback another (`models.fused`; inference only, float32). "pallas_rowsR": the same with
+# each sample split into row tiles of R query rows, one program each (more programs for a small batch).
+KERNELS = ("xla", "pallas", "pallas_rows16", "pallas_rows32")
+
+
+def use_kernels(model, kernels: str) -> None:
+    """Switch a merged model to `kernels` (one of KERNELS); "xla" leaves it as it is."""
+    if kernels not in KERNELS:
+        raise ValueError(f"kernels must be one of {KERNELS}; got {kernels!r}")
+    if kernels != "xla":
+        from models import fused  # Pallas loads only where asked for
+
+        fused.enable(model, rows=int(kernels.removeprefix("pallas").removeprefix("_rows") or 0))
 
 
 def policy(graphdef, params: nnx.State, norm: Normalizer, kernels: str = "xla"):
     """A JointPolicy or StagewisePolicy for a joint or stage-wise checkpoint.
 
-    `kernels`: "xla" (the model as written) or "pallas": each transformer block one fused kernel and
-    its token pullback another (`models.fused`; inference only, float32), fewer launches at small batch.
+    `kernels`: one of KERNELS; the fused ones launch fewer kernels at small batch.
     """
-    if kernels not in KERNELS:
-        raise ValueError(f"kernels must be one of {KERNELS}; got {kernels!r}")
     model = nnx.merge(graphdef, params)
-    if kernels == "pallas":
-        from models import fused
-
-        fused.enable(model)
+    use_kernels(model, kernels)
     cfg = model.cfg
     decode = norm.a_inv
     if cfg.arch == "joint":

@@ -214,3 +214,94 @@ def test_guided_field_runs_two_kernels_per_block():
 
     walk(jax.make_jaxpr(guided)(params).jaxpr)
     assert sorted(names) == sorted(["forward_kernel"] * cfg.depth + ["pullback_kernel"] * cfg.depth), names
+
+
+# Row tiles (Geometry.rows): 34 tokens as the shipped joint models have, padded to 64; tiles of 16 rows make
+# 3 programs per sample, so rows 48-63 of every output are never written.
+N_SPLIT = 34
+
+
+@pytest.fixture(scope="module")
+def split_case():
+    blk = layers.DiTBlock(WIDTH, HEADS, 4.0, rngs=nnx.Rngs(6))
+    graphdef, params = nnx.split(blk, nnx.Param)
+    blk = nnx.merge(graphdef, _random(params, 7, 0.15))
+    k = jax.random.split(jax.random.PRNGKey(8), 3)
+    x = jax.random.normal(k[0], (2, N_SPLIT, WIDTH))
+    mod = 0.5 * jax.random.normal(k[1], (2, 6 * WIDTH))
+    gy = jax.random.normal(k[2], (2, N_SPLIT, WIDTH))
+    return blk, x, mod, gy
+
+
+def _split_geometry(blk, rows):
+    return fused.Geometry(N_SPLIT, WIDTH, HEADS, blk.fc1.kernel.shape[1], float(blk.norm1.epsilon), rows=rows)
+
+
+def test_row_tiles_are_validated_and_cover_the_real_tokens():
+    for rows, tiles in ((0, 1), (16, 3), (32, 2)):
+        g = fused.Geometry(N_SPLIT, WIDTH, HEADS, 160, 1e-6, rows=rows)
+        assert (g.r, g.tiles) == ((64 if rows == 0 else rows), tiles)
+    for bad in (8, 24, 64, 128):
+        with pytest.raises(ValueError, match=r"rows must be 0 .* power of two in \[16, 32\] for 34 tokens"):
+            fused.Geometry(N_SPLIT, WIDTH, HEADS, 160, 1e-6, rows=bad)
+    with pytest.raises(ValueError, match=r"rows must be 0"):  # 10 tokens pad to 16: no tile smaller than that
+        fused.Geometry(N, WIDTH, HEADS, 160, 1e-6, rows=16)
+
+
+@pytest.mark.parametrize("rows", [16, 32])
+def test_row_tiles_match_the_unfused_block(split_case, rows):
+    """Forward and pullback of the row-tiled kernels (the keys' cotangent summed over tiles) equal XLA's block."""
+    blk, x, mod, gy = split_case
+    y_ref, vjp_ref = jax.vjp(lambda x: blk(x, None, mod), x)
+    gx_ref = vjp_ref(gy)[0]
+    g = _split_geometry(blk, rows)
+    packed = fused.Packed(g, (fused.pack_block(blk, g),))
+    y, vjp = jax.vjp(lambda x: fused.run_blocks(packed, x, [mod]), x)
+    gx = vjp(gy)[0]
+    scale_y, scale_g = float(jnp.max(jnp.abs(y_ref))), float(jnp.max(jnp.abs(gx_ref)))
+    assert scale_g > 1.0
+    np.testing.assert_allclose(y, y_ref, atol=2e-6 * scale_y, rtol=0)
+    np.testing.assert_allclose(gx, gx_ref, atol=2e-6 * scale_g, rtol=0)
+    # Every tile's keys reach every query: the cotangent of the first token moves when only the last
+    # token's output is pulled back (they sit in different tiles).
+    last = jnp.zeros_like(gy).at[:, -1].set(gy[:, -1])
+    assert float(jnp.min(jnp.max(jnp.abs(vjp(last)[0][:, 0]), axis=-1))) > 1e-3
+
+
+@pytest.mark.parametrize("rows", [0, 16])
+def test_padded_rows_may_hold_anything(split_case, rows):
+    """NaN in every padded row of the input and of the cotangent changes no real row: the kernels read padded
+    rows as zeros (with row tiles, rows past the last tile are never written, so they can hold anything)."""
+    blk, x, mod, gy = split_case
+    g = _split_geometry(blk, rows)
+    w = fused.pack_block(blk, g)
+    pad = ((0, 0), (0, g.tp - N_SPLIT), (0, g.wp - WIDTH))
+    xp, gp = jnp.pad(x, pad), jnp.pad(gy, pad)
+    mp = jnp.pad(mod.reshape(2, 6, WIDTH), ((0, 0), (0, 2), (0, g.wp - WIDTH)))
+    nan = lambda a: a.at[:, N_SPLIT:, :WIDTH].set(jnp.nan)  # noqa: E731
+    f = lambda z: fused.block(g, z, mp, w)  # noqa: E731
+    (y0, v0), (y1, v1) = jax.vjp(f, xp), jax.vjp(f, nan(xp))
+    assert bool(jnp.array_equal(y0[:, :N_SPLIT], y1[:, :N_SPLIT]))
+    g0, g1 = v0(gp)[0], v1(nan(gp))[0]
+    assert bool(jnp.array_equal(g0[:, :N_SPLIT], g1[:, :N_SPLIT])) and bool(jnp.all(jnp.isfinite(g1[:, :N_SPLIT])))
+    assert float(jnp.max(jnp.abs(g1[:, N_SPLIT:]))) == 0.0  # the cotangent of a discarded row is 0
+
+
+def test_row_tiled_kernels_lower_to_triton(split_case, monkeypatch):
+    """The row-tiled forward and pullback (three outputs) lower to Triton IR for CUDA; the tiles' sum stays in XLA."""
+    from jax import export
+
+    blk, x, mod, gy = split_case
+    monkeypatch.setattr(fused, "_on_gpu", lambda: True)
+    g = _split_geometry(blk, 16)
+    packed = fused.Packed(g, (fused.pack_block(blk, g),))
+
+    def f(x, gy):
+        y, vjp = jax.vjp(lambda x: fused.run_blocks(packed, x, [mod]), x)
+        return y, vjp(gy)[0]
+
+    exp = export.export(jax.jit(f), platforms=["cuda"],
+                        disabled_checks=[export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(x, gy)
+    text = exp.mlir_module()
+    assert text.count("__gpu$xla.gpu.triton") == 2
+    assert 'name = "forward_kernel"' in text and 'name = "pullback_kernel"' in text

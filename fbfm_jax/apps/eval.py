@@ -45,7 +45,7 @@ class RunFlags:
     clock: str = "lockstep"  # lockstep | uniform
     native_every: int = 1  # evaluate the model every n-th solver step (Jacobian reuse in between)
     dtype: str = "float32"  # model compute: float32 | bfloat16 (guidance scalars stay float32)
-    kernels: str = "xla"  # transformer blocks: xla | pallas (one fused kernel per block, float32; models.fused)
+    kernels: str = "xla"  # transformer blocks: xla | pallas | pallas_rows16 | pallas_rows32 (fused, float32; models.fused)
     seed: int = 0
     name: str = "eval"
     out: str = "results"
@@ -66,9 +66,11 @@ class RunFlags:
         env_overrides(self.disturb)
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dtype must be float32 or bfloat16; got {self.dtype!r}")
-        if self.kernels not in ("xla", "pallas") or (self.kernels == "pallas" and self.dtype != "float32"):
-            raise ValueError(f"kernels must be xla or pallas (pallas with dtype float32); got {self.kernels!r} "
-                             f"with dtype {self.dtype!r}")
+        from models.policy import KERNELS
+
+        if self.kernels not in KERNELS or (self.kernels != "xla" and self.dtype != "float32"):
+            raise ValueError(f"kernels must be one of {'|'.join(KERNELS)} (pallas ones with dtype float32); "
+                             f"got {self.kernels!r} with dtype {self.dtype!r}")
 
     @property
     def s(self) -> int:

@@ -30,7 +30,7 @@ class Cell(NamedTuple):
     env_fns: rollout.EnvFns
     ckpt: Any  # models.checkpoint.Checkpoint
     spec: rollout.RolloutSpec
-    kernels: str = "xla"  # the model's blocks: "xla" or "pallas" (models.fused), see models.policy.policy
+    kernels: str = "xla"  # the model's blocks: one of models.policy.KERNELS (xla or fused Pallas kernels)
 
 
 def checkpoint_path(directory: str | pathlib.Path, task: str, arch: str) -> pathlib.Path:
@@ -59,7 +59,7 @@ def load_cell(task: str, arch: str, *, checkpoints: str | pathlib.Path = DEFAULT
       checkpoints: directory holding `<task>_<arch>.ckpt`.
       env_overrides: task config overrides (e.g. disturbance settings).
       dtype: model compute dtype ("float32" or "bfloat16"; parameters stay float32).
-      kernels: "xla" or "pallas" (fused transformer blocks, float32 only); checked where the program is
+      kernels: one of models.policy.KERNELS (fused transformer blocks float32 only); checked where the program is
         traced, by `models.policy.policy` and `models.fused.pack_block`.
       spec_overrides: RolloutSpec fields (num_steps, solver, clock, min_execution, ...).
     """
