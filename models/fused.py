@@ -10,6 +10,12 @@ tokens, MLP, gated residuals) and its pullback with respect to the token
 stream one more, which recomputes the forward pass in registers instead of
 saving activations.
 
+One program per sample leaves most of the GPU idle at batch 1. Row tiles
+(`pack(..., rows=R)`, `kernels="pallas_rows16"` in `models.policy`) split a
+sample into ceil(n / R) programs of R query rows each; every program
+recomputes the keys and values of all tokens, and the pullback writes each
+tile's share of their cotangent for XLA to sum (one small fusion per block).
+
 The kernels are written for Pallas' Triton backend (GPU); on other backends
 they run in Pallas' interpreter, which is how the tests check them on the
 CPU. Triton wants power-of-two tiles, so `pack` pads once, outside any solver
