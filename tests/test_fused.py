@@ -96,24 +96,25 @@ def test_padded_rows_and_columns_do_not_leak(block_case):
     assert float(jnp.max(jnp.abs(yp[:, :, WIDTH:]))) == 0.0
 
 
-def _tiny_joint():
-    cfg = WAMConfig(arch="joint", d_z=4, d_a=2, d_c=2, horizon=8, state_stride=4, n_hist=2, width=WIDTH,
+def _tiny_joint(horizon=8):
+    cfg = WAMConfig(arch="joint", d_z=4, d_a=2, d_c=2, horizon=horizon, state_stride=4, n_hist=2, width=WIDTH,
                     depth=2, heads=HEADS)
     graphdef, params = nnx.split(wam.build(cfg), nnx.Param)
     return cfg, graphdef, _random(params, 3, 0.15)
 
 
-def test_guided_velocity_of_the_fused_policy_matches_the_unfused_one():
+@pytest.mark.parametrize("kernels, horizon", [("pallas", 8), ("pallas_rows16", 16)])  # 13 / 23 tokens
+def test_guided_velocity_of_the_fused_policy_matches_the_unfused_one(kernels, horizon):
     """eq. fbfm-guided-field through the joint model: fused and XLA blocks give the same v and X_hat^1."""
-    cfg, graphdef, params = _tiny_joint()
+    cfg, graphdef, params = _tiny_joint(horizon)
     k = jax.random.split(jax.random.PRNGKey(4), 4)
     x = JointChunk(jax.random.normal(k[0], (3, cfg.n_slots, cfg.d_z)), jax.random.normal(k[1], (3, cfg.horizon, cfg.d_a)))
     cond = Condition(jax.random.normal(k[2], (3, cfg.n_hist, cfg.d_z)), jax.random.normal(k[3], (3, cfg.d_c)))
     z, a, c = jnp.zeros(cfg.d_z), jnp.zeros(cfg.d_a), jnp.zeros(cfg.d_c)
     norm = Normalizer(z - 1, z + 1, a - 1, a + 1, c - 1, c + 1)
     target = JointChunk(jnp.ones_like(x.z), jnp.zeros_like(x.a))
-    weight = masks.joint_weights(jnp.array([1.0, 0.0]), masks.prefix_weights(3, 3, cfg.horizon, "exp"),
-                                 cfg.d_z, cfg.d_a)
+    state_mask = jnp.array([1.0] + [0.0] * (cfg.n_slots - 1))  # the first slot observed
+    weight = masks.joint_weights(state_mask, masks.prefix_weights(3, 3, cfg.horizon, "exp"), cfg.d_z, cfg.d_a)
 
     @jax.jit
     def guided(params, kernels):
@@ -122,7 +123,7 @@ def test_guided_velocity_of_the_fused_policy_matches_the_unfused_one():
                                         target, weight, precond=JointChunk(0.5, 1.0), beta=10.0)
 
     ref = jax.jit(lambda p: guided.__wrapped__(p, "xla"))(params)
-    out = jax.jit(lambda p: guided.__wrapped__(p, "pallas"))(params)
+    out = jax.jit(lambda p: guided.__wrapped__(p, kernels))(params)
     for r, o in zip(jax.tree.leaves(ref), jax.tree.leaves(out)):
         scale = float(jnp.max(jnp.abs(r)))
         np.testing.assert_allclose(o, r, atol=1e-5 * max(scale, 1.0), rtol=0)
