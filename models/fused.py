@@ -408,14 +408,19 @@ def pack(backbone, num_warps: int = 4, rows: int = 0) -> Packed:
     `num_warps`: Triton warps per program. `rows`: 0 runs one program per sample; a power of two R >= 16
     splits each sample into row tiles of R query rows, one program each (every program recomputes the keys
     and values of all tokens): more programs to spread a small batch over the GPU's multiprocessors, and
-    ceil(n / R) R rows of queries and MLP instead of the power of two above n.
+    ceil(n / R) R rows of queries and MLP instead of the power of two above n. R is an upper bound: a
+    backbone whose padded tokens fit in one tile (the stage-wise models' 10-token state backbone at R = 16)
+    runs one program per sample.
     """
+    if rows and (rows < 16 or rows & (rows - 1)):
+        raise ValueError(f"rows must be 0 (a whole sample per program) or a power of two >= 16; got {rows}")
     if num_warps not in (1, 2, 4, 8, 16):
         raise ValueError(f"num_warps must be a power of two in [1, 16]; got {num_warps}")
     blk = backbone.blocks[0]
     width = blk.qkv.kernel.shape[0]
-    g = Geometry(n=backbone.pos.shape[0], width=width, heads=blk.heads, hidden=blk.fc1.kernel.shape[1],
-                 eps=float(blk.norm1.epsilon), num_warps=num_warps, rows=rows)
+    n = backbone.pos.shape[0]
+    g = Geometry(n=n, width=width, heads=blk.heads, hidden=blk.fc1.kernel.shape[1], eps=float(blk.norm1.epsilon),
+                 num_warps=num_warps, rows=rows if rows < _pow2(n) else 0)
     return Packed(g, tuple(pack_block(b, g) for b in backbone.blocks))
 
 

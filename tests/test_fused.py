@@ -247,6 +247,13 @@ def test_row_tiles_are_validated_and_cover_the_real_tokens():
             fused.Geometry(N_SPLIT, WIDTH, HEADS, 160, 1e-6, rows=bad)
     with pytest.raises(ValueError, match=r"rows must be 0"):  # 10 tokens pad to 16: no tile smaller than that
         fused.Geometry(N, WIDTH, HEADS, 160, 1e-6, rows=16)
+    # pack() reads rows as an upper bound: a backbone whose tokens fit one tile (13 -> 16 here, as the
+    # stage-wise models' 10-token state backbone) runs a whole sample per program; 23 -> 32 splits in two.
+    for horizon, rows in ((8, 0), (16, 16)):
+        _, graphdef, params = _tiny_joint(horizon)
+        assert fused.pack(nnx.merge(graphdef, params).backbone, rows=16).geometry.rows == rows
+    with pytest.raises(ValueError, match=r"rows must be 0 \(a whole sample per program\) or a power of two >= 16"):
+        fused.pack(nnx.merge(graphdef, params).backbone, rows=24)
 
 
 @pytest.mark.parametrize("rows", [16, 32])
