@@ -162,7 +162,7 @@ def run(task: str, runs: int, repeats: int, unroll: bool, batch: int = 1, autodi
     graphdef, params, _, cfg, source = default_model(task, "joint")
     # The rolled scans and, with `unroll`, the fully unrolled ones of benchmarks.latency_breakdown.
     wanted = ({""} | ({"_unroll"} if unroll else set()) | ({"_autodiff"} if autodiff else set())
-              | ({"_pallas", "_pallas_rows16"} if pallas else set()))
+              | ({v[0] for v in VARIANTS if v[4] != "xla"} if pallas else set()))
     variants = [v for v in VARIANTS if v[0] in wanted]
     programs = scan_variant_programs(graphdef, params, cfg, batch, variants)
     if batch == 1:  # the chunk program (world in the scan) exists at batch 1 only: the latency target's setting

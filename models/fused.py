@@ -170,10 +170,10 @@ def _masks(g: Geometry):
 
 
 def _real_rows(x, first: int | jax.Array, g: Geometry):
-    """x [R, Wp] holding token rows first.. first+R-1, its padded rows (>= n) set to 0: whatever a padded row
-    holds (a row tile past the last real token is never written, so it may hold anything, NaN included)
+    """x [..., R, Wp] holding token rows first.. first+R-1, its padded rows (>= n) set to 0: whatever a padded
+    row holds (a row tile past the last real token is never written, so it may hold anything, NaN included)
     then reaches no real output, not even as 0 * NaN through the attention matmuls."""
-    row = first + jax.lax.broadcasted_iota(jnp.int32, (x.shape[0], 1), 0)
+    row = first + jax.lax.broadcasted_iota(jnp.int32, (x.shape[-2], 1), 0)
     return jnp.where(row < g.n, x, 0.0)
 
 
@@ -320,10 +320,9 @@ def _rows_epilogue(g: Geometry, x, mod, gx2, gh1, gkv):
     """Row tiles: gx = gx2 + (first layer norm)^T ((gh1 + sum of the tiles' gkv) (1 + scale1)), in XLA (one
     fusion). x, gx2, gh1 [B, Tp, Wp] (rows past the last tile unwritten), gkv [B, tiles, Tp, Wp]."""
     cols, _ = _masks(g)
-    real = (jnp.arange(g.tp) < g.n)[None, :, None]
-    x_hat1, rstd1 = _norm(jnp.where(real, x, 0.0), cols, g)
+    x_hat1, rstd1 = _norm(_real_rows(x, 0, g), cols, g)
     gh = (gh1 + jnp.sum(gkv, axis=1)) * (1.0 + mod[:, 1:2, :])
-    return jnp.where(real, gx2 + _norm_pullback(gh, x_hat1, rstd1, cols, g), 0.0)
+    return _real_rows(gx2 + _norm_pullback(gh, x_hat1, rstd1, cols, g), 0, g)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -33,7 +33,8 @@ def _task(norm: Normalizer, cond: Condition, condition_map: str) -> jax.Array:
 # "xla": the model as written. "pallas": each transformer block one fused kernel (one program per sample)
 # and its token pullback another (`models.fused`; inference only, float32). "pallas_rowsR": the same with
 # each sample split into row tiles of R query rows, one program each (more programs for a small batch).
-KERNELS = ("xla", "pallas", "pallas_rows16", "pallas_rows32")
+_FUSED_ROWS = {"pallas": 0, "pallas_rows16": 16, "pallas_rows32": 32}  # kernels -> models.fused.pack's rows
+KERNELS = ("xla", *_FUSED_ROWS)
 
 
 def use_kernels(model, kernels: str) -> None:
@@ -43,7 +44,7 @@ def use_kernels(model, kernels: str) -> None:
     if kernels != "xla":
         from models import fused  # Pallas loads only where asked for
 
-        fused.enable(model, rows=int(kernels.removeprefix("pallas").removeprefix("_rows") or 0))
+        fused.enable(model, rows=_FUSED_ROWS[kernels])
 
 
 def policy(graphdef, params: nnx.State, norm: Normalizer, kernels: str = "xla"):

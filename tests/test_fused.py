@@ -169,21 +169,25 @@ def test_bad_kernels_and_dtype_are_rejected():
         fused.enable(bf16)
 
 
-def test_kernels_lower_to_triton(block_case, monkeypatch):
-    """Both kernels (forward and pullback) lower to Triton IR for CUDA: tile shapes, dots, loads are legal."""
+def _cuda_module(blocks_fn, x, gy, monkeypatch) -> str:
+    """The StableHLO module of forward + pullback through `blocks_fn` as exported for CUDA (kernels for Triton)."""
     from jax import export
 
-    graphdef, params, x, mod, gy = block_case
     monkeypatch.setattr(fused, "_on_gpu", lambda: True)
 
-    def f(params, x, gy):
-        y, vjp = jax.vjp(_fused_fn(graphdef, params, mod), x)
+    def f(x, gy):
+        y, vjp = jax.vjp(blocks_fn, x)
         return y, vjp(gy)[0]
 
     exp = export.export(jax.jit(f), platforms=["cuda"],
-                        disabled_checks=[export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(
-        params, x, gy)
-    text = exp.mlir_module()
+                        disabled_checks=[export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(x, gy)
+    return exp.mlir_module()
+
+
+def test_kernels_lower_to_triton(block_case, monkeypatch):
+    """Both kernels (forward and pullback) lower to Triton IR for CUDA: tile shapes, dots, loads are legal."""
+    graphdef, params, x, mod, gy = block_case
+    text = _cuda_module(_fused_fn(graphdef, params, mod), x, gy, monkeypatch)
     assert text.count("__gpu$xla.gpu.triton") == 2
     assert 'name = "forward_kernel"' in text and 'name = "pullback_kernel"' in text
 
@@ -297,19 +301,9 @@ def test_padded_rows_may_hold_anything(split_case, rows):
 
 def test_row_tiled_kernels_lower_to_triton(split_case, monkeypatch):
     """The row-tiled forward and pullback (three outputs) lower to Triton IR for CUDA; the tiles' sum stays in XLA."""
-    from jax import export
-
     blk, x, mod, gy = split_case
-    monkeypatch.setattr(fused, "_on_gpu", lambda: True)
     g = _split_geometry(blk, 16)
     packed = fused.Packed(g, (fused.pack_block(blk, g),))
-
-    def f(x, gy):
-        y, vjp = jax.vjp(lambda x: fused.run_blocks(packed, x, [mod]), x)
-        return y, vjp(gy)[0]
-
-    exp = export.export(jax.jit(f), platforms=["cuda"],
-                        disabled_checks=[export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")])(x, gy)
-    text = exp.mlir_module()
+    text = _cuda_module(lambda x: fused.run_blocks(packed, x, [mod]), x, gy, monkeypatch)
     assert text.count("__gpu$xla.gpu.triton") == 2
     assert 'name = "forward_kernel"' in text and 'name = "pullback_kernel"' in text
