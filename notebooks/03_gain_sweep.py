@@ -44,8 +44,10 @@ assert kp["compiles"] == 1
 print(reporting.table(kp["rows"], ["value", "successes", "episodes", "success", "max_action_norm", "correction_z"]))
 
 # %%
+# Twice the episodes per value: three values then make the kp sweep's batch, so its compiled
+# program is reused (the preconditioner, like the gains, is a traced array).
 pz = sweep.run(sweep.SweepConfig(task="push", arch="joint", param="p_z", values=("1", "rms", "l1"),
-                                 episodes=EPISODES, name="notebook_pz", out=OUT, progress=False))
+                                 episodes=2 * EPISODES, name="notebook_pz", out=OUT, progress=False))
 print(reporting.table(pz["rows"], ["label", "value", "successes", "episodes", "success", "max_action_norm"]))
 
 # %%

@@ -5,6 +5,7 @@ tests check the protocol's invariants and the commands' behaviour, not numbers.
 """
 
 import dataclasses
+import pathlib
 import shutil
 
 import jax
@@ -32,9 +33,15 @@ def _cfg(ckpts, out, **kw):
     return ev.EvalConfig(**(base | kw))
 
 
-def test_eval_invariants(ckpts, tmp_path):
-    cfg = _cfg(ckpts, tmp_path)
-    record = ev.run(cfg)
+@pytest.fixture(scope="module")
+def push_eval(ckpts, tmp_path_factory):
+    """The default small evaluation (NONE, RTC, FBFM on push / joint), run once for the tests that read it."""
+    out = tmp_path_factory.mktemp("push_eval")
+    return _cfg(ckpts, out), ev.run(_cfg(ckpts, out))
+
+
+def test_eval_invariants(push_eval):
+    cfg, record = push_eval
     rows = {r["method"]: r for r in record["rows"]}
     # NONE: no correction at all. RTC: an action residual, which in a joint model also moves the
     # state coordinates through the reciprocal cross block J_AZ. FBFM: state and action residuals.
@@ -46,7 +53,7 @@ def test_eval_invariants(ckpts, tmp_path):
     assert all(r["promotion_mismatches"] == 0 and r["feedback_rejected"] == 0 for r in rows.values())
     assert "vs_rtc_p" in rows["fbfm"] and "vs_none_p" in rows["fbfm"]
     for suffix in (".json", ".csv", ".png"):
-        assert (tmp_path / f"eval{suffix}").is_file()
+        assert (pathlib.Path(cfg.out) / f"eval{suffix}").is_file()
 
 
 def test_paired_modes_start_from_identical_states(ckpts):
@@ -90,10 +97,10 @@ def test_eval_resumes_finished_chunks(ckpts, tmp_path, monkeypatch):
         ev.run(dataclasses.replace(cfg, checkpoints=str(moved)))
 
 
-def test_eval_with_fused_kernels_matches_xla(ckpts, tmp_path):
+def test_eval_with_fused_kernels_matches_xla(push_eval):
     """`--kernels pallas` (models.fused, Pallas' interpreter on the CPU) runs the same closed loop."""
-    cfg = _cfg(ckpts, tmp_path)  # test_eval_invariants' run: its program is compiled already
-    xla = ev.run(cfg)["rows"]
+    cfg, record = push_eval
+    xla = record["rows"]
     fused = ev.run(dataclasses.replace(cfg, kernels="pallas", name="fused"))["rows"]
     for a, b in zip(xla, fused):
         assert (a["arch"], a["method"], a["successes"]) == (b["arch"], b["method"], b["successes"])
