@@ -84,3 +84,10 @@ def write(path: pathlib.Path, record: dict, module: str | None = None) -> None:
     command = " ".join(["python -m " + (module or pathlib.Path(sys.argv[0]).stem)] + sys.argv[1:])
     reporting.write_json(path, {"provenance": provenance.record(command), **record})
     print(f"wrote {path}", flush=True)
+
+
+def saver(path: pathlib.Path, module: str):
+    """`save(record)` for a benchmark's rows as they are measured: the record is rewritten (atomically) with
+    `"partial": true` after each row, so a run stopped by its time limit keeps what it measured; the
+    benchmark's last `write` drops the flag."""
+    return lambda record: write(path, {**record, "partial": True}, module)

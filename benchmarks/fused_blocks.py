@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from benchmarks.common import compile_timed, default_model, timeit, write
+from benchmarks.common import compile_timed, default_model, saver, timeit, write
 from models import fused
 
 K = 10
@@ -44,13 +44,17 @@ def programs(block, packed):
     return {"unguided": unguided, "guided": guided}
 
 
-def run(task: str, batches, warps, repeats: int, row_tiles=(0,)) -> dict:
+def run(task: str, batches, warps, repeats: int, row_tiles=(0,), save=None) -> dict:
+    """The record; `save(record)`, if given, is called with the rows so far after each row."""
     graphdef, params, _, cfg, source = default_model(task, "joint")
     model = nnx.merge(graphdef, params)
     backbone = model.backbone
     block = backbone.blocks[0]
     n = backbone.pos.shape[0]
     rows = []
+    record = {"model": source, "block": {"tokens": n, "width": cfg.width, "heads": cfg.heads,
+                                         "hidden": int(cfg.width * cfg.mlp_ratio)},
+              "applications": K, "rows": rows, "device": jax.devices()[0].device_kind}
     for b in batches:
         x = jax.random.normal(jax.random.PRNGKey(0), (b, n, cfg.width))
         mod = 0.1 * jax.random.normal(jax.random.PRNGKey(1), (b, 6 * cfg.width))
@@ -76,9 +80,9 @@ def run(task: str, batches, warps, repeats: int, row_tiles=(0,)) -> dict:
                     row["max_abs_change"] = float(jnp.max(jnp.abs(out - ref[name])))
                 rows.append(row)
                 print(row, flush=True)
-    return {"model": source, "block": {"tokens": n, "width": cfg.width, "heads": cfg.heads,
-                                       "hidden": int(cfg.width * cfg.mlp_ratio)},
-            "applications": K, "rows": rows, "device": jax.devices()[0].device_kind}
+                if save is not None:
+                    save(record)
+    return record
 
 
 def main(argv=None) -> None:
@@ -93,9 +97,10 @@ def main(argv=None) -> None:
     a = p.parse_args(argv)
     if a.repeats < 1:
         p.error(f"--repeats must be >= 1, got {a.repeats}")
-    write(pathlib.Path(a.out), run(a.task, [int(b) for b in a.batches.split(",")],
-                                   [int(w) for w in a.warps.split(",")], a.repeats,
-                                   [int(r) for r in a.rows.split(",")]), "benchmarks.fused_blocks")
+    out = pathlib.Path(a.out)
+    write(out, run(a.task, [int(b) for b in a.batches.split(",")], [int(w) for w in a.warps.split(",")],
+                   a.repeats, [int(r) for r in a.rows.split(",")], saver(out, "benchmarks.fused_blocks")),
+          "benchmarks.fused_blocks")
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from benchmarks.common import compile_timed, default_model, peak_memory, timeit, write
+from benchmarks.common import compile_timed, default_model, peak_memory, saver, timeit, write
 from fbfm_jax import clock, feedback, guidance, masks, rollout, samplers, solvers
 from fbfm_jax.masks import JointChunk
 from models import wam
@@ -104,8 +104,9 @@ def scan_programs(graphdef, cfg, target, weight, precond, unroll: int = 1, fused
     return unguided, guided
 
 
-def overhead(graphdef, params, cfg, batches, repeats, kernels: str = "xla") -> list[dict]:
-    rows = []
+def overhead(graphdef, params, cfg, batches, repeats, kernels: str = "xla", rows=None, save=None) -> list[dict]:
+    """Guided / unguided per batch, appended to `rows` (a new list if None); `save()` after each batch."""
+    rows = [] if rows is None else rows
     for b in batches:
         x, cond, target = _inputs(cfg, b, jax.random.PRNGKey(b))
         unguided, guided = scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(0.5, 1.0),
@@ -117,6 +118,8 @@ def overhead(graphdef, params, cfg, batches, repeats, kernels: str = "xla") -> l
                      "guided_ms_per_eval": 1e3 * tg["median_s"] / K, "ratio": tg["median_s"] / tu["median_s"],
                      "compile_s": cu + cg})
         print(rows[-1], flush=True)
+        if save is not None:
+            save()
     return rows
 
 
@@ -295,24 +298,24 @@ def main(argv=None) -> None:
     batches = [int(b) for b in a.batches.split(",")]
     record = {"task": a.task, "K": K, "kernels": a.kernels, "overhead": [], "latency": [], "precision": []}
     out = pathlib.Path(a.out)
+    save = saver(out, "benchmarks.guidance")  # after every section and batch: a time limit keeps what was measured
     for arch in a.archs.split(","):
         graphdef, params, _, cfg, source = default_model(a.task, arch)
         record[f"{arch}_model"] = {"source": source, "config": cfg.to_dict()}
-        # Written after every section: a time limit keeps what was measured.
         if "latency" in sections:
             for n in (1, 2):  # every solver step evaluates the model / every second one (Jacobian reuse)
                 record["latency"].append(latency(graphdef, params, cfg, a.repeats, native_every=n, kernels=a.kernels))
-            write(out, record, "benchmarks.guidance")
+            save(record)
         if "overhead" in sections:
-            record["overhead"] += overhead(graphdef, params, cfg, batches, a.repeats, a.kernels)
-            write(out, record, "benchmarks.guidance")
+            overhead(graphdef, params, cfg, batches, a.repeats, a.kernels, record["overhead"], lambda: save(record))
         if arch == "joint" and "reference" in sections:
             record["reference"] = reference_vs_ours(graphdef, params, cfg, a.reference_batch, a.repeats)
-            write(out, record, "benchmarks.guidance")
+            save(record)
         if "precision" in sections:
             record["precision"].append(precision(a.task, arch, max(batches), a.repeats))
-        record["peak_memory_bytes"] = peak_memory()
-        write(out, record, "benchmarks.guidance")
+            save(record)
+    record["peak_memory_bytes"] = peak_memory()
+    write(out, record, "benchmarks.guidance")
 
 
 if __name__ == "__main__":

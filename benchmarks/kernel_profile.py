@@ -40,7 +40,7 @@ import tempfile
 
 import jax
 
-from benchmarks.common import compile_timed, default_model, timeit, write
+from benchmarks.common import compile_timed, default_model, saver, timeit, write
 from benchmarks.guidance import K, chunk_program
 from benchmarks.latency_breakdown import VARIANTS, scan_variant_programs
 
@@ -156,7 +156,8 @@ def profile(fn, args, runs: int) -> dict:
 
 
 def run(task: str, runs: int, repeats: int, unroll: bool, batch: int = 1, autodiff: bool = False,
-        pallas: bool = False) -> dict:
+        pallas: bool = False, save=None) -> dict:
+    """The record; `save(record)`, if given, is called with the programs so far after each program."""
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
     graphdef, params, _, cfg, source = default_model(task, "joint")
@@ -171,6 +172,8 @@ def run(task: str, runs: int, repeats: int, unroll: bool, batch: int = 1, autodi
             if kernels != "xla":
                 programs["chunk" + suffix] = chunk_program(graphdef, params, cfg, with_world=True, kernels=kernels)
     out = {}
+    record = {"model": source, "evaluations": K, "runs": runs, "batch": batch, "programs": out,
+              "xla_flags": os.environ.get("XLA_FLAGS", ""), "device": jax.devices()[0].device_kind}
     for name, (fn, a) in programs.items():
         compiled, c_s = compile_timed(fn, *a)
         rec = {"wall_ms": 1e3 * timeit(compiled, *a, repeats=repeats)["median_s"], "compile_s": c_s,
@@ -181,8 +184,9 @@ def run(task: str, runs: int, repeats: int, unroll: bool, batch: int = 1, autodi
         out[name] = rec
         print(name, {k: (round(v, 3) if isinstance(v, float) else v) for k, v in rec.items() if k != "top"},
               flush=True)
-    return {"model": source, "evaluations": K, "runs": runs, "batch": batch, "programs": out,
-            "xla_flags": os.environ.get("XLA_FLAGS", ""), "device": jax.devices()[0].device_kind}
+        if save is not None:
+            save(record)
+    return record
 
 
 def main(argv=None) -> None:
@@ -202,8 +206,9 @@ def main(argv=None) -> None:
     for name in ("runs", "repeats", "batch"):
         if getattr(a, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(a, name)}")
-    write(pathlib.Path(a.out), run(a.task, a.runs, a.repeats, not a.no_unroll, a.batch, a.autodiff,
-                                   a.pallas),
+    out = pathlib.Path(a.out)
+    write(out, run(a.task, a.runs, a.repeats, not a.no_unroll, a.batch, a.autodiff, a.pallas,
+                   saver(out, "benchmarks.kernel_profile")),
           "benchmarks.kernel_profile")
 
 

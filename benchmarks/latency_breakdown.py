@@ -35,7 +35,7 @@ import pathlib
 import jax
 import jax.numpy as jnp
 
-from benchmarks.common import compile_timed, default_model, timeit, write
+from benchmarks.common import compile_timed, default_model, saver, timeit, write
 from benchmarks.guidance import K, _inputs, feedback_weight, latency, scan_programs
 from fbfm_jax.masks import JointChunk
 
@@ -78,28 +78,34 @@ def _scans(graphdef, params, cfg, repeats: int, batch: int = 1, variants=VARIANT
     return out
 
 
-def breakdown(task: str, repeats: int, variant_batches=(), variants=VARIANTS) -> dict:
+def breakdown(task: str, repeats: int, variant_batches=(), variants=VARIANTS, save=None) -> dict:
+    """The record; `save(record)`, if given, is called with what is measured so far after each part."""
     graphdef, params, _, cfg, source = default_model(task, "joint")
-    ms = _scans(graphdef, params, cfg, repeats)
+    ms, timed, changes = {}, {}, {}
+    record = {"model": source, "evaluations": K, "ms_per_chunk": ms, "variants_ms_per_chunk": timed,
+              "variants_max_abs_change": changes,
+              "xla_flags": os.environ.get("XLA_FLAGS", ""), "device": jax.devices()[0].device_kind}
+    saved = save or (lambda record: None)
+    ms |= _scans(graphdef, params, cfg, repeats)
     ms["sampler"] = latency(graphdef, params, cfg, repeats, with_world=False)["ms_per_chunk"]
     ms["sampler_world"] = latency(graphdef, params, cfg, repeats, with_world=True)["ms_per_chunk"]
     # The same chunk with every second model evaluation replaced by Jacobian reuse (App. B).
     ms["sampler_world_reuse2"] = latency(graphdef, params, cfg, repeats, with_world=True,
                                          native_every=2)["ms_per_chunk"]
+    saved(record)
     for suffix, *_, kernels in variants:  # the whole chunk with the fused blocks too
         if kernels != "xla":
             for world in (False, True):
                 ms[("sampler_world" if world else "sampler") + suffix] = latency(
                     graphdef, params, cfg, repeats, with_world=world, kernels=kernels)["ms_per_chunk"]
+                saved(record)
     print({k: round(v, 3) for k, v in ms.items()}, flush=True)
-    timed, changes = {}, {}
     for b in variant_batches:
         changes[str(b)] = {}
         timed[str(b)] = _scans(graphdef, params, cfg, repeats, b, variants, changes[str(b)])
         print(b, {k: round(v, 3) for k, v in timed[str(b)].items()}, changes[str(b)], flush=True)
-    return {"model": source, "evaluations": K, "ms_per_chunk": ms, "variants_ms_per_chunk": timed,
-            "variants_max_abs_change": changes,
-            "xla_flags": os.environ.get("XLA_FLAGS", ""), "device": jax.devices()[0].device_kind}
+        saved(record)
+    return record
 
 
 def main(argv=None) -> None:
@@ -118,7 +124,9 @@ def main(argv=None) -> None:
     if unknown:
         p.error(f"--variants must name some of {[v[0] or 'plain' for v in VARIANTS]}; got {sorted(unknown)}")
     chosen = tuple(v for v in VARIANTS if v[0] in names)
-    write(pathlib.Path(a.out), breakdown(a.task, a.repeats, batches, chosen), "benchmarks.latency_breakdown")
+    out = pathlib.Path(a.out)
+    write(out, breakdown(a.task, a.repeats, batches, chosen, saver(out, "benchmarks.latency_breakdown")),
+          "benchmarks.latency_breakdown")
 
 
 if __name__ == "__main__":

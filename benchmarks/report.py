@@ -21,7 +21,8 @@ def _load(path: pathlib.Path) -> dict | None:
 
 def _prov(r: dict) -> str:
     p = r["provenance"]
-    return f"{p['device']}, JAX {p['jax']}, commit {p['commit']}, {p['date']}; command: `{p['command']}`"
+    stopped = " (partial: the run stopped at its time limit; these are the rows it measured)" if r.get("partial") else ""
+    return f"{p['device']}, JAX {p['jax']}, commit {p['commit']}, {p['date']}; command: `{p['command']}`{stopped}"
 
 
 def overhead_table(g: dict) -> list[str]:

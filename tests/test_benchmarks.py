@@ -1,12 +1,14 @@
 """The benchmarks' own measuring helpers (closed-form cases; the timings themselves are never asserted)."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from benchmarks.closed_loop import main as closed_loop_main
-from benchmarks.common import program_bytes
+from benchmarks.common import program_bytes, saver, write
 
 
 def test_program_bytes_counts_arguments_outputs_and_temporaries_once():
@@ -16,6 +18,24 @@ def test_program_bytes_counts_arguments_outputs_and_temporaries_once():
     # Donated, the output reuses the argument's buffer: counted once.
     assert program_bytes(jax.jit(lambda x: x + 1, donate_argnums=0).lower(x).compile()) == 4000
     assert program_bytes(None) is None
+
+
+def test_a_benchmark_stopped_early_keeps_the_rows_it_measured(tmp_path):
+    """Rows are saved as they come, flagged partial until the benchmark's last write; the report says so."""
+    from benchmarks.report import _prov
+
+    path = tmp_path / "r.json"
+    record = {"rows": [{"batch": 1}]}
+    saver(path, "benchmarks.x")(record)  # a time limit would stop the benchmark here
+    first = json.loads(path.read_text())
+    assert first["partial"] is True and first["rows"] == [{"batch": 1}]
+    assert first["provenance"]["command"].startswith("python -m benchmarks.x")
+    assert "partial: the run stopped at its time limit" in _prov(first)
+    record["rows"].append({"batch": 64})
+    write(path, record, "benchmarks.x")
+    final = json.loads(path.read_text())
+    assert "partial" not in final and final["rows"] == [{"batch": 1}, {"batch": 64}]
+    assert "partial" not in _prov(final) and "partial" not in record
 
 
 def test_closed_loop_rejects_unknown_sections(capsys):
