@@ -127,9 +127,12 @@ def _fused_section(gpu: pathlib.Path, cpu: pathlib.Path, breakdowns: list) -> li
         cells = {}
         for row in r["rows"]:
             cells.setdefault((row["batch"], row["impl"]), {})[row["program"]] = row
+        def us(c, program):  # a partial record may lack the guided program of its last cell
+            return f"{c[program]['us_per_block']:.1f}" if program in c else "(not reached)"
+
         for (batch, impl), c in cells.items():
-            change = c["guided"].get("max_abs_change")
-            out += [f"| {batch} | {impl} | {c['unguided']['us_per_block']:.1f} | {c['guided']['us_per_block']:.1f} | "
+            change = c.get("guided", {}).get("max_abs_change")
+            out += [f"| {batch} | {impl} | {us(c, 'unguided')} | {us(c, 'guided')} | "
                     f"{'' if change is None else f'{change:.1e}'} |"]
         out += [""]
     for g in guided:
