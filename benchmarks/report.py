@@ -9,6 +9,7 @@ device, commit, date, JAX version and command that produced its file.
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import pathlib
 
@@ -107,16 +108,83 @@ def _dispatch_note(profile: dict, breakdowns: list) -> list[str]:
             f"with each other (batch {big}: {at_big}).", ""]
 
 
+def _block_rows(rows: list[dict]) -> list[str]:
+    """Table rows of benchmarks.fused_blocks: one per (batch, implementation), unguided and guided."""
+    cells, out = {}, []
+    for row in rows:
+        cells.setdefault((row["batch"], row["impl"]), {})[row["program"]] = row
+
+    def us(c, program):  # a stopped run may lack the guided program of its last cell
+        return f"{c[program]['us_per_block']:.1f}" if program in c else "(not reached)"
+
+    for (batch, impl), c in cells.items():
+        change = c.get("guided", {}).get("max_abs_change")
+        out += [f"| {batch} | {impl} | {us(c, 'unguided')} | {us(c, 'guided')} | "
+                f"{'' if change is None else f'{change:.1e}'} |"]
+    return out
+
+
+def _log_rows(path: pathlib.Path) -> list[tuple[str, dict]]:
+    """The rows a benchmark printed: lines `{...}` or `NAME {...}` (Python literals), as (NAME or '', dict)."""
+    rows = []
+    for line in path.read_text().splitlines():
+        name, brace, rest = line.partition("{")
+        if brace and " " not in name.strip():
+            try:
+                rows.append((name.strip(), ast.literal_eval(brace + rest)))
+            except (ValueError, SyntaxError):
+                continue
+    return rows
+
+
+def _stopped_runs(gpu: pathlib.Path) -> list[str]:
+    """Runs stopped by their time limit before they wrote JSON (before benchmarks saved rows as they went):
+    `stopped_runs.json` names each log with the run's provenance; the rows are read from the log."""
+    manifest = _load(gpu / "stopped_runs.json")
+    if not manifest:
+        return []
+    out = ["Runs stopped at their time limit before writing their JSON (benchmarks save rows as they go since); "
+           "the rows they printed, read from their logs:", ""]
+    for run in manifest["runs"]:
+        rows = _log_rows(gpu / run["log"])
+        prov = (f"{run['device']}, JAX {run['jax']}, commit {run['commit']}, {run['date']}; command: "
+                f"`{run['command']}`, stopped after {run['stopped_after_s']} s; log `results/gpu/{run['log']}`")
+        if run["benchmark"] == "fused_blocks":
+            out += [f"One block as above. {prov}", "",
+                    "| batch | implementation | unguided us | guided us | guided: largest change vs XLA |",
+                    "|---|---|---|---|---|"] + _block_rows([r for _, r in rows]) + [""]
+        elif run["benchmark"] == "latency_breakdown":
+            (_, ms), *_ = rows
+            fused = [k.removeprefix("sampler_world") for k in ms if k.startswith("sampler_world_pallas")]
+            out += [f"Batch-1 chunk, ms: sampler {ms['sampler']:.2f} XLA, "
+                    + ", ".join(f"{ms['sampler' + f]:.2f} {f[1:]}" for f in fused)
+                    + f"; with the world inside {ms['sampler_world']:.2f} XLA, "
+                    + ", ".join(f"{ms['sampler_world' + f]:.2f} {f[1:]}" for f in fused)
+                    + f"; the 10-evaluation scans {ms['unguided']:.2f} unguided, {ms['guided']:.2f} guided (XLA). "
+                    + prov, ""]
+        elif run["benchmark"] == "kernel_profile":
+            out += [f"Batch-1 scans on the device (section 9's columns). {prov}", "",
+                    "| program | wall ms | kernels (per evaluation) | busy ms | span ms | gap ms |",
+                    "|---|---|---|---|---|---|"]
+            out += [f"| {name} | {q['wall_ms']:.2f} | {q['kernels']:.0f} ({q['kernels_per_evaluation']:.1f}) | "
+                    f"{q['busy_ms']:.2f} | {q['span_ms']:.2f} | {q['gap_ms']:.2f} |" for name, q in rows] + [""]
+        else:
+            raise ValueError(f"stopped_runs.json: benchmark must be fused_blocks, latency_breakdown or "
+                             f"kernel_profile; got {run['benchmark']!r}")
+    return out
+
+
 def _fused_section(gpu: pathlib.Path, cpu: pathlib.Path, breakdowns: list) -> list[str]:
     """Section 10: the fused Pallas blocks (`models.fused`) against XLA's, per block and in the whole chunk."""
     blocks = [r for r in (_load(f) for d in (gpu, cpu) for f in sorted(d.glob("fused_blocks*.json"))) if r]
     guided = [r for r in (_load(f) for f in sorted(gpu.glob("bench_guidance_pallas*.json"))) if r]
     chunks = [r for r in breakdowns if any(k.startswith("sampler_world_pallas") for k in r["ms_per_chunk"])]
-    if not (blocks or guided or chunks):
+    stopped = _stopped_runs(gpu)
+    if not (blocks or guided or chunks or stopped):
         return []
     out = ["## 10. Fused Pallas blocks (`models.fused`, `--kernels pallas`)", "",
-           "Each DiT block one Triton kernel (one program per sample) and its token pullback another, "
-           "against the same block as XLA compiles it.", ""]
+           "Each DiT block one Triton kernel (one program per sample, or with `_rows16` one per 16 query rows) "
+           "and its token pullback another, against the same block as XLA compiles it.", ""]
     for r in blocks:
         b = r["block"]
         out += [f"One block ({b['tokens']} tokens, width {b['width']}, {b['heads']} heads, MLP {b['hidden']}), "
@@ -124,22 +192,14 @@ def _fused_section(gpu: pathlib.Path, cpu: pathlib.Path, breakdowns: list) -> li
                 f"(`python -m benchmarks.fused_blocks`). {_prov(r)}", "",
                 "| batch | implementation | unguided us | guided us | guided: largest change vs XLA |",
                 "|---|---|---|---|---|"]
-        cells = {}
-        for row in r["rows"]:
-            cells.setdefault((row["batch"], row["impl"]), {})[row["program"]] = row
-        def us(c, program):  # a partial record may lack the guided program of its last cell
-            return f"{c[program]['us_per_block']:.1f}" if program in c else "(not reached)"
-
-        for (batch, impl), c in cells.items():
-            change = c.get("guided", {}).get("max_abs_change")
-            out += [f"| {batch} | {impl} | {us(c, 'unguided')} | {us(c, 'guided')} | "
-                    f"{'' if change is None else f'{change:.1e}'} |"]
-        out += [""]
+        out += _block_rows(r["rows"]) + [""]
     for g in guided:
         out += ["The guidance benchmark with the fused blocks (`--kernels pallas`). " + _prov(g), ""]
-        out += overhead_table(g) + [""]
-        out += ["Whole FBFM chunk at batch 1 with the fused blocks: " + ", ".join(
-            f"{r['arch']} {r['ms_per_chunk']:.2f} ms ({r['evaluations']} evaluations)" for r in g["latency"]), ""]
+        if g["overhead"]:
+            out += overhead_table(g) + [""]
+        if g["latency"]:
+            out += ["Whole FBFM chunk at batch 1 with the fused blocks: " + ", ".join(
+                f"{r['arch']} {r['ms_per_chunk']:.2f} ms ({r['evaluations']} evaluations)" for r in g["latency"]), ""]
     for r in chunks:
         ms = r["ms_per_chunk"]
         fused = [k.removeprefix("sampler_world") for k in ms if k.startswith("sampler_world_pallas")]
@@ -147,7 +207,7 @@ def _fused_section(gpu: pathlib.Path, cpu: pathlib.Path, breakdowns: list) -> li
                 f"{ms['sampler']:.2f} XLA, " + ", ".join(f"{ms['sampler' + f]:.2f} {f[1:]}" for f in fused)
                 + f"; with the world inside {ms['sampler_world']:.2f} XLA, "
                 + ", ".join(f"{ms['sampler_world' + f]:.2f} {f[1:]}" for f in fused) + ".", ""]
-    return out
+    return out + stopped
 
 
 def main(argv=None) -> None:

@@ -26,6 +26,11 @@ statistics count the W real columns only, so the real outputs equal the
 unfused block's up to float rounding (matmuls use TF32 on the GPU, as XLA's
 default precision does).
 
+Measured on one H200 (benchmarks/RESULTS.md section 10) both layouts are
+slower than XLA at every batch from 1 to 4096: they cut the launches (35
+instead of 86 kernels per unguided evaluation) but each kernel computes far
+longer than the launches saved. They stay opt-in; XLA is the default.
+
 Inference only: the pullback is with respect to the tokens. Differentiating
 with respect to weights or the modulation (training) raises at trace time.
 

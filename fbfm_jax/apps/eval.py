@@ -45,7 +45,7 @@ class RunFlags:
     clock: str = "lockstep"  # lockstep | uniform
     native_every: int = 1  # evaluate the model every n-th solver step (Jacobian reuse in between)
     dtype: str = "float32"  # model compute: float32 | bfloat16 (guidance scalars stay float32)
-    kernels: str = "xla"  # transformer blocks: xla | pallas | pallas_rows16 | pallas_rows32 (fused, float32; models.fused)
+    kernels: str = "xla"  # transformer blocks: xla | pallas | pallas_rows16 | pallas_rows32 (models.fused, float32; slower on a GPU)
     seed: int = 0
     name: str = "eval"
     out: str = "results"
