@@ -36,7 +36,7 @@ def _demos(task: str, episodes: int, seed: int):
 
 def _mlp(key, sizes):
     params = []
-    for m, o in zip(sizes[:-1], sizes[1:]):
+    for m, o in zip(sizes[:-1], sizes[1:], strict=True):
         key, sub = jax.random.split(key)
         params.append((jax.random.normal(sub, (m, o)) / np.sqrt(m), jnp.zeros(o)))
     return params

@@ -91,7 +91,8 @@ def main(argv=None) -> None:
     p.add_argument("--batches", default="1,64,1024,4096")
     p.add_argument("--warps", default="4,8", help="Triton warps per program to time (powers of two)")
     p.add_argument("--rows", default="0,16",
-                   help="row tilings to time: 0 = one program per sample, R = tiles of R query rows (models.fused.pack)")
+                   help="row tilings to time: 0 = one program per sample, "
+                        "R = tiles of R query rows (models.fused.pack)")
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--out", default="benchmarks/results/fused_blocks.json")
     a = p.parse_args(argv)

@@ -39,8 +39,10 @@ K = 10  # solver evaluations per chunk
 
 def _inputs(cfg, batch: int, key):
     k1, k2, k3, k4 = jax.random.split(key, 4)
-    x = JointChunk(jax.random.normal(k1, (batch, cfg.n_slots, cfg.d_z)), jax.random.normal(k2, (batch, cfg.horizon, cfg.d_a)))
-    cond = rollout.Condition(jax.random.normal(k3, (batch, cfg.n_hist, cfg.d_z)), jax.random.normal(k4, (batch, cfg.d_c)))
+    x = JointChunk(jax.random.normal(k1, (batch, cfg.n_slots, cfg.d_z)),
+                   jax.random.normal(k2, (batch, cfg.horizon, cfg.d_a)))
+    cond = rollout.Condition(jax.random.normal(k3, (batch, cfg.n_hist, cfg.d_z)),
+                             jax.random.normal(k4, (batch, cfg.d_c)))
     target = JointChunk(jnp.ones_like(x.z), jnp.zeros_like(x.a))
     return x, cond, target
 
@@ -128,8 +130,8 @@ def _reference_program(graphdef, params, cfg, delay: int, schedule: str, mode: s
     taus = solvers.flow_times(K)
     w_np = np.asarray(masks.prefix_weights(delay, delay, cfg.horizon, schedule))  # computed at trace time
     w_a = jnp.asarray(w_np if mode != "none" else np.zeros_like(w_np))[:, None]
-    w_z = (1.0 if mode == "fbfm" else 0.0) * jnp.array([1.0] * min(delay // cfg.state_stride, cfg.n_slots)
-                                                        + [0.0] * (cfg.n_slots - min(delay // cfg.state_stride, cfg.n_slots)))[:, None]
+    observed = min(delay // cfg.state_stride, cfg.n_slots)  # state slots observed within the delay
+    w_z = (1.0 if mode == "fbfm" else 0.0) * jnp.array([1.0] * observed + [0.0] * (cfg.n_slots - observed))[:, None]
 
     def run(params, x, cond, target):
         model = nnx.merge(graphdef, params)
@@ -219,8 +221,9 @@ def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: 
 
         z, a, c = jnp.zeros(cfg.d_z), jnp.zeros(cfg.d_a), jnp.zeros(cfg.d_c)
         p = make_policy(graphdef, params, Normalizer(z - 1, z + 1, a - 1, a + 1, c - 1, c + 1), kernels)
-        cons = samplers.Constraints(jnp.zeros((cfg.horizon, cfg.d_a)), masks.action_weights(8, 8, cfg.horizon),
-                                    feedback.feedback_init(jnp.zeros(cfg.d_z), cfg.n_slots, cfg.d_z, cfg.horizon), offsets)
+        fb0 = feedback.feedback_init(jnp.zeros(cfg.d_z), cfg.n_slots, cfg.d_z, cfg.horizon)
+        cons = samplers.Constraints(jnp.zeros((cfg.horizon, cfg.d_a)), masks.action_weights(8, 8, cfg.horizon), fb0,
+                                    offsets)
         gp = samplers.guidance_params(mode=masks.Mode.FBFM)
         common = dict(world=samplers.replay_world(), world_state=(stream, jnp.zeros((), jnp.int32)),
                       overlap_actions=cons.action_target) if with_world else {}

@@ -198,7 +198,8 @@ def main(argv=None) -> None:
     p.add_argument("--autodiff", action="store_true",
                    help="also the scans with JAX's own GELU / softmax derivatives (DiTBlock.lean_vjp off)")
     p.add_argument("--pallas", action="store_true",
-                   help="also the scans and the chunk with the fused Pallas blocks (models.fused), whole samples and row tiles of 16")
+                   help="also the scans and the chunk with the fused Pallas blocks (models.fused), "
+                        "whole samples and row tiles of 16")
     p.add_argument("--batch", type=int, default=1,
                    help="episodes per program (>= 1); above 1 the scans only: where the guided / unguided excess goes")
     p.add_argument("--out", default="benchmarks/results/kernel_profile.json")

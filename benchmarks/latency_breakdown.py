@@ -39,7 +39,6 @@ from benchmarks.common import compile_timed, default_model, saver, timeit, write
 from benchmarks.guidance import K, _inputs, feedback_weight, latency, scan_programs
 from fbfm_jax.masks import JointChunk
 
-
 # Candidate optimisations of the scans, timed side by side: (suffix, scan unroll, fused adaLN modulation,
 # lean VJP: `models.layers.DiTBlock.lean_vjp`, None = the model's default, on; `_autodiff` turns it off:
 # GELU and softmax differentiated by JAX through their primitives, as before 2026-12-14, whose records
@@ -57,7 +56,7 @@ def scan_variant_programs(graphdef, params, cfg, batch: int = 1, variants=VARIAN
     for suffix, unroll, fused, lean, kernels in variants:
         fns = scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(1.0, 1.0), unroll, fused, lean,
                             kernels)
-        for name, fn in zip(("unguided", "guided"), fns):
+        for name, fn in zip(("unguided", "guided"), fns, strict=True):
             programs[name + suffix] = (fn, (params, x, cond))
     return programs
 
@@ -73,8 +72,8 @@ def _scans(graphdef, params, cfg, repeats: int, batch: int = 1, variants=VARIANT
         for name, x in samples.items():
             plain = samples.get(name.split("_")[0])  # "guided_pallas" -> "guided"
             if plain is not None and plain is not x:
-                changes[name] = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(x),
-                                                                                     jax.tree.leaves(plain)))
+                pairs = zip(jax.tree.leaves(x), jax.tree.leaves(plain), strict=True)
+                changes[name] = max(float(jnp.max(jnp.abs(a - b))) for a, b in pairs)
     return out
 
 

@@ -22,14 +22,17 @@ def _load(path: pathlib.Path) -> dict | None:
 
 def _prov(r: dict) -> str:
     p = r["provenance"]
-    stopped = " (partial: the run stopped at its time limit; these are the rows it measured)" if r.get("partial") else ""
+    stopped = (" (partial: the run stopped at its time limit; these are the rows it measured)"
+               if r.get("partial") else "")
     return f"{p['device']}, JAX {p['jax']}, commit {p['commit']}, {p['date']}; command: `{p['command']}`{stopped}"
 
 
 def overhead_table(g: dict) -> list[str]:
-    lines = ["| model | batch | unguided ms / eval | FBFM-guided ms / eval | guided / unguided |", "|---|---|---|---|---|"]
+    lines = ["| model | batch | unguided ms / eval | FBFM-guided ms / eval | guided / unguided |",
+             "|---|---|---|---|---|"]
     for r in g["overhead"]:
-        lines.append(f"| {r['arch']} | {r['batch']} | {r['unguided_ms_per_eval']:.3f} | {r['guided_ms_per_eval']:.3f} | "
+        lines.append(f"| {r['arch']} | {r['batch']} | {r['unguided_ms_per_eval']:.3f} | "
+                     f"{r['guided_ms_per_eval']:.3f} | "
                      f"{r['ratio']:.2f} |")
     return lines
 
@@ -236,7 +239,8 @@ def main(argv=None) -> None:
                     f"| compiles for 5 delays x 3 modes | {ref['ours_compiles']} | {ref['reference_compiles']} |",
                     f"| wall time of that sweep (compile included), s | {ref['ours_sweep_wall_s']:.1f} | "
                     f"{ref['reference_sweep_wall_s']:.1f} |",
-                    f"| ms per chunk, compiled | {ref['ours_ms_per_chunk']:.2f} | {ref['reference_ms_per_chunk']:.2f} |",
+                    f"| ms per chunk, compiled | {ref['ours_ms_per_chunk']:.2f} | "
+                    f"{ref['reference_ms_per_chunk']:.2f} |",
                     "", f"Sweep speed-up {ref['sweep_speedup']:.1f}x; per-chunk speed-up "
                     f"{ref['per_chunk_speedup']:.2f}x (XLA batches vmap(vjp) as well as a batched vjp: the gain is "
                     "the compiles).", ""]
@@ -313,7 +317,8 @@ def main(argv=None) -> None:
             out += ["Candidate optimisations of the 10-evaluation scans, ms per chunk, guided / unguided (`_unroll`: "
                     "the scan fully unrolled, `_fused`: one matmul for all adaLN modulations; `_lean` (records before "
                     "2026-12-14): GELU and softmax with hand-written derivatives, `_autodiff` (later records, where "
-                    "those are the default): with JAX's own; `_pallas`: the fused Pallas blocks of `models.fused`, `_pallas_rows16` the same in row tiles of 16, "
+                    "those are the default): with JAX's own; `_pallas`: the fused Pallas blocks of `models.fused`, "
+                    "`_pallas_rows16` the same in row tiles of 16, "
                     "section 10):", ""] + variant_lines + [""]
     all_profiles = [r for r in (_load(f) for f in sorted(gpu.glob("kernel_profile*.json"))) if r]
     kernel_profiles = [r for r in all_profiles if r.get("batch", 1) == 1]
@@ -352,13 +357,15 @@ def main(argv=None) -> None:
                         f"`{k['kind']}` {k['per_run']:.0f} ({100 * k['share']:.0f}%)" for k in q["kinds"]) + ".", ""]
         if base and base["programs"].get("chunk", {}).get("device_trace"):
             c = base["programs"]["chunk"]
-            line = (f"Reading, on {base['device']} with default flags: the whole FBFM chunk launches {c['kernels']:.0f} "
-                    f"kernels ({c['kernels_per_evaluation']:.0f} per solver evaluation, median {c['median_kernel_us']:.1f} "
+            line = (f"Reading, on {base['device']} with default flags: the whole FBFM chunk launches "
+                    f"{c['kernels']:.0f} kernels ({c['kernels_per_evaluation']:.0f} per solver evaluation, median "
+                    f"{c['median_kernel_us']:.1f} "
                     f"us each); the device computes for {c['busy_ms']:.2f} ms of the {c['wall_ms']:.2f} ms wall time "
                     f"({100 * c['busy_ms'] / c['wall_ms']:.0f}%), the rest is launch and dependency latency between "
                     f"kernels.")
             if no_cb and no_cb["programs"].get("chunk", {}).get("device_trace"):
-                line += (f" Without command buffers the same chunk takes {no_cb['programs']['chunk']['wall_ms']:.2f} ms: "
+                line += (f" Without command buffers the same chunk takes "
+                         f"{no_cb['programs']['chunk']['wall_ms']:.2f} ms: "
                          f"XLA's CUDA graphs already remove most of the per-launch host cost.")
             out += [line, ""]
     for r in large_batch:
@@ -388,7 +395,8 @@ def main(argv=None) -> None:
         out += ["## The hand-written GELU / softmax derivatives in the closed loop", "",
                 "`python -m benchmarks.lean_vjp`: the same `fbfm eval` with `DiTBlock.lean_vjp` on (the default) and "
                 "off (JAX's derivatives), paired episode by episode.", "",
-                "| task / arch | method | kp | episodes | JAX's derivatives | hand-written | only hand-written solved | "
+                "| task / arch | method | kp | episodes | JAX's derivatives | hand-written | "
+                "only hand-written solved | "
                 "only JAX's solved | exact McNemar p | provenance |", "|---|---|---|---|---|---|---|---|---|---|"]
         for r in lean:
             c = r["comparison"]

@@ -82,7 +82,8 @@ __all__ = [
     # solvers and samplers
     "Euler", "AdamsBashforth2", "make_solver", "flow_times", "native_schedule", "Schedule", "make_schedule",
     "Constraints", "GuidanceParams", "guidance_params", "World", "replay_world", "StepDiagnostics",
-    "SampleResult", "sample_joint", "sample_stagewise", "sample_states", "sample_unguided", "split_clock", "refreshed_context",
+    "SampleResult", "sample_joint", "sample_stagewise", "sample_states", "sample_unguided", "split_clock",
+    "refreshed_context",
     # closed loop
     "Condition", "EnvFns", "JointPolicy", "StagewisePolicy", "RolloutSpec", "RolloutParams", "rollout_params",
     "EpisodeResult", "evaluate",

@@ -15,7 +15,8 @@ array broadcast against every leaf or a pytree of the same structure as `x`.
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -89,7 +90,7 @@ def _like(name: str, w: Any, x: PyTree) -> PyTree:
             f"{name} must be an array broadcastable to x or a pytree with the structure of x "
             f"({x_def}); got structure {jax.tree.structure(w)}"
         )
-    for i, (wi, xi) in enumerate(zip(leaves, jax.tree.leaves(x))):
+    for i, (wi, xi) in enumerate(zip(leaves, jax.tree.leaves(x), strict=True)):
         validation.check_broadcastable(
             f"{name} (leaf {i})", jnp.shape(wi), jnp.shape(xi), f"x (leaf {i})"
         )

@@ -18,7 +18,8 @@ Samplers work on one sample; `vmap` them over a batch. Static arguments
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -215,7 +216,7 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(l)) for l in jax.tree.leaves(tree)]))
 
 
-def _guided_scan(stage: _Stage, solver, x0, schedule: Schedule, beta, reuse: bool, run: "_Run", ex0: ExecState):
+def _guided_scan(stage: _Stage, solver, x0, schedule: Schedule, beta, reuse: bool, run: _Run, ex0: ExecState):
     """Runs one flow: release transitions, snapshot, (re)linearize, guide, reject, update."""
     treedef_box: list = []
 

@@ -61,7 +61,7 @@ class WAMConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "WAMConfig":
+    def from_dict(cls, d: dict) -> WAMConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:

@@ -133,7 +133,7 @@ class BlockWeights(NamedTuple):
 
 
 def _pad_to(a: jax.Array, shape) -> jax.Array:
-    return jnp.pad(a, [(0, s - d) for s, d in zip(shape, a.shape)])
+    return jnp.pad(a, [(0, s - d) for s, d in zip(shape, a.shape, strict=True)])
 
 
 def pack_block(block, g: Geometry) -> BlockWeights:
@@ -434,7 +434,7 @@ def run_blocks(packed: Packed, x: jax.Array, mods) -> jax.Array:
     lead = x.shape[:-2]
     b = math.prod(lead)
     xp = _pad_to(x.reshape(b, g.n, g.width), (b, g.tp, g.wp))
-    for w, m in zip(packed.blocks, mods):
+    for w, m in zip(packed.blocks, mods, strict=True):
         mp = _pad_to(jnp.broadcast_to(m, lead + m.shape[-1:]).reshape(b, 6, g.width), (b, 8, g.wp))
         xp = block(g, xp, mp, w)
     return xp[:, :g.n, :g.width].reshape(*lead, g.n, g.width)

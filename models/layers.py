@@ -162,7 +162,7 @@ class Backbone(nnx.Module):
 
             x = fused.run_blocks(self.fused, x, mods)
         else:
-            for block, m in zip(self.blocks, mods):
+            for block, m in zip(self.blocks, mods, strict=True):
                 x = block(x, c, m)
         shift, scale = jnp.split(final, 2, axis=-1)
         return _modulate(self.norm(x), shift, scale)

@@ -47,7 +47,7 @@ class Normalizer(NamedTuple):
         return {k: np.asarray(v, np.float32) for k, v in self._asdict().items()}
 
     @classmethod
-    def from_numpy(cls, d: dict) -> "Normalizer":
+    def from_numpy(cls, d: dict) -> Normalizer:
         missing = set(cls._fields) - set(d)
         if missing:
             raise ValueError(f"normalizer is missing {sorted(missing)}")

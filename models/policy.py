@@ -10,7 +10,7 @@ actions are decoded back to environment units).
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp

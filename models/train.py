@@ -14,7 +14,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import math
 import os
 import pathlib
 import tempfile
@@ -39,7 +38,7 @@ class TrainConfig:
     arch: str = "joint"  # joint | stagewise | world
     steps: int = 20000
     out: str = "runs/push_joint"
-    data: str = ""  # demonstrations: directory or .npz, several comma-separated ("" = data/<task>, generated if missing)
+    data: str = ""  # demonstrations: directory or .npz, several comma-separated ("" = data/<task>, generated if missing)  # noqa: E501
     episodes: int = 2000  # demonstrations to generate when `data` has none
     batch_size: int = 256
     lr: float = 3e-4
@@ -201,7 +200,7 @@ def _load_demos(cfg: TrainConfig):
         raise ValueError(f"data sources {sources} differ in episode length or sizes: {sorted(shapes)}")
     arrays = [np.concatenate([np.asarray(p[i]) for p in parts]) for i in range(4)]
     return (*arrays, {"task": cfg.task, "sources": [{"source": s, "episodes": int(len(p[0])), "meta": p[4]}
-                                                    for s, p in zip(sources, parts)]})
+                                                    for s, p in zip(sources, parts, strict=True)]})
 
 
 def _load_source(cfg: TrainConfig, source: str):

@@ -5,6 +5,8 @@
 #     text_representation:
 #       extension: .py
 #       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.7
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -92,7 +94,8 @@ for w in range(1, d.tau.shape[1]):
     axes[0].plot(np.asarray(d.correction_z[0, w]), color="C0", alpha=0.4)
     axes[1].plot(np.asarray(d.correction_a[0, w]), color="C1", alpha=0.4)
     axes[2].plot(np.asarray(d.active_z[0, w]), color="C2", alpha=0.4)
-for ax, title in zip(axes, ["|lam g_Z| (state coordinates)", "|lam g_A| (action coordinates)", "active state coords"]):
+titles = ["|lam g_Z| (state coordinates)", "|lam g_A| (action coordinates)", "active state coords"]
+for ax, title in zip(axes, titles, strict=True):
     ax.set_title(title, fontsize=9)
     ax.set_xlabel("solver evaluation")
 plt.tight_layout()

@@ -80,7 +80,7 @@ def flat(x: JointChunk) -> jax.Array:
 def tree_equal(a, b) -> bool:
     """Bitwise equality of two pytrees of arrays."""
     la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
-    return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+    return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb, strict=True))
 
 
 TINY_MODEL = dict(horizon=16, state_stride=4, n_hist=2, hist_stride=4, width=32, depth=1, heads=2, action_depth=1)
@@ -111,7 +111,7 @@ def randomize_heads(params: dict, seed: int = 0, scale: float = 0.2) -> dict:
     leaves, treedef = jax.tree_util.tree_flatten_with_path(params)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
     new = [scale * jax.random.normal(k, v.shape) if any(s in jax.tree_util.keystr(p) for s in ("out", "ada", "final"))
-           else v for k, (p, v) in zip(keys, leaves)]
+           else v for k, (p, v) in zip(keys, leaves, strict=True)]
     return jax.tree_util.tree_unflatten(treedef, new)
 
 

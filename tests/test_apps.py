@@ -18,6 +18,7 @@ from fbfm_jax.apps import eval as ev
 from fbfm_jax.apps import methods as M
 from tests.helpers import save_random_checkpoint
 
+
 @pytest.fixture(scope="module")
 def ckpts(tmp_path_factory):
     d = tmp_path_factory.mktemp("ckpts")
@@ -102,7 +103,7 @@ def test_eval_with_fused_kernels_matches_xla(push_eval):
     cfg, record = push_eval
     xla = record["rows"]
     fused = ev.run(dataclasses.replace(cfg, kernels="pallas", name="fused"))["rows"]
-    for a, b in zip(xla, fused):
+    for a, b in zip(xla, fused, strict=True):
         assert (a["arch"], a["method"], a["successes"]) == (b["arch"], b["method"], b["successes"])
         for key in ("state_error", "prefix_error", "correction_a", "correction_z", "max_action_norm"):
             assert b[key] == pytest.approx(a[key], rel=1e-3, abs=1e-6), (a["arch"], a["method"], key)

@@ -42,7 +42,8 @@ def test_rows_of_a_stopped_run_are_read_back_from_its_log(tmp_path):
     from benchmarks.report import _log_rows
 
     log = tmp_path / "log.txt"
-    log.write_text("Failed to import warp: {x}\n{'batch': 1, 'us': 40.5}\nguided {'wall_ms': 4.4, 'kinds': [{'k': 1}]}\n"
+    log.write_text("Failed to import warp: {x}\n{'batch': 1, 'us': 40.5}\n"
+                   "guided {'wall_ms': 4.4, 'kinds': [{'k': 1}]}\n"
                    "wrote nothing\n{'batch': 64, 'us': \n")  # the last line cut off by the time limit
     assert _log_rows(log) == [("", {"batch": 1, "us": 40.5}), ("guided", {"wall_ms": 4.4, "kinds": [{"k": 1}]})]
 

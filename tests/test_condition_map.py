@@ -1,6 +1,5 @@
 """The goal-queue condition map: its closed form, and that training windows and the policy read the same condition."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

@@ -13,11 +13,11 @@ from flax import nnx
 
 from fbfm_jax import guidance, masks
 from fbfm_jax.masks import JointChunk
+from fbfm_jax.rollout import Condition
 from models import fused, layers, wam
 from models.config import WAMConfig
 from models.normalize import Normalizer
 from models.policy import policy
-from fbfm_jax.rollout import Condition
 
 # Every axis padded: n 10 -> 16 tokens, width 40 -> 64, head size 10 -> 16, MLP 160 = 2 chunks of 128.
 N, WIDTH, HEADS = 10, 40, 4
@@ -26,7 +26,8 @@ N, WIDTH, HEADS = 10, 40, 4
 def _random(tree, seed, scale):
     leaves, treedef = jax.tree.flatten(tree)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
-    return treedef.unflatten([scale * jax.random.normal(k, l.shape, jnp.float32) for k, l in zip(keys, leaves)])
+    return treedef.unflatten([scale * jax.random.normal(k, l.shape, jnp.float32)
+                              for k, l in zip(keys, leaves, strict=True)])
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +109,8 @@ def test_guided_velocity_of_the_fused_policy_matches_the_unfused_one(kernels, ho
     """eq. fbfm-guided-field through the joint model: fused and XLA blocks give the same v and X_hat^1."""
     cfg, graphdef, params = _tiny_joint(horizon)
     k = jax.random.split(jax.random.PRNGKey(4), 4)
-    x = JointChunk(jax.random.normal(k[0], (3, cfg.n_slots, cfg.d_z)), jax.random.normal(k[1], (3, cfg.horizon, cfg.d_a)))
+    x = JointChunk(jax.random.normal(k[0], (3, cfg.n_slots, cfg.d_z)),
+                   jax.random.normal(k[1], (3, cfg.horizon, cfg.d_a)))
     cond = Condition(jax.random.normal(k[2], (3, cfg.n_hist, cfg.d_z)), jax.random.normal(k[3], (3, cfg.d_c)))
     z, a, c = jnp.zeros(cfg.d_z), jnp.zeros(cfg.d_a), jnp.zeros(cfg.d_c)
     norm = Normalizer(z - 1, z + 1, a - 1, a + 1, c - 1, c + 1)
@@ -124,7 +126,7 @@ def test_guided_velocity_of_the_fused_policy_matches_the_unfused_one(kernels, ho
 
     ref = jax.jit(lambda p: guided.__wrapped__(p, "xla"))(params)
     out = jax.jit(lambda p: guided.__wrapped__(p, kernels))(params)
-    for r, o in zip(jax.tree.leaves(ref), jax.tree.leaves(out)):
+    for r, o in zip(jax.tree.leaves(ref), jax.tree.leaves(out), strict=True):
         scale = float(jnp.max(jnp.abs(r)))
         np.testing.assert_allclose(o, r, atol=1e-5 * max(scale, 1.0), rtol=0)
     # The guidance term is active: guided and native velocities differ by far more than the tolerance.
@@ -142,7 +144,7 @@ def test_vmap_over_the_fused_field_equals_the_batched_call():
     tau = jnp.array([0.1, 0.6])
     batched = model(z, a, tau, h, c)
     mapped = jax.vmap(model)(z, a, tau, h, c)
-    for b, m in zip(batched, mapped):
+    for b, m in zip(batched, mapped, strict=True):
         np.testing.assert_allclose(m, b, atol=1e-6, rtol=0)
 
 

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from models import checkpoint, dataset, normalize, policy, train, wam
-from models.config import WAMConfig
 from fbfm_jax.masks import JointChunk
 from fbfm_jax.rollout import Condition
+from models import checkpoint, dataset, normalize, policy, train, wam
+from models.config import WAMConfig
 from tests.helpers import randomize_heads
 
 TINY = dict(d_z=4, d_a=2, d_c=2, horizon=8, state_stride=4, n_hist=2, hist_stride=2, width=32, depth=1, heads=2,
@@ -69,14 +69,14 @@ def test_checkpoint_round_trip_is_bitwise(trained_joint, tmp_path):
     checkpoint.save(path, cfg, params, norm, {"task": "synthetic", "arch": "joint"})
     ck = checkpoint.load(path, task="synthetic", arch="joint")
     assert ck.config == cfg
-    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(ck.params)):
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(ck.params), strict=True):
         np.testing.assert_array_equal(a, b)
-    for a, b in zip(norm, ck.normalizer):
+    for a, b in zip(norm, ck.normalizer, strict=True):
         np.testing.assert_array_equal(a, b)
     p1, p2 = policy.policy(graphdef, params, norm), policy.policy(ck.graphdef, ck.params, ck.normalizer)
     x = JointChunk(jnp.ones((2, 4)), -jnp.ones((8, 2)))
     cond = Condition(history=jnp.zeros((2, 4)), task=jnp.array([0.3, -0.2]))
-    for a, b in zip(jax.tree.leaves(p1.field(x, 0.4, cond)), jax.tree.leaves(p2.field(x, 0.4, cond))):
+    for a, b in zip(jax.tree.leaves(p1.field(x, 0.4, cond)), jax.tree.leaves(p2.field(x, 0.4, cond)), strict=True):
         np.testing.assert_array_equal(a, b)
 
 
@@ -261,7 +261,7 @@ def test_fused_modulation_computes_the_same_field(arch):
     for b in wam.backbones(model):
         b.fused_modulation = True
     fused = outputs()
-    for p, f in zip(plain, fused):
+    for p, f in zip(plain, fused, strict=True):
         assert float(jnp.abs(p).max()) > 0.1  # a non-trivial field
         np.testing.assert_allclose(f, p, rtol=1e-5, atol=1e-5)
 
@@ -309,8 +309,8 @@ def test_lean_vjp_blocks_keep_the_field_and_its_pullback(arch):
         return v, pull(ct)[0]
 
     (v0, g0), (v1, g1) = pulled(False), pulled(True)
-    for p, q in zip(v0, v1):
+    for p, q in zip(v0, v1, strict=True):
         assert jnp.array_equal(p, q)
-    for p, q in zip(g0, g1):
+    for p, q in zip(g0, g1, strict=True):
         assert float(jnp.abs(p).max()) > 0.01
         np.testing.assert_allclose(q, p, rtol=1e-4, atol=1e-5)

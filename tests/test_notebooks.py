@@ -25,7 +25,8 @@ def test_twin_in_sync_and_outputs_stripped(path):
     src = lambda n: [(c.cell_type, c.source.strip()) for c in n.cells]  # noqa: E731
     assert src(nb) == src(twin), f"{path.name} and its .py twin differ: run `jupytext --sync {path}`"
     raw = json.loads(path.read_text())
-    assert all(not c.get("outputs") and c.get("execution_count") is None for c in raw["cells"] if c["cell_type"] == "code")
+    code = [c for c in raw["cells"] if c["cell_type"] == "code"]
+    assert all(not c.get("outputs") and c.get("execution_count") is None for c in code)
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)

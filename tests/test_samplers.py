@@ -134,7 +134,7 @@ def test_jit_equals_eager(problem):
     field, x0, committed, latents = problem
     eager = _run(field, x0, committed, latents, masks.Mode.FBFM)
     jitted = jax.jit(lambda x: _run(field, x, committed, latents, masks.Mode.FBFM))(x0)
-    for a, b in zip(jax.tree.leaves(eager.x), jax.tree.leaves(jitted.x)):
+    for a, b in zip(jax.tree.leaves(eager.x), jax.tree.leaves(jitted.x), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
@@ -145,7 +145,7 @@ def test_vmap_over_modes_and_gains_equals_loop(problem):
     batched = jax.jit(jax.vmap(lambda m, kp: _run(field, x0, committed, latents, m, kp=kp).x))(modes, kps)
     for i in range(5):
         single = _run(field, x0, committed, latents, int(modes[i]), kp=float(kps[i])).x
-        for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(batched)):
+        for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(batched), strict=True):
             np.testing.assert_allclose(a, b[i], rtol=1e-5, atol=1e-5)
 
 
@@ -179,7 +179,7 @@ def test_reuse_with_every_step_native_matches_plain(problem):
     field, x0, committed, latents = problem
     plain = _run(field, x0, committed, latents, masks.Mode.FBFM)
     reused = _run(field, x0, committed, latents, masks.Mode.FBFM, reuse=True, native=jnp.ones(K, bool))
-    for a, b in zip(jax.tree.leaves(plain.x), jax.tree.leaves(reused.x)):
+    for a, b in zip(jax.tree.leaves(plain.x), jax.tree.leaves(reused.x), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
@@ -206,7 +206,7 @@ def test_reuse_recomputes_residual_from_current_sample(problem):
         weight = masks.joint_weights(feedback.slot_weights(fb), w_a, DZ, DA)
         vg, _ = guidance.guide_from_linearization(v, pullback, x, taus[k], JointChunk(fb.target, committed), weight)
         x, st = ab2.update(st, x, vg, v, taus[k + 1] - taus[k])
-    for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(res.x)):
+    for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(res.x), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
     # And skipping evaluations changes the result (the reuse is real).
     plain = _run(field, x0, committed, latents, masks.Mode.FBFM, solver=solvers.AdamsBashforth2())
@@ -284,7 +284,8 @@ def test_bad_constraints_raise(problem, change, match):
     field, x0, committed, _ = problem
     cons = dataclasses.replace(_constraints(committed), **change)
     with pytest.raises(ValueError, match=match):
-        samplers.sample_joint(field, x0, cons, samplers.guidance_params(), samplers.make_schedule(solvers.flow_times(K)))
+        samplers.sample_joint(field, x0, cons, samplers.guidance_params(),
+                              samplers.make_schedule(solvers.flow_times(K)))
 
 
 def test_bad_params_raise():

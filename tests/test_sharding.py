@@ -75,7 +75,7 @@ def _eval_processes(root, argv, n, devices_each, logs, timeout=600):
         procs.append(subprocess.Popen([sys.executable, "-m", "fbfm_jax.apps.cli", "eval", *argv], env=env, cwd=root,
                                       stdout=out, stderr=err, text=True))
     texts = []
-    for p, (out, err) in zip(procs, files):
+    for p, (out, err) in zip(procs, files, strict=True):
         p.wait(timeout=timeout)
         out.seek(0), err.seek(0)
         texts.append(out.read())

@@ -1,6 +1,5 @@
 """Tests of the solvers: convergence orders, native-only history, native schedules."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest

@@ -52,6 +52,6 @@ def main(argv) -> int:
     res = jax.jit(lambda p, k: rollout.evaluate(policy, env, spec, p, k))(params, keys)
     err = np.asarray(res.waves.prefix_error[:, 1:]).reshape(3, episodes, -1).mean(axis=(1, 2))
     print(f"core closed-loop demo ({3 * episodes} episodes, {time.time() - t0:.1f} s incl. compile)")
-    for m, e in zip(masks.MODES, err):
+    for m, e in zip(masks.MODES, err, strict=True):
         print(f"  {m:5s} RMS gap between generated and committed overlap actions: {e:.4f}")
     return 0

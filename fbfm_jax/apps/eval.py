@@ -45,7 +45,7 @@ class RunFlags:
     clock: str = "lockstep"  # lockstep | uniform
     native_every: int = 1  # evaluate the model every n-th solver step (Jacobian reuse in between)
     dtype: str = "float32"  # model compute: float32 | bfloat16 (guidance scalars stay float32)
-    kernels: str = "xla"  # transformer blocks: xla | pallas | pallas_rows16 | pallas_rows32 (models.fused, float32; slower on a GPU)
+    kernels: str = "xla"  # transformer blocks: xla | pallas | pallas_rows16 | pallas_rows32 (models.fused, float32; slower on a GPU)  # noqa: E501
     seed: int = 0
     name: str = "eval"
     out: str = "results"
@@ -213,7 +213,8 @@ def run_cell(cfg: EvalConfig, task: str, arch: str, cell_dir: pathlib.Path, bar=
                 rows = [M.method_params(m, ck.horizon, **kw) for m in group]
                 outs = runner(rows, keys_all[start : start + size])
                 if sharding.is_main():
-                    reporting.write_npz(path, {f"{m}/{f}": v for m, o in zip(group, outs) for f, v in o.items()})
+                    reporting.write_npz(path, {f"{m}/{f}": v for m, o in zip(group, outs, strict=True)
+                                               for f, v in o.items()})
             if sharding.is_main():
                 loaded = np.load(path)
                 for key in loaded.files:

@@ -147,7 +147,8 @@ def stagewise_analysis(cfg: MechanismConfig, ckpt, w) -> dict:
             "switch_over_bf16_floor": sw / fl if fl > 0 else float("inf"),
             "velocity_rms_switch_per_step": vs.tolist(), "velocity_rms_floor_per_step": vf.tolist(),
             "steps_switch_above_floor": int(np.sum(vs > vf)), "auc_ratio": float(vs.sum() / max(vf.sum(), 1e-30)),
-            "next_state_mse_rtc": float(np.mean(out["mse_rtc"])), "next_state_mse_fbfm": float(np.mean(out["mse_fbfm"])),
+            "next_state_mse_rtc": float(np.mean(out["mse_rtc"])),
+            "next_state_mse_fbfm": float(np.mean(out["mse_fbfm"])),
             "context_rms_change": float(np.mean(out["context_change"]))}
 
 

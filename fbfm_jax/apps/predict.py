@@ -168,7 +168,7 @@ def plot_strip(path, obs, pred_obs, cfg: PredictConfig, slot_t) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(cfg.coverage), figsize=(2.6 * len(cfg.coverage), 2.8), squeeze=False)
-    for ax, i in zip(axes[0], range(len(cfg.coverage))):
+    for ax, i in zip(axes[0], range(len(cfg.coverage)), strict=True):
         for b, colour in ((0, "tab:orange"), (1, "tab:blue")):
             ax.plot(obs[slot_t, 2 * b], obs[slot_t, 2 * b + 1], color=colour, lw=2, alpha=0.35, label="reference")
             ax.plot(pred_obs[i, :, 2 * b], pred_obs[i, :, 2 * b + 1], color=colour, ls="--", marker=".", ms=3)

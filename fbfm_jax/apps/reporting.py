@@ -80,7 +80,7 @@ def table(rows: list[dict], columns=None) -> str:
     columns = [c for c in columns if any(c in r for r in rows)]
     cells = [[_fmt(r.get(c, "")) for c in columns] for r in rows]
     widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(columns)]
-    line = lambda vals: "  ".join(v.rjust(w) for v, w in zip(vals, widths))  # noqa: E731
+    line = lambda vals: "  ".join(v.rjust(w) for v, w in zip(vals, widths, strict=True))  # noqa: E731
     return "\n".join([line(columns), line(["-" * w for w in widths])] + [line(r) for r in cells])
 
 
@@ -96,7 +96,7 @@ def plot_success(path: pathlib.Path, rows: list[dict], title: str = "") -> None:
     methods = list(dict.fromkeys(r["method"] for r in rows))
     fig, axes = plt.subplots(1, len(tasks), figsize=(3.2 + 1.1 * len(methods) * len(tasks), 3.4), squeeze=False)
     width = 0.8 / len(archs)
-    for ax, task in zip(axes[0], tasks):
+    for ax, task in zip(axes[0], tasks, strict=True):
         for j, arch in enumerate(archs):
             sel = {r["method"]: r for r in rows if r["task"] == task and r["arch"] == arch}
             xs = [i + (j - (len(archs) - 1) / 2) * width for i, m in enumerate(methods) if m in sel]

@@ -111,10 +111,10 @@ def run(cfg: SweepConfig) -> dict:
 
     def evaluate(points: list[tuple[str, float | str]]) -> None:
         stored = sharding.agree(np.array([(store / f"{_safe(lab)}.npz").is_file() for lab, _ in points], bool))
-        todo = [(lab, v) for (lab, v), have in zip(points, stored) if lab not in done and not have]
+        todo = [(lab, v) for (lab, v), have in zip(points, stored, strict=True) if lab not in done and not have]
         if todo:
             rows = [_row_params(cfg, cell, v)[0] for _, v in todo]
-            for (lab, _), res in zip(todo, runner(rows, keys)):
+            for (lab, _), res in zip(todo, runner(rows, keys), strict=True):
                 if main:
                     reporting.write_npz(store / f"{_safe(lab)}.npz", res)
         for lab, v in points:
@@ -125,7 +125,7 @@ def run(cfg: SweepConfig) -> dict:
         evaluate(points)
         # The bisection's next points follow from these scores: every process takes process 0's.
         rates = [float(np.mean(done[lab]["success"])) if main else 0.0 for lab, _ in points]
-        return dict(zip([lab for lab, _ in points], sharding.agree(np.array(rates, np.float64)).tolist()))
+        return dict(zip([lab for lab, _ in points], sharding.agree(np.array(rates, np.float64)).tolist(), strict=True))
 
     if cfg.bisect:
         list(bisection(cfg.lo, cfg.hi, cfg.bisect, score))
@@ -188,7 +188,8 @@ def summarize(cfg: SweepConfig, done: dict) -> list[dict]:
                      "max_action_norm": float(np.max(d["max_action_norm"])),
                      "p95_action_norm": float(np.percentile(d["max_action_norm"], 95)),
                      "mean_length": float(np.mean(d["length"])), "state_error": float(np.mean(d["state_error"])),
-                     "correction_z": float(np.mean(d["correction_z"])), "correction_a": float(np.mean(d["correction_a"])),
+                     "correction_z": float(np.mean(d["correction_z"])),
+                     "correction_a": float(np.mean(d["correction_a"])),
                      "rejected_updates": int(np.sum(d["rejected_updates"])),
                      "vs_best_p": ps.p_value, "vs_best_wins": ps.b_only, "vs_best_losses": ps.a_only})
     return rows
