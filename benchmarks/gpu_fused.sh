@@ -1,14 +1,16 @@
 #!/usr/bin/env bash
 # The fused Pallas blocks of models.fused against XLA on one GPU (RESULTS.md section 10):
 #   bash benchmarks/gpu_fused.sh OUTDIR
-# 1. one block, XLA vs the kernels at 4 and 8 Triton warps, one program per sample and row tiles of 16,
-#    unguided and forward + pullback (benchmarks.fused_blocks);
-# 2. the batch-1 chunk and the scans at 1024 / 4096 with and without the kernels
-#    (benchmarks.latency_breakdown --variants plain,_pallas,_pallas_rows16);
-# 3. guided / unguided per solver evaluation with the kernels (benchmarks.guidance --kernels pallas);
-# 4. the kernels' launch count and device time in the batch-1 scans (benchmarks.kernel_profile --pallas).
-# Each program runs in its own process under a time limit and writes its JSON as it finishes,
-# so a slow or failing step does not cost the others.
+# The first run (H200, 2026-12-16, commit 288d986) found them slower than XLA at every batch; this
+# command measures what that run left and what says where their time goes:
+# 1. one block at batch 64 (benchmarks.fused_blocks: XLA vs the kernels at 4 and 8 warps, one program per
+#    sample and row tiles of 16, unguided and forward + pullback; the earlier run stopped inside it);
+# 2. the batch-1 scans and chunk with command buffers off, so that each kernel keeps its op name: how long
+#    the forward kernel and the pullback kernel each take per launch (benchmarks.kernel_profile --pallas);
+# 3. guided / unguided at batch 256, 1024 and 4096, XLA and the kernels in one run
+#    (benchmarks.guidance --sections overhead).
+# Each program runs in its own process under a time limit (the Pallas programs take 4 to 54 s each to
+# compile on an H200) and saves its rows as it measures them, so a stopped step keeps what it measured.
 set -u
 OUT=${1:-results/gpu}
 mkdir -p "$OUT"
@@ -20,12 +22,13 @@ step() {  # step NAME LIMIT_S ARGS...: one benchmark, its log beside its JSON
   timeout "$limit" python3 -m "$@" > "$OUT/log_$name.txt" 2>&1
   echo "$name: rc $? after $(( $(date +%s) - t0 )) s"
 }
-step fused_blocks 170 benchmarks.fused_blocks --batches 1,64,1024,4096 --warps 4,8 --rows 0,16 \
-  --out "$OUT/fused_blocks.json"
-step latency_breakdown_pallas 190 benchmarks.latency_breakdown --repeats 20 --variant-batches 1,1024,4096 \
-  --variants plain,_pallas,_pallas_rows16 --out "$OUT/latency_breakdown_pallas.json"
-step bench_guidance_pallas 110 benchmarks.guidance --kernels pallas --sections latency,overhead \
-  --batches 1,256,1024,4096 --out "$OUT/bench_guidance_pallas.json"
-step kernel_profile_pallas 80 benchmarks.kernel_profile --pallas --no-unroll --runs 5 --repeats 50 \
-  --out "$OUT/kernel_profile_pallas.json"
+step fused_blocks_b64 150 benchmarks.fused_blocks --batches 64 --warps 4,8 --rows 0,16 \
+  --out "$OUT/fused_blocks_b64.json"
+XLA_FLAGS="--xla_gpu_enable_command_buffer= ${XLA_FLAGS:-}" \
+  step kernel_profile_pallas_no_cmdbuf 190 benchmarks.kernel_profile --pallas --no-unroll --runs 3 --repeats 20 \
+  --out "$OUT/kernel_profile_pallas_no_cmdbuf.json"
+step bench_guidance_xla_b256 60 benchmarks.guidance --kernels xla --sections overhead --archs joint \
+  --batches 256,1024,4096 --out "$OUT/bench_guidance_xla_overhead.json"
+step bench_guidance_pallas_b256 150 benchmarks.guidance --kernels pallas --sections overhead --archs joint \
+  --batches 256,1024 --out "$OUT/bench_guidance_pallas_overhead_b256.json"
 echo "done after $(( $(date +%s) - start )) s"

@@ -180,7 +180,8 @@ def _stopped_runs(gpu: pathlib.Path) -> list[str]:
 def _fused_section(gpu: pathlib.Path, cpu: pathlib.Path, breakdowns: list) -> list[str]:
     """Section 10: the fused Pallas blocks (`models.fused`) against XLA's, per block and in the whole chunk."""
     blocks = [r for r in (_load(f) for d in (gpu, cpu) for f in sorted(d.glob("fused_blocks*.json"))) if r]
-    guided = [r for r in (_load(f) for f in sorted(gpu.glob("bench_guidance_pallas*.json"))) if r]
+    guided = [r for r in (_load(f) for pattern in ("bench_guidance_pallas*.json", "bench_guidance_xla*.json")
+                          for f in sorted(gpu.glob(pattern))) if r]
     chunks = [r for r in breakdowns if any(k.startswith("sampler_world_pallas") for k in r["ms_per_chunk"])]
     stopped = _stopped_runs(gpu)
     if not (blocks or guided or chunks or stopped):
@@ -197,7 +198,9 @@ def _fused_section(gpu: pathlib.Path, cpu: pathlib.Path, breakdowns: list) -> li
                 "|---|---|---|---|---|"]
         out += _block_rows(r["rows"]) + [""]
     for g in guided:
-        out += ["The guidance benchmark with the fused blocks (`--kernels pallas`). " + _prov(g), ""]
+        which = ("with XLA's blocks (`--kernels xla`), the baseline for the fused ones" if g["kernels"] == "xla"
+                 else f"with the fused blocks (`--kernels {g['kernels']}`)")
+        out += [f"The guidance benchmark {which}. " + _prov(g), ""]
         if g["overhead"]:
             out += overhead_table(g) + [""]
         if g["latency"]:
