@@ -37,8 +37,8 @@ def _cfg(ckpts, out, **kw):
 @pytest.fixture(scope="module")
 def push_eval(ckpts, tmp_path_factory):
     """The default small evaluation (NONE, RTC, FBFM on push / joint), run once for the tests that read it."""
-    out = tmp_path_factory.mktemp("push_eval")
-    return _cfg(ckpts, out), ev.run(_cfg(ckpts, out))
+    cfg = _cfg(ckpts, tmp_path_factory.mktemp("push_eval"))
+    return cfg, ev.run(cfg)
 
 
 def test_eval_invariants(push_eval):
