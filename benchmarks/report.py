@@ -111,9 +111,11 @@ def _dispatch_note(profile: dict, breakdowns: list) -> list[str]:
             f"with each other (batch {big}: {at_big}).", ""]
 
 
-def _block_rows(rows: list[dict]) -> list[str]:
-    """Table rows of benchmarks.fused_blocks: one per (batch, implementation), unguided and guided."""
-    cells, out = {}, []
+def _block_table(rows: list[dict]) -> list[str]:
+    """The table of benchmarks.fused_blocks' rows: one line per (batch, implementation), unguided and guided."""
+    cells = {}
+    out = ["| batch | implementation | unguided us | guided us | guided: largest change vs XLA |",
+           "|---|---|---|---|---|"]
     for row in rows:
         cells.setdefault((row["batch"], row["impl"]), {})[row["program"]] = row
 
@@ -125,6 +127,26 @@ def _block_rows(rows: list[dict]) -> list[str]:
         out += [f"| {batch} | {impl} | {us(c, 'unguided')} | {us(c, 'guided')} | "
                 f"{'' if change is None else f'{change:.1e}'} |"]
     return out
+
+
+_KERNEL_HEADER = ("| device | XLA_FLAGS | program | wall ms | kernels (per evaluation) | copies | busy ms | span ms | "
+                  "gap ms | median kernel us | provenance |", "|---|---|---|---|---|---|---|---|---|---|---|")
+
+
+def _kernel_rows(device: str, flags: str, programs: dict, prov: str) -> list[str]:
+    """Section 9's table lines of benchmarks.kernel_profile's traced programs."""
+    return [f"| {device} | `{flags or 'default'}` | {name} | {q['wall_ms']:.2f} | "
+            f"{q['kernels']:.0f} ({q['kernels_per_evaluation']:.1f}) | {q['memcpy']:.1f} | "
+            f"{q['busy_ms']:.2f} | {q['span_ms']:.2f} | {q['gap_ms']:.2f} | "
+            f"{q['median_kernel_us']:.1f} | {prov} |" for name, q in programs.items() if q.get("device_trace")]
+
+
+def _chunk_ms(ms: dict) -> str:
+    """latency_breakdown's batch-1 chunk with XLA's blocks and each fused variant it timed."""
+    fused = [k.removeprefix("sampler_world") for k in ms if k.startswith("sampler_world_pallas")]
+    return (f"ms: sampler {ms['sampler']:.2f} XLA, " + ", ".join(f"{ms['sampler' + f]:.2f} {f[1:]}" for f in fused)
+            + f"; with the world inside {ms['sampler_world']:.2f} XLA, "
+            + ", ".join(f"{ms['sampler_world' + f]:.2f} {f[1:]}" for f in fused))
 
 
 def _log_rows(path: pathlib.Path) -> list[tuple[str, dict]]:
@@ -153,24 +175,15 @@ def _stopped_runs(gpu: pathlib.Path) -> list[str]:
         prov = (f"{run['device']}, JAX {run['jax']}, commit {run['commit']}, {run['date']}; command: "
                 f"`{run['command']}`, stopped after {run['stopped_after_s']} s; log `results/gpu/{run['log']}`")
         if run["benchmark"] == "fused_blocks":
-            out += [f"One block as above. {prov}", "",
-                    "| batch | implementation | unguided us | guided us | guided: largest change vs XLA |",
-                    "|---|---|---|---|---|"] + _block_rows([r for _, r in rows]) + [""]
+            out += [f"One block as above. {prov}", ""] + _block_table([r for _, r in rows]) + [""]
         elif run["benchmark"] == "latency_breakdown":
             (_, ms), *_ = rows
-            fused = [k.removeprefix("sampler_world") for k in ms if k.startswith("sampler_world_pallas")]
-            out += [f"Batch-1 chunk, ms: sampler {ms['sampler']:.2f} XLA, "
-                    + ", ".join(f"{ms['sampler' + f]:.2f} {f[1:]}" for f in fused)
-                    + f"; with the world inside {ms['sampler_world']:.2f} XLA, "
-                    + ", ".join(f"{ms['sampler_world' + f]:.2f} {f[1:]}" for f in fused)
-                    + f"; the 10-evaluation scans {ms['unguided']:.2f} unguided, {ms['guided']:.2f} guided (XLA). "
-                    + prov, ""]
+            out += [f"Batch-1 chunk, {_chunk_ms(ms)}; the 10-evaluation scans {ms['unguided']:.2f} unguided, "
+                    f"{ms['guided']:.2f} guided (XLA). {prov}", ""]
         elif run["benchmark"] == "kernel_profile":
-            out += [f"Batch-1 scans on the device (section 9's columns). {prov}", "",
-                    "| program | wall ms | kernels (per evaluation) | busy ms | span ms | gap ms |",
-                    "|---|---|---|---|---|---|"]
-            out += [f"| {name} | {q['wall_ms']:.2f} | {q['kernels']:.0f} ({q['kernels_per_evaluation']:.1f}) | "
-                    f"{q['busy_ms']:.2f} | {q['span_ms']:.2f} | {q['gap_ms']:.2f} |" for name, q in rows] + [""]
+            out += [f"Batch-1 scans on the device (section 9's table). {prov}", "",
+                    *_KERNEL_HEADER, *_kernel_rows(run["device"].removeprefix("gpu:").removesuffix(" x1"), "",
+                                                   dict(rows), "the log above"), ""]
         else:
             raise ValueError(f"stopped_runs.json: benchmark must be fused_blocks, latency_breakdown or "
                              f"kernel_profile; got {run['benchmark']!r}")
@@ -193,10 +206,8 @@ def _fused_section(gpu: pathlib.Path, cpu: pathlib.Path, breakdowns: list) -> li
         b = r["block"]
         out += [f"One block ({b['tokens']} tokens, width {b['width']}, {b['heads']} heads, MLP {b['hidden']}), "
                 f"applied {r['applications']} times in a scan, us per application; `guided` = forward + pullback "
-                f"(`python -m benchmarks.fused_blocks`). {_prov(r)}", "",
-                "| batch | implementation | unguided us | guided us | guided: largest change vs XLA |",
-                "|---|---|---|---|---|"]
-        out += _block_rows(r["rows"]) + [""]
+                f"(`python -m benchmarks.fused_blocks`). {_prov(r)}", ""]
+        out += _block_table(r["rows"]) + [""]
     for g in guided:
         which = ("with XLA's blocks (`--kernels xla`), the baseline for the fused ones" if g["kernels"] == "xla"
                  else f"with the fused blocks (`--kernels {g['kernels']}`)")
@@ -204,15 +215,11 @@ def _fused_section(gpu: pathlib.Path, cpu: pathlib.Path, breakdowns: list) -> li
         if g["overhead"]:
             out += overhead_table(g) + [""]
         if g["latency"]:
-            out += ["Whole FBFM chunk at batch 1 with the fused blocks: " + ", ".join(
+            out += [f"Whole FBFM chunk at batch 1 {which.split(',')[0]}: " + ", ".join(
                 f"{r['arch']} {r['ms_per_chunk']:.2f} ms ({r['evaluations']} evaluations)" for r in g["latency"]), ""]
     for r in chunks:
-        ms = r["ms_per_chunk"]
-        fused = [k.removeprefix("sampler_world") for k in ms if k.startswith("sampler_world_pallas")]
-        out += [f"Batch-1 chunk on {r['device']} (commit {r['provenance']['commit'].split()[0]}), ms: sampler "
-                f"{ms['sampler']:.2f} XLA, " + ", ".join(f"{ms['sampler' + f]:.2f} {f[1:]}" for f in fused)
-                + f"; with the world inside {ms['sampler_world']:.2f} XLA, "
-                + ", ".join(f"{ms['sampler_world' + f]:.2f} {f[1:]}" for f in fused) + ".", ""]
+        out += [f"Batch-1 chunk on {r['device']} (commit {r['provenance']['commit'].split()[0]}), "
+                f"{_chunk_ms(r['ms_per_chunk'])}.", ""]
     return out + stopped
 
 
@@ -332,16 +339,9 @@ def main(argv=None) -> None:
                 "`jax.profiler`; per run, the kernels launched, the time the device computed (the union of the "
                 "kernel intervals), the device span of the run and the idle gaps inside it; the wall time is "
                 "measured untraced.", "",
-                "| device | XLA_FLAGS | program | wall ms | kernels (per evaluation) | copies | busy ms | span ms | "
-                "gap ms | median kernel us | provenance |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+                *_KERNEL_HEADER]
         for r in kernel_profiles:
-            for name, q in r["programs"].items():
-                if not q.get("device_trace"):
-                    continue
-                out += [f"| {r['device']} | `{r['xla_flags'] or 'default'}` | {name} | {q['wall_ms']:.2f} | "
-                        f"{q['kernels']:.0f} ({q['kernels_per_evaluation']:.1f}) | {q['memcpy']:.1f} | "
-                        f"{q['busy_ms']:.2f} | {q['span_ms']:.2f} | {q['gap_ms']:.2f} | "
-                        f"{q['median_kernel_us']:.1f} | {_prov(r)} |"]
+            out += _kernel_rows(r["device"], r["xla_flags"], r["programs"], _prov(r))
         out += [""]
         by_flags = {r["xla_flags"].strip(): r for r in kernel_profiles}
         base, no_cb = by_flags.get(""), by_flags.get("--xla_gpu_enable_command_buffer=")
