@@ -156,14 +156,20 @@ def profile(fn, args, runs: int) -> dict:
 
 
 def run(task: str, runs: int, repeats: int, unroll: bool, batch: int = 1, autodiff: bool = False,
-        pallas: bool = False, save=None) -> dict:
-    """The record; `save(record)`, if given, is called with the programs so far after each program."""
+        kernels=(), save=None) -> dict:
+    """The record; `save(record)`, if given, is called with the programs so far after each program.
+
+    `kernels`: other `models.policy.KERNELS` to profile beside XLA's default blocks (their scans and, at
+    batch 1, their chunk)."""
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
+    known = {v[4] for v in VARIANTS} - {"xla"}
+    if set(kernels) - known:
+        raise ValueError(f"kernels must be some of {sorted(known)}; got {sorted(set(kernels) - known)}")
     graphdef, params, _, cfg, source = default_model(task, "joint")
     # The rolled scans and, with `unroll`, the fully unrolled ones of benchmarks.latency_breakdown.
     wanted = ({""} | ({"_unroll"} if unroll else set()) | ({"_autodiff"} if autodiff else set())
-              | ({v[0] for v in VARIANTS if v[4] != "xla"} if pallas else set()))
+              | {v[0] for v in VARIANTS if v[4] in kernels})
     variants = [v for v in VARIANTS if v[0] in wanted]
     programs = scan_variant_programs(graphdef, params, cfg, batch, variants)
     if batch == 1:  # the chunk program (world in the scan) exists at batch 1 only: the latency target's setting
@@ -199,7 +205,9 @@ def main(argv=None) -> None:
                    help="also the scans with JAX's own GELU / softmax derivatives (DiTBlock.lean_vjp off)")
     p.add_argument("--pallas", action="store_true",
                    help="also the scans and the chunk with the fused Pallas blocks (models.fused), "
-                        "whole samples and row tiles of 16")
+                        "whole samples and row tiles of 16 (= --kernels pallas,pallas_rows16)")
+    p.add_argument("--kernels", default="",
+                   help="comma-separated models.policy.KERNELS to profile too, e.g. xla_heads,xla_reduce")
     p.add_argument("--batch", type=int, default=1,
                    help="episodes per program (>= 1); above 1 the scans only: where the guided / unguided excess goes")
     p.add_argument("--out", default="benchmarks/results/kernel_profile.json")
@@ -208,7 +216,11 @@ def main(argv=None) -> None:
         if getattr(a, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(a, name)}")
     out = pathlib.Path(a.out)
-    write(out, run(a.task, a.runs, a.repeats, not a.no_unroll, a.batch, a.autodiff, a.pallas,
+    kernels = [k for k in a.kernels.split(",") if k] + (["pallas", "pallas_rows16"] if a.pallas else [])
+    known = sorted({v[4] for v in VARIANTS} - {"xla"})
+    if set(kernels) - set(known):
+        p.error(f"--kernels must name some of {known}; got {a.kernels!r}")
+    write(out, run(a.task, a.runs, a.repeats, not a.no_unroll, a.batch, a.autodiff, kernels,
                    saver(out, "benchmarks.kernel_profile")),
           "benchmarks.kernel_profile")
 

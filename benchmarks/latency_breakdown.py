@@ -20,8 +20,9 @@ the evaluation uses:
 The gaps between consecutive rows say what each layer costs. With
 `--variant-batches` the two scans are also timed with candidate optimisations
 (`VARIANTS`: the scan fully unrolled, the adaLN modulations fused into one
-matmul, both, and JAX's own GELU and softmax derivatives instead of the
-blocks' hand-written ones). Run it under
+matmul, both, JAX's own GELU and softmax derivatives instead of the
+blocks' hand-written ones, the fused Pallas blocks and the other attention
+layouts; the last two are timed as whole chunks too). Run it under
 different `XLA_FLAGS` (e.g. command buffers for loops) to compare backends'
 handling of the in-scan control flow; the flags are recorded.
 """
@@ -43,10 +44,13 @@ from fbfm_jax.masks import JointChunk
 # lean VJP: `models.layers.DiTBlock.lean_vjp`, None = the model's default, on; `_autodiff` turns it off:
 # GELU and softmax differentiated by JAX through their primitives, as before 2026-12-14, whose records
 # name the hand-written derivatives `_lean` instead; kernels: one of `models.policy.KERNELS`, "pallas" =
-# `models.fused`, one kernel per block and one per block pullback, "pallas_rows16": with row tiles of 16).
+# `models.fused`, one kernel per block and one per block pullback, "pallas_rows16": with row tiles of 16;
+# "xla_heads" / "xla_reduce": the blocks' attention written heads-first / as fused broadcast-reduce,
+# `models.layers.ATTENTION`).
 VARIANTS = (("", 1, False, None, "xla"), ("_unroll", K, False, None, "xla"), ("_fused", 1, True, None, "xla"),
             ("_fused_unroll", K, True, None, "xla"), ("_autodiff", 1, False, False, "xla"),
-            ("_pallas", 1, False, None, "pallas"), ("_pallas_rows16", 1, False, None, "pallas_rows16"))
+            ("_pallas", 1, False, None, "pallas"), ("_pallas_rows16", 1, False, None, "pallas_rows16"),
+            ("_heads", 1, False, None, "xla_heads"), ("_reduce", 1, False, None, "xla_reduce"))
 
 
 def scan_variant_programs(graphdef, params, cfg, batch: int = 1, variants=VARIANTS[:1]) -> dict:
@@ -92,7 +96,7 @@ def breakdown(task: str, repeats: int, variant_batches=(), variants=VARIANTS, sa
     ms["sampler_world_reuse2"] = latency(graphdef, params, cfg, repeats, with_world=True,
                                          native_every=2)["ms_per_chunk"]
     saved(record)
-    for suffix, *_, kernels in variants:  # the whole chunk with the fused blocks too
+    for suffix, *_, kernels in variants:  # the whole chunk with the other blocks too
         if kernels != "xla":
             for world in (False, True):
                 ms[("sampler_world" if world else "sampler") + suffix] = latency(

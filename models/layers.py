@@ -80,6 +80,13 @@ def _softmax_jvp(primals, tangents):
     return y, y * (t - jnp.sum(y * t, axis=-1, keepdims=True))
 
 
+# DiTBlock.attention: "tokens" writes the two attention contractions as einsums over [..., n, heads, d]
+# (XLA transposes their operands to put the batch and head dimensions first); "heads" transposes q, k, v
+# once to [heads, ..., n, d] and contracts there; "reduce" writes them as broadcast products summed over
+# d and over the keys, which XLA fuses without GEMMs (for few tokens, where attention is latency bound).
+ATTENTION = ("tokens", "heads", "reduce")
+
+
 def _modulate(x, shift, scale):
     return x * (1.0 + scale[..., None, :]) + shift[..., None, :]
 
@@ -95,9 +102,17 @@ class DiTBlock(nnx.Module):
     it cut a batch-1 guided chunk from 15.2 to 11.6 ms and one at batch 256
     from 2618 to 2464 ms (benchmarks/RESULTS.md section 8). Set it False on a
     merged model to get JAX's own derivatives (`_autodiff` in benchmarks).
+
+    `attention` (a Python attribute too): one of ATTENTION, how the attention
+    contractions are written for XLA; the field and its pullback agree across
+    layouts to float32 rounding (tests/test_models.py). `models.policy`'s
+    kernels "xla_heads" and "xla_reduce" select the other two.
     """
 
     lean_vjp: bool = True
+    # How attention is written for XLA (a Python attribute; see ATTENTION). The arithmetic is the same in
+    # every layout; only the order of float additions and which kernels XLA emits differ.
+    attention: str = "tokens"
 
     def __init__(self, width: int, heads: int, mlp_ratio: float, *, rngs: nnx.Rngs, dtype=jnp.float32):
         self.heads, self.dtype = heads, dtype
@@ -111,13 +126,33 @@ class DiTBlock(nnx.Module):
         self.ada = nnx.Linear(width, 6 * width, rngs=rngs, kernel_init=nnx.initializers.zeros_init())
 
     def _attention(self, x):
+        if self.attention not in ATTENTION:
+            raise ValueError(f"DiTBlock.attention must be one of {ATTENTION}; got {self.attention!r}")
         *lead, n, w = x.shape
-        qkv = self.qkv(x).reshape(*lead, n, 3, self.heads, w // self.heads)
-        q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
-        logits = jnp.einsum("...qhd,...khd->...hqk", q, k) / math.sqrt(w // self.heads)
+        h, d = self.heads, w // self.heads
+        qkv = self.qkv(x).reshape(*lead, n, 3, h, d)  # column s W + h d + j of the projection
         sm = softmax if self.lean_vjp else (lambda u: jax.nn.softmax(u, axis=-1))
-        attn = sm(logits.astype(jnp.float32)).astype(v.dtype)
-        out = jnp.einsum("...hqk,...khd->...qhd", attn, v).reshape(*lead, n, w)
+        scale = 1.0 / math.sqrt(d)
+        if self.attention == "heads":
+            # One explicit transpose puts (q|k|v, head) in front of the batch, so that both attention
+            # matmuls are batched GEMMs over leading dimensions and XLA inserts no operand transposes.
+            q, k, v = jnp.moveaxis(qkv, (-3, -2), (0, 1))  # each [heads, ..., n, d]
+            logits = jnp.einsum("h...qd,h...kd->h...qk", q, k) * scale
+            attn = sm(logits.astype(jnp.float32)).astype(v.dtype)
+            out = jnp.moveaxis(jnp.einsum("h...qk,h...kd->h...qd", attn, v), 0, -2).reshape(*lead, n, w)
+        elif self.attention == "reduce":
+            # Few tokens: both contractions as broadcast products reduced in one fusion each (no GEMM,
+            # no materialised transpose); the products [..., n, heads, n, d] exist only inside them.
+            q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
+            k_h, v_h = jnp.swapaxes(k, -3, -2), jnp.swapaxes(v, -3, -2)  # [..., heads, n, d]
+            logits = jnp.sum(q[..., :, :, None, :] * k_h[..., None, :, :, :], axis=-1) * scale  # [.., q, h, k]
+            attn = sm(logits.astype(jnp.float32)).astype(v.dtype)
+            out = jnp.sum(attn[..., None] * v_h[..., None, :, :, :], axis=-2).reshape(*lead, n, w)
+        else:
+            q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]
+            logits = jnp.einsum("...qhd,...khd->...hqk", q, k) / math.sqrt(d)
+            attn = sm(logits.astype(jnp.float32)).astype(v.dtype)
+            out = jnp.einsum("...hqk,...khd->...qhd", attn, v).reshape(*lead, n, w)
         return self.proj(out)
 
     def __call__(self, x: jax.Array, c: jax.Array, modulation: jax.Array | None = None) -> jax.Array:

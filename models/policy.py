@@ -30,21 +30,31 @@ def _task(norm: Normalizer, cond: Condition, condition_map: str) -> jax.Array:
     return norm.c(cmap.apply(condition_map, cond.task, z_t))
 
 
-# "xla": the model as written. "pallas": each transformer block one fused kernel (one program per sample)
-# and its token pullback another (`models.fused`; inference only, float32). "pallas_rowsR": the same with
-# each sample split into row tiles of R query rows, one program each (more programs for a small batch).
+# "xla": the model as written. "xla_heads", "xla_reduce": the same blocks with their attention written in
+# another layout for XLA (`models.layers.ATTENTION`: q, k, v transposed once to heads-first, or both
+# contractions as fused broadcast-reduce; same arithmetic, other float rounding). "pallas": each transformer
+# block one fused kernel (one program per sample) and its token pullback another (`models.fused`; inference
+# only, float32). "pallas_rowsR": the same with each sample split into row tiles of R query rows, one program
+# each (more programs for a small batch).
+_ATTENTION = {"xla": "tokens", "xla_heads": "heads", "xla_reduce": "reduce"}  # kernels -> DiTBlock.attention
 _FUSED_ROWS = {"pallas": 0, "pallas_rows16": 16, "pallas_rows32": 32}  # kernels -> models.fused.pack's rows
-KERNELS = ("xla", *_FUSED_ROWS)
+KERNELS = (*_ATTENTION, *_FUSED_ROWS)
 
 
 def use_kernels(model, kernels: str) -> None:
     """Switch a merged model to `kernels` (one of KERNELS); "xla" leaves it as it is."""
     if kernels not in KERNELS:
         raise ValueError(f"kernels must be one of {KERNELS}; got {kernels!r}")
-    if kernels != "xla":
-        from models import fused  # Pallas loads only where asked for
+    if kernels in _ATTENTION:
+        from models import wam
 
-        fused.enable(model, rows=_FUSED_ROWS[kernels])
+        for backbone in wam.backbones(model):
+            for block in backbone.blocks:
+                block.attention = _ATTENTION[kernels]
+        return
+    from models import fused  # Pallas loads only where asked for
+
+    fused.enable(model, rows=_FUSED_ROWS[kernels])
 
 
 def policy(graphdef, params: nnx.State, norm: Normalizer, kernels: str = "xla"):

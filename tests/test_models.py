@@ -314,3 +314,48 @@ def test_lean_vjp_blocks_keep_the_field_and_its_pullback(arch):
     for p, q in zip(g0, g1, strict=True):
         assert float(jnp.abs(p).max()) > 0.01
         np.testing.assert_allclose(q, p, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("arch", ["joint", "stagewise"])
+def test_attention_layouts_keep_the_field_and_its_pullback(arch):
+    # DiTBlock.attention changes how XLA is asked for the same contractions: the field and the
+    # VJP that FBFM guidance takes agree with the "tokens" layout to float32 rounding, and the
+    # input Jacobian equals jax.jacrev of the default layout's field.
+    from models import layers
+    from models.policy import use_kernels
+    cfg = WAMConfig(arch=arch, **{**TINY, "depth": 2, "action_depth": 2})
+    model = _randomize_heads(wam.build(cfg), seed=7)
+    k = jax.random.split(jax.random.PRNGKey(8), 6)
+    z, a = jax.random.normal(k[0], (3, cfg.n_slots, cfg.d_z)), jax.random.normal(k[1], (3, cfg.horizon, cfg.d_a))
+    hist, task = jax.random.normal(k[2], (3, cfg.n_hist, cfg.d_z)), jax.random.normal(k[3], (3, cfg.d_c))
+    tau = jax.random.uniform(k[4], (3,))
+
+    def field(x):
+        if arch == "joint":
+            return model(x[0], x[1], tau, hist, task)
+        return model.state(x[0], tau, hist, task), model.action(x[1], tau, hist, task, x[0])
+
+    def pulled(kernels):
+        use_kernels(model, kernels)
+        v, pull = jax.vjp(field, (z, a))
+        ct = jax.tree.map(lambda u: jax.random.normal(k[5], u.shape), v)
+        return v, pull(ct)[0], jax.jacrev(lambda zz: field((zz, a))[0])(z)
+
+    ref_v, ref_g, ref_j = pulled("xla")
+    assert {blk.attention for b in wam.backbones(model) for blk in b.blocks} == {"tokens"}
+    for kernels, layout in (("xla_heads", "heads"), ("xla_reduce", "reduce")):
+        v, g, jac = pulled(kernels)
+        assert {blk.attention for b in wam.backbones(model) for blk in b.blocks} == {layout}
+        for p, q in zip(ref_v, v, strict=True):
+            assert float(jnp.abs(p).max()) > 0.1
+            np.testing.assert_allclose(q, p, rtol=1e-5, atol=1e-5)
+        for p, q in zip(ref_g, g, strict=True):
+            assert float(jnp.abs(p).max()) > 0.01
+            np.testing.assert_allclose(q, p, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(jac, ref_j, rtol=1e-4, atol=1e-5)
+    use_kernels(model, "xla")
+    blk = wam.backbones(model)[0].blocks[0]
+    blk.attention = "flash"
+    with pytest.raises(ValueError, match=r"DiTBlock.attention must be one of \('tokens', 'heads', 'reduce'\)"):
+        field((z, a))
+    assert layers.ATTENTION == ("tokens", "heads", "reduce")

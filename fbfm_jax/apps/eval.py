@@ -45,7 +45,7 @@ class RunFlags:
     clock: str = "lockstep"  # lockstep | uniform
     native_every: int = 1  # evaluate the model every n-th solver step (Jacobian reuse in between)
     dtype: str = "float32"  # model compute: float32 | bfloat16 (guidance scalars stay float32)
-    kernels: str = "xla"  # transformer blocks: xla | pallas | pallas_rows16 | pallas_rows32 (models.fused, float32; slower on a GPU)  # noqa: E501
+    kernels: str = "xla"  # transformer blocks: xla | xla_heads | xla_reduce (attention layouts) | pallas | pallas_rows16 | pallas_rows32 (models.fused, float32; slower on a GPU)  # noqa: E501
     seed: int = 0
     name: str = "eval"
     out: str = "results"
@@ -68,7 +68,7 @@ class RunFlags:
             raise ValueError(f"dtype must be float32 or bfloat16; got {self.dtype!r}")
         from models.policy import KERNELS
 
-        if self.kernels not in KERNELS or (self.kernels != "xla" and self.dtype != "float32"):
+        if self.kernels not in KERNELS or (self.kernels.startswith("pallas") and self.dtype != "float32"):
             raise ValueError(f"kernels must be one of {'|'.join(KERNELS)} (pallas ones with dtype float32); "
                              f"got {self.kernels!r} with dtype {self.dtype!r}")
 

@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# The blocks' attention layouts (models.layers.ATTENTION: "tokens", the default; "heads"; "reduce") on one GPU:
+#   bash benchmarks/gpu_layouts.sh OUTDIR
+# 1. benchmarks.latency_breakdown: the batch-1 chunk (sampler, with the world inside) in each layout, and the
+#    10-evaluation unguided and guided scans at batch 1, 1024 and 4096 (their ratio is section 1's);
+# 2. benchmarks.kernel_profile at batch 1: kernels per evaluation, busy and idle device time, per layout.
+# Each step runs in its own process under a time limit and saves its rows as it measures them.
+set -u
+OUT=${1:-results/gpu}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
+start=$(date +%s)
+step() {  # step NAME LIMIT_S ARGS...: one benchmark, its log beside its JSON
+  local name=$1 limit=$2; shift 2
+  local t0=$(date +%s)
+  timeout "$limit" python3 -m "$@" > "$OUT/log_$name.txt" 2>&1
+  echo "$name: rc $? after $(( $(date +%s) - t0 )) s"
+}
+step latency_breakdown_layouts ${LIMIT_LATENCY:-330} benchmarks.latency_breakdown --repeats 20 \
+  --variant-batches 1,1024,4096 --variants plain,_heads,_reduce --out "$OUT/latency_breakdown_layouts.json"
+step kernel_profile_layouts ${LIMIT_PROFILE:-150} benchmarks.kernel_profile --kernels xla_heads,xla_reduce \
+  --no-unroll --runs 5 --repeats 50 --out "$OUT/kernel_profile_layouts.json"
+echo "done after $(( $(date +%s) - start )) s"
