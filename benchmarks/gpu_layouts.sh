@@ -3,7 +3,8 @@
 #   bash benchmarks/gpu_layouts.sh OUTDIR
 # 1. benchmarks.latency_breakdown: the batch-1 chunk (sampler, with the world inside) in each layout, and the
 #    10-evaluation unguided and guided scans at batch 1, 1024 and 4096 (their ratio is section 1's);
-# 2. benchmarks.kernel_profile at batch 1: kernels per evaluation, busy and idle device time, per layout.
+# 2. benchmarks.kernel_profile at batch 1: kernels per evaluation, busy and idle device time, per layout;
+# 3. benchmarks.guidance guided / unguided of the stage-wise model at 256 to 4096, default and heads-first.
 # Each step runs in its own process under a time limit and saves its rows as it measures them.
 set -u
 OUT=${1:-results/gpu}
@@ -16,8 +17,12 @@ step() {  # step NAME LIMIT_S ARGS...: one benchmark, its log beside its JSON
   timeout "$limit" python3 -m "$@" > "$OUT/log_$name.txt" 2>&1
   echo "$name: rc $? after $(( $(date +%s) - t0 )) s"
 }
-step latency_breakdown_layouts ${LIMIT_LATENCY:-330} benchmarks.latency_breakdown --repeats 20 \
+step latency_breakdown_layouts ${LIMIT_LATENCY:-250} benchmarks.latency_breakdown --repeats 20 \
   --variant-batches 1,1024,4096 --variants plain,_heads,_reduce --out "$OUT/latency_breakdown_layouts.json"
-step kernel_profile_layouts ${LIMIT_PROFILE:-150} benchmarks.kernel_profile --kernels xla_heads,xla_reduce \
+step kernel_profile_layouts ${LIMIT_PROFILE:-110} benchmarks.kernel_profile --kernels xla_heads,xla_reduce \
   --no-unroll --runs 5 --repeats 50 --out "$OUT/kernel_profile_layouts.json"
+for k in xla xla_heads; do
+  step bench_guidance_stagewise_$k ${LIMIT_GUIDANCE:-85} benchmarks.guidance --kernels $k --sections overhead \
+    --archs stagewise --batches 256,1024,4096 --out "$OUT/bench_guidance_stagewise_$k.json"
+done
 echo "done after $(( $(date +%s) - start )) s"
