@@ -223,6 +223,44 @@ def _fused_section(gpu: pathlib.Path, cpu: pathlib.Path, breakdowns: list) -> li
     return out + stopped
 
 
+_LAYOUTS = {"": "tokens (default)", "_heads": "heads", "_reduce": "reduce"}  # latency_breakdown suffix -> layout
+
+
+def _layouts_section(gpu: pathlib.Path, breakdowns: list) -> list[str]:
+    """Section 11: the blocks' attention layouts (`models.layers.ATTENTION`) in the chunk and the scans."""
+    chunks = [r for r in breakdowns if any(k.startswith("sampler_world_") and k[13:] in _LAYOUTS
+                                           for k in r["ms_per_chunk"])]
+    guided = [r for r in (_load(f) for f in sorted(gpu.glob("bench_guidance_stagewise_*.json"))) if r]
+    if not (chunks or guided):
+        return []
+    out = ["## 11. Attention layouts (`DiTBlock.attention`, `--kernels xla_heads` / `xla_reduce`)", "",
+           "The same blocks with their two attention contractions written three ways for XLA: `tokens` (einsums "
+           "over [..., n, heads, d], XLA transposes the operands), `heads` (q, k, v transposed once to heads-first) "
+           "and `reduce` (broadcast products summed in one fusion each, no GEMM). "
+           "`python -m benchmarks.latency_breakdown --variants plain,_heads,_reduce`.", ""]
+    for r in chunks:
+        ms = r["ms_per_chunk"]
+        out += [f"{_prov(r)}", "", "| layout | batch-1 chunk ms (sampler) | with the world inside ms |",
+                "|---|---|---|"]
+        out += [f"| {name} | {ms['sampler' + sfx]:.2f} | {ms['sampler_world' + sfx]:.2f} |"
+                for sfx, name in _LAYOUTS.items() if "sampler_world" + sfx in ms]
+        out += ["", "The 10-evaluation scans (joint model), ms per chunk:", "",
+                "| batch | layout | unguided ms | guided ms | guided / unguided | guided: largest change vs tokens |",
+                "|---|---|---|---|---|---|"]
+        for batch, v in r.get("variants_ms_per_chunk", {}).items():
+            change = r.get("variants_max_abs_change", {}).get(batch, {})
+            for sfx, name in _LAYOUTS.items():
+                if "guided" + sfx in v and "unguided" + sfx in v:
+                    c = change.get("guided" + sfx)
+                    out += [f"| {batch} | {name} | {v['unguided' + sfx]:.2f} | {v['guided' + sfx]:.2f} | "
+                            f"{v['guided' + sfx] / v['unguided' + sfx]:.2f} | {'' if c is None else f'{c:.1e}'} |"]
+        out += [""]
+    for g in guided:
+        out += [f"The stage-wise model's guided / unguided with `--kernels {g['kernels']}`. {_prov(g)}", ""]
+        out += overhead_table(g) + [""]
+    return out
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--gpu", default=str(ROOT / "results" / "gpu"))
@@ -393,6 +431,7 @@ def main(argv=None) -> None:
             out += [f"| {r['episodes']} | {r['run_s']:.2f} | {r['compile_s']:.1f} | {r['env_steps_per_s']:,.0f} |"
                     for r in cc["throughput"]] + [""]
     out += _fused_section(gpu, cpu, breakdowns)
+    out += _layouts_section(gpu, breakdowns)
     lean = [r for r in (_load(f) for d in (gpu, cpu) for f in sorted(d.glob("lean_vjp*.json"))) if r]
     if lean:
         out += ["## The hand-written GELU / softmax derivatives in the closed loop", "",
