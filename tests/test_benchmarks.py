@@ -48,6 +48,25 @@ def test_rows_of_a_stopped_run_are_read_back_from_its_log(tmp_path):
     assert _log_rows(log) == [("", {"batch": 1, "us": 40.5}), ("guided", {"wall_ms": 4.4, "kinds": [{"k": 1}]})]
 
 
+def test_layouts_section_reads_each_layout_and_its_ratio(tmp_path):
+    """Section 11 tabulates the chunk per attention layout and each scan's guided / unguided from the record."""
+    from benchmarks.report import _layouts_section
+
+    prov = {"device": "gpu:X", "jax": "0", "commit": "abc", "date": "d", "command": "c"}
+    r = {"provenance": prov, "ms_per_chunk": {"sampler": 4.0, "sampler_world": 5.0, "sampler_heads": 3.0,
+                                              "sampler_world_heads": 3.5, "sampler_pallas": 9.0,
+                                              "sampler_world_pallas": 9.5},
+         "variants_ms_per_chunk": {"4096": {"unguided": 50.0, "guided": 110.0, "unguided_heads": 40.0,
+                                            "guided_heads": 100.0}},
+         "variants_max_abs_change": {"4096": {"guided_heads": 2e-6}}}
+    lines = _layouts_section(tmp_path, [r])
+    assert "| tokens (default) | 4.00 | 5.00 |" in lines and "| heads | 3.00 | 3.50 |" in lines
+    assert "| 4096 | tokens (default) | 50.00 | 110.00 | 2.20 |  |" in lines
+    assert "| 4096 | heads | 40.00 | 100.00 | 2.50 | 2.0e-06 |" in lines
+    assert not any("pallas" in line for line in lines)  # the fused blocks are section 10's
+    assert _layouts_section(tmp_path, [{"ms_per_chunk": {"sampler_world_pallas": 1.0}}]) == []
+
+
 def test_closed_loop_rejects_unknown_sections(capsys):
     with pytest.raises(SystemExit):
         closed_loop_main(["--sections", "throughput,latency"])
