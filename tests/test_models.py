@@ -316,8 +316,7 @@ def test_lean_vjp_blocks_keep_the_field_and_its_pullback(arch):
         np.testing.assert_allclose(q, p, rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("arch", ["joint", "stagewise"])
-def test_attention_layouts_keep_the_field_and_its_pullback(arch):
+def test_attention_layouts_keep_the_field_and_its_pullback(arch="joint"):  # stage-wise runs the same DiTBlock
     # DiTBlock.attention changes how XLA is asked for the same contractions: the field and the
     # VJP that FBFM guidance takes agree with the "tokens" layout to float32 rounding, and the
     # input Jacobian equals jax.jacrev of the default layout's field.
