@@ -67,6 +67,18 @@ def test_layouts_section_reads_each_layout_and_its_ratio(tmp_path):
     assert _layouts_section(tmp_path, [{"ms_per_chunk": {"sampler_world_pallas": 1.0}}]) == []
 
 
+def test_hlo_counts_count_each_instruction_kind():
+    from benchmarks.hlo_counts import counts
+
+    x = jnp.ones((4, 3))
+    hlo = jax.jit(lambda x: (x @ x.T).T + 1).lower(x).as_text(dialect="hlo")
+    # Unoptimised: one dot, the two transposes as written, no fusion yet.
+    assert counts(hlo) == {"fusions": 0, "dots": 1, "custom_calls": 0, "transposes": 2}
+    assert counts("%t = f32[2,3]{1,0} transpose(%p), dimensions={1,0}\n"
+                  "%f = f32[2]{0} fusion(%t), kind=kLoop\n") == {"fusions": 1, "dots": 0, "custom_calls": 0,
+                                                                 "transposes": 1}
+
+
 def test_closed_loop_rejects_unknown_sections(capsys):
     with pytest.raises(SystemExit):
         closed_loop_main(["--sections", "throughput,latency"])
