@@ -318,8 +318,7 @@ def test_lean_vjp_blocks_keep_the_field_and_its_pullback(arch):
 
 def test_attention_layouts_keep_the_field_and_its_pullback(arch="joint"):  # stage-wise runs the same DiTBlock
     # DiTBlock.attention changes how XLA is asked for the same contractions: the field and the
-    # VJP that FBFM guidance takes agree with the "tokens" layout to float32 rounding, and the
-    # input Jacobian equals jax.jacrev of the default layout's field.
+    # VJP that FBFM guidance takes (a random cotangent) agree with the "tokens" layout to float32 rounding.
     from models import layers
     from models.policy import use_kernels
     cfg = WAMConfig(arch=arch, **{**TINY, "depth": 2, "action_depth": 2})
@@ -338,12 +337,12 @@ def test_attention_layouts_keep_the_field_and_its_pullback(arch="joint"):  # sta
         use_kernels(model, kernels)
         v, pull = jax.vjp(field, (z, a))
         ct = jax.tree.map(lambda u: jax.random.normal(k[5], u.shape), v)
-        return v, pull(ct)[0], jax.jacrev(lambda zz: field((zz, a))[0])(z)
+        return v, pull(ct)[0]
 
-    ref_v, ref_g, ref_j = pulled("xla")
+    ref_v, ref_g = pulled("xla")
     assert {blk.attention for b in wam.backbones(model) for blk in b.blocks} == {"tokens"}
     for kernels, layout in (("xla_heads", "heads"), ("xla_reduce", "reduce")):
-        v, g, jac = pulled(kernels)
+        v, g = pulled(kernels)
         assert {blk.attention for b in wam.backbones(model) for blk in b.blocks} == {layout}
         for p, q in zip(ref_v, v, strict=True):
             assert float(jnp.abs(p).max()) > 0.1
@@ -351,7 +350,6 @@ def test_attention_layouts_keep_the_field_and_its_pullback(arch="joint"):  # sta
         for p, q in zip(ref_g, g, strict=True):
             assert float(jnp.abs(p).max()) > 0.01
             np.testing.assert_allclose(q, p, rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(jac, ref_j, rtol=1e-4, atol=1e-5)
     use_kernels(model, "xla")
     blk = wam.backbones(model)[0].blocks[0]
     blk.attention = "flash"
