@@ -42,7 +42,8 @@ KERNELS = (*_ATTENTION, *_FUSED_ROWS)
 
 
 def use_kernels(model, kernels: str) -> None:
-    """Switch a merged model to `kernels` (one of KERNELS); "xla" leaves it as it is."""
+    """Switch a merged model to `kernels` (one of KERNELS): the "xla..." ones set every block's attention
+    layout ("xla" the default one); the "pallas..." ones pack the blocks for `models.fused`."""
     if kernels not in KERNELS:
         raise ValueError(f"kernels must be one of {KERNELS}; got {kernels!r}")
     if kernels in _ATTENTION:
