@@ -366,8 +366,8 @@ def main(argv=None) -> None:
                     "the scan fully unrolled, `_fused`: one matmul for all adaLN modulations; `_lean` (records before "
                     "2026-12-14): GELU and softmax with hand-written derivatives, `_autodiff` (later records, where "
                     "those are the default): with JAX's own; `_pallas`: the fused Pallas blocks of `models.fused`, "
-                    "`_pallas_rows16` the same in row tiles of 16, "
-                    "section 10):", ""] + variant_lines + [""]
+                    "`_pallas_rows16` the same in row tiles of 16, section 10; `_heads` / `_reduce`: the attention "
+                    "layouts, section 11):", ""] + variant_lines + [""]
     all_profiles = [r for r in (_load(f) for f in sorted(gpu.glob("kernel_profile*.json"))) if r]
     kernel_profiles = [r for r in all_profiles if r.get("batch", 1) == 1]
     large_batch = [r for r in all_profiles if r.get("batch", 1) > 1]
