@@ -11,17 +11,7 @@
 #    (benchmarks.guidance --sections overhead).
 # Each program runs in its own process under a time limit (the Pallas programs take 4 to 54 s each to
 # compile on an H200) and saves its rows as it measures them, so a stopped step keeps what it measured.
-set -u
-OUT=${1:-results/gpu}
-mkdir -p "$OUT"
-export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
-start=$(date +%s)
-step() {  # step NAME LIMIT_S ARGS...: one benchmark, its log beside its JSON
-  local name=$1 limit=$2; shift 2
-  local t0=$(date +%s)
-  timeout "$limit" python3 -m "$@" > "$OUT/log_$name.txt" 2>&1
-  echo "$name: rc $? after $(( $(date +%s) - t0 )) s"
-}
+source "$(dirname "$0")/gpu_steps.sh" "${1:-}"
 step fused_blocks_b64 150 benchmarks.fused_blocks --batches 64 --warps 4,8 --rows 0,16 \
   --out "$OUT/fused_blocks_b64.json"
 XLA_FLAGS="--xla_gpu_enable_command_buffer= ${XLA_FLAGS:-}" \

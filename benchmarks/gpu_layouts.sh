@@ -6,17 +6,7 @@
 # 2. benchmarks.kernel_profile at batch 1: kernels per evaluation, busy and idle device time, per layout;
 # 3. benchmarks.guidance guided / unguided of the stage-wise model at 256 to 4096, default and heads-first.
 # Each step runs in its own process under a time limit and saves its rows as it measures them.
-set -u
-OUT=${1:-results/gpu}
-mkdir -p "$OUT"
-export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
-start=$(date +%s)
-step() {  # step NAME LIMIT_S ARGS...: one benchmark, its log beside its JSON
-  local name=$1 limit=$2; shift 2
-  local t0=$(date +%s)
-  timeout "$limit" python3 -m "$@" > "$OUT/log_$name.txt" 2>&1
-  echo "$name: rc $? after $(( $(date +%s) - t0 )) s"
-}
+source "$(dirname "$0")/gpu_steps.sh" "${1:-}"
 step latency_breakdown_layouts ${LIMIT_LATENCY:-250} benchmarks.latency_breakdown --repeats 20 \
   --variant-batches 1,1024,4096 --variants plain,_heads,_reduce --out "$OUT/latency_breakdown_layouts.json"
 step kernel_profile_layouts ${LIMIT_PROFILE:-110} benchmarks.kernel_profile --kernels xla_heads,xla_reduce \

@@ -54,8 +54,6 @@ def main(argv=None) -> None:
                         f"of {[v[0] or 'plain' for v in VARIANTS]}")
     p.add_argument("--out", default="benchmarks/results/cpu/hlo_counts.json")
     a = p.parse_args(argv)
-    if a.batch < 1:
-        p.error(f"--batch must be >= 1, got {a.batch}")
     names = {"" if n == "plain" else n for n in a.variants.split(",")}
     if names - {v[0] for v in VARIANTS}:
         p.error(f"--variants must name some of {[v[0] or 'plain' for v in VARIANTS]}; got {a.variants!r}")

@@ -217,9 +217,6 @@ def main(argv=None) -> None:
             p.error(f"--{name} must be >= 1, got {getattr(a, name)}")
     out = pathlib.Path(a.out)
     kernels = [k for k in a.kernels.split(",") if k] + (["pallas", "pallas_rows16"] if a.pallas else [])
-    known = sorted({v[4] for v in VARIANTS} - {"xla"})
-    if set(kernels) - set(known):
-        p.error(f"--kernels must name some of {known}; got {a.kernels!r}")
     write(out, run(a.task, a.runs, a.repeats, not a.no_unroll, a.batch, a.autodiff, kernels,
                    saver(out, "benchmarks.kernel_profile")),
           "benchmarks.kernel_profile")

@@ -228,8 +228,8 @@ _LAYOUTS = {"": "tokens (default)", "_heads": "heads", "_reduce": "reduce"}  # l
 
 def _layouts_section(gpu: pathlib.Path, breakdowns: list) -> list[str]:
     """Section 11: the blocks' attention layouts (`models.layers.ATTENTION`) in the chunk and the scans."""
-    chunks = [r for r in breakdowns if any(k.startswith("sampler_world_") and k[13:] in _LAYOUTS
-                                           for k in r["ms_per_chunk"])]
+    other = {"sampler_world" + sfx for sfx in _LAYOUTS if sfx}  # a record that timed another layout's chunk
+    chunks = [r for r in breakdowns if other & set(r["ms_per_chunk"])]
     guided = [r for r in (_load(f) for f in sorted(gpu.glob("bench_guidance_stagewise_*.json"))) if r]
     if not (chunks or guided):
         return []

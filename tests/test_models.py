@@ -241,26 +241,38 @@ def test_truncated_latents_keep_the_first_steps_bit_for_bit(tmp_path):
             dataset.truncate_latents(str(src), str(tmp_path / "bad.npz"), bad)
 
 
-@pytest.mark.parametrize("arch", ["joint", "stagewise"])
-def test_fused_modulation_computes_the_same_field(arch):
-    # One matmul for all adaLN modulations (Backbone.fused_modulation) is the same arithmetic
-    # per output column: equal to float32 rounding, with random (non-zero) modulations.
+def _random_field(arch: str, model_seed: int, key_seed: int):
+    """A 2-block tiny model with non-zero output heads, random inputs (3 samples) and its field over (z, a):
+    `(model, field, (z, a), pullback)` where `pullback()` is `(field(x), its VJP of a random cotangent)`."""
     cfg = WAMConfig(arch=arch, **{**TINY, "depth": 2, "action_depth": 2})
-    model = _randomize_heads(wam.build(cfg), seed=3)
-    k = jax.random.split(jax.random.PRNGKey(5), 5)
+    model = _randomize_heads(wam.build(cfg), seed=model_seed)
+    k = jax.random.split(jax.random.PRNGKey(key_seed), 6)
     z, a = jax.random.normal(k[0], (3, cfg.n_slots, cfg.d_z)), jax.random.normal(k[1], (3, cfg.horizon, cfg.d_a))
     hist, task = jax.random.normal(k[2], (3, cfg.n_hist, cfg.d_z)), jax.random.normal(k[3], (3, cfg.d_c))
     tau = jax.random.uniform(k[4], (3,))
 
-    def outputs():
+    def field(x):
         if arch == "joint":
-            return model(z, a, tau, hist, task)
-        return model.state(z, tau, hist, task), model.action(a, tau, hist, task, z)
+            return model(x[0], x[1], tau, hist, task)
+        return model.state(x[0], tau, hist, task), model.action(x[1], tau, hist, task, x[0])
 
-    plain = outputs()
+    def pullback():
+        v, pull = jax.vjp(field, (z, a))
+        ct = jax.tree.map(lambda u: jax.random.normal(k[5], u.shape), v)
+        return v, pull(ct)[0]
+
+    return model, field, (z, a), pullback
+
+
+@pytest.mark.parametrize("arch", ["joint", "stagewise"])
+def test_fused_modulation_computes_the_same_field(arch):
+    # One matmul for all adaLN modulations (Backbone.fused_modulation) is the same arithmetic
+    # per output column: equal to float32 rounding, with random (non-zero) modulations.
+    model, field, x, _ = _random_field(arch, model_seed=3, key_seed=5)
+    plain = field(x)
     for b in wam.backbones(model):
         b.fused_modulation = True
-    fused = outputs()
+    fused = field(x)
     for p, f in zip(plain, fused, strict=True):
         assert float(jnp.abs(p).max()) > 0.1  # a non-trivial field
         np.testing.assert_allclose(f, p, rtol=1e-5, atol=1e-5)
@@ -287,26 +299,14 @@ def test_lean_gelu_and_softmax_match_autodiff_and_are_bitwise_forward():
 def test_lean_vjp_blocks_keep_the_field_and_its_pullback(arch):
     # DiTBlock.lean_vjp changes only the derivative rules: the field is bitwise the same and
     # the VJP that FBFM guidance takes (eq. fbfm-guided-field) agrees to float32 rounding.
-    cfg = WAMConfig(arch=arch, **{**TINY, "depth": 2, "action_depth": 2})
-    model = _randomize_heads(wam.build(cfg), seed=4)
+    model, _, _, pullback = _random_field(arch, model_seed=4, key_seed=6)
     assert all(blk.lean_vjp for b in wam.backbones(model) for blk in b.blocks)  # the default
-    k = jax.random.split(jax.random.PRNGKey(6), 6)
-    z, a = jax.random.normal(k[0], (3, cfg.n_slots, cfg.d_z)), jax.random.normal(k[1], (3, cfg.horizon, cfg.d_a))
-    hist, task = jax.random.normal(k[2], (3, cfg.n_hist, cfg.d_z)), jax.random.normal(k[3], (3, cfg.d_c))
-    tau = jax.random.uniform(k[4], (3,))
-
-    def field(x):
-        if arch == "joint":
-            return model(x[0], x[1], tau, hist, task)
-        return model.state(x[0], tau, hist, task), model.action(x[1], tau, hist, task, x[0])
 
     def pulled(lean):
         for b in wam.backbones(model):
             for blk in b.blocks:
                 blk.lean_vjp = lean
-        v, pull = jax.vjp(field, (z, a))
-        ct = jax.tree.map(lambda u: jax.random.normal(k[5], u.shape), v)
-        return v, pull(ct)[0]
+        return pullback()
 
     (v0, g0), (v1, g1) = pulled(False), pulled(True)
     for p, q in zip(v0, v1, strict=True):
@@ -321,23 +321,11 @@ def test_attention_layouts_keep_the_field_and_its_pullback(arch="joint"):  # sta
     # VJP that FBFM guidance takes (a random cotangent) agree with the "tokens" layout to float32 rounding.
     from models import layers
     from models.policy import use_kernels
-    cfg = WAMConfig(arch=arch, **{**TINY, "depth": 2, "action_depth": 2})
-    model = _randomize_heads(wam.build(cfg), seed=7)
-    k = jax.random.split(jax.random.PRNGKey(8), 6)
-    z, a = jax.random.normal(k[0], (3, cfg.n_slots, cfg.d_z)), jax.random.normal(k[1], (3, cfg.horizon, cfg.d_a))
-    hist, task = jax.random.normal(k[2], (3, cfg.n_hist, cfg.d_z)), jax.random.normal(k[3], (3, cfg.d_c))
-    tau = jax.random.uniform(k[4], (3,))
-
-    def field(x):
-        if arch == "joint":
-            return model(x[0], x[1], tau, hist, task)
-        return model.state(x[0], tau, hist, task), model.action(x[1], tau, hist, task, x[0])
+    model, field, x, pullback = _random_field(arch, model_seed=7, key_seed=8)
 
     def pulled(kernels):
         use_kernels(model, kernels)
-        v, pull = jax.vjp(field, (z, a))
-        ct = jax.tree.map(lambda u: jax.random.normal(k[5], u.shape), v)
-        return v, pull(ct)[0]
+        return pullback()
 
     ref_v, ref_g = pulled("xla")
     assert {blk.attention for b in wam.backbones(model) for blk in b.blocks} == {"tokens"}
@@ -354,5 +342,5 @@ def test_attention_layouts_keep_the_field_and_its_pullback(arch="joint"):  # sta
     blk = wam.backbones(model)[0].blocks[0]
     blk.attention = "flash"
     with pytest.raises(ValueError, match=r"DiTBlock.attention must be one of \('tokens', 'heads', 'reduce'\)"):
-        field((z, a))
+        field(x)
     assert layers.ATTENTION == ("tokens", "heads", "reduce")
