@@ -34,13 +34,27 @@ def counts(hlo: str) -> dict:
     return {k: len(re.findall(rx, hlo)) for k, rx in _KINDS.items()}
 
 
-def run(task: str, batch: int, variants) -> dict:
+def custom_call_targets(hlo: str) -> dict:
+    """How often each custom-call target (a cuBLAS GEMM, a Triton kernel, ...) occurs in an HLO module's text.
+
+    A GPU profile names custom-call kernels only as `custom-call`; the optimised program says what they run.
+    """
+    found = re.findall(r"custom-call\(.*?custom_call_target=\"([^\"]+)\"", hlo)
+    return {t: found.count(t) for t in sorted(set(found))}
+
+
+def run(task: str, batch: int, variants, dump: pathlib.Path | None = None) -> dict:
+    """Counts per program; with `dump`, each program's optimised HLO is written there as NAME.hlo.txt."""
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
     graphdef, params, _, cfg, source = default_model(task, "joint")
     rows = {}
     for name, (fn, args) in scan_variant_programs(graphdef, params, cfg, batch, variants).items():
-        rows[name] = counts(jax.jit(fn).lower(*args).compile().as_text())
+        hlo = jax.jit(fn).lower(*args).compile().as_text()
+        rows[name] = {**counts(hlo), "custom_call_targets": custom_call_targets(hlo)}
+        if dump is not None:
+            dump.mkdir(parents=True, exist_ok=True)
+            (dump / f"{name}_b{batch}.hlo.txt").write_text(hlo)
         print(name, rows[name], flush=True)
     return {"model": source, "batch": batch, "device": jax.devices()[0].device_kind, "programs": rows}
 
@@ -53,11 +67,13 @@ def main(argv=None) -> None:
                    help=f"latency_breakdown VARIANTS to compile ('plain' is the unsuffixed scan); "
                         f"of {[v[0] or 'plain' for v in VARIANTS]}")
     p.add_argument("--out", default="benchmarks/results/cpu/hlo_counts.json")
+    p.add_argument("--dump", type=pathlib.Path, default=None,
+                   help="folder to write each program's optimised HLO text into (NAME_bBATCH.hlo.txt)")
     a = p.parse_args(argv)
     names = {"" if n == "plain" else n for n in a.variants.split(",")}
     if names - {v[0] for v in VARIANTS}:
         p.error(f"--variants must name some of {[v[0] or 'plain' for v in VARIANTS]}; got {a.variants!r}")
-    write(pathlib.Path(a.out), run(a.task, a.batch, tuple(v for v in VARIANTS if v[0] in names)),
+    write(pathlib.Path(a.out), run(a.task, a.batch, tuple(v for v in VARIANTS if v[0] in names), a.dump),
           "benchmarks.hlo_counts")
 
 

@@ -68,7 +68,7 @@ def test_layouts_section_reads_each_layout_and_its_ratio(tmp_path):
 
 
 def test_hlo_counts_count_each_instruction_kind():
-    from benchmarks.hlo_counts import counts
+    from benchmarks.hlo_counts import counts, custom_call_targets
 
     x = jnp.ones((4, 3))
     hlo = jax.jit(lambda x: (x @ x.T).T + 1).lower(x).as_text(dialect="hlo")
@@ -77,6 +77,10 @@ def test_hlo_counts_count_each_instruction_kind():
     assert counts("%t = f32[2,3]{1,0} transpose(%p), dimensions={1,0}\n"
                   "%f = f32[2]{0} fusion(%t), kind=kLoop\n") == {"fusions": 1, "dots": 0, "custom_calls": 0,
                                                                  "transposes": 1}
+    gemm = '%g = (f32[8,8]{1,0}, s8[0]{0}) custom-call(%a, %b), custom_call_target="__cublas$lt$matmul", x=1\n'
+    hlo = gemm * 2 + '%c = f32[8]{0} custom-call(%a), custom_call_target="__triton", y=2\n'
+    assert custom_call_targets(hlo) == {"__cublas$lt$matmul": 2, "__triton": 1}
+    assert custom_call_targets("%t = f32[2,3]{1,0} transpose(%p), dimensions={1,0}\n") == {}
 
 
 def test_closed_loop_rejects_unknown_sections(capsys):
