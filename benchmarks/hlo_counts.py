@@ -44,7 +44,7 @@ def custom_call_targets(hlo: str) -> dict:
 
 
 def run(task: str, batch: int, variants, dump: pathlib.Path | None = None) -> dict:
-    """Counts per program; with `dump`, each program's optimised HLO is written there as NAME.hlo.txt."""
+    """Counts per program; with `dump`, each program's optimised HLO is written there as NAME_bBATCH.hlo.txt."""
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
     graphdef, params, _, cfg, source = default_model(task, "joint")
