@@ -13,6 +13,7 @@ different program, so compare variants within one backend only.
 from __future__ import annotations
 
 import argparse
+import collections
 import pathlib
 import re
 
@@ -39,8 +40,8 @@ def custom_call_targets(hlo: str) -> dict:
 
     A GPU profile names custom-call kernels only as `custom-call`; the optimised program says what they run.
     """
-    found = re.findall(r"custom-call\(.*?custom_call_target=\"([^\"]+)\"", hlo)
-    return {t: found.count(t) for t in sorted(set(found))}
+    found = collections.Counter(re.findall(r"custom-call\(.*?custom_call_target=\"([^\"]+)\"", hlo))
+    return dict(sorted(found.items()))
 
 
 def run(task: str, batch: int, variants, dump: pathlib.Path | None = None) -> dict:
@@ -49,11 +50,12 @@ def run(task: str, batch: int, variants, dump: pathlib.Path | None = None) -> di
         raise ValueError(f"batch must be >= 1, got {batch}")
     graphdef, params, _, cfg, source = default_model(task, "joint")
     rows = {}
+    if dump is not None:
+        dump.mkdir(parents=True, exist_ok=True)
     for name, (fn, args) in scan_variant_programs(graphdef, params, cfg, batch, variants).items():
         hlo = jax.jit(fn).lower(*args).compile().as_text()
         rows[name] = {**counts(hlo), "custom_call_targets": custom_call_targets(hlo)}
         if dump is not None:
-            dump.mkdir(parents=True, exist_ok=True)
             (dump / f"{name}_b{batch}.hlo.txt").write_text(hlo)
         print(name, rows[name], flush=True)
     return {"model": source, "batch": batch, "device": jax.devices()[0].device_kind, "programs": rows}
