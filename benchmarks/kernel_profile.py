@@ -12,6 +12,8 @@ device events give, per run of the program:
 - `kernels`: kernel launches (and `memcpy`: copies, e.g. a while loop's
   predicate sent to the host every iteration);
 - `busy_ms`: the union of the kernel intervals (time the device computes);
+- `kernel_ms`: the kernels' durations summed, copies apart (what `top` and
+  `kinds` give shares of);
 - `span_ms`: the device's time for the run (its "XLA Modules" event);
 - `gap_ms = span_ms - busy_ms`: device idle inside the run (launch latency,
   host round trips);
@@ -131,6 +133,7 @@ def summarise(streams: list[dict], modules: list[dict], runs: int, top: int = 12
         "kernels": len(kernels) / runs,
         "memcpy": len(copies) / runs,
         "busy_ms": busy / 1e3,
+        "kernel_ms": kernel_us / runs / 1e3,  # the kernels' durations summed (copies apart): what shares divide
         "span_ms": span / 1e3,
         "span_kind": span_kind,
         "gap_ms": max(span - busy, 0.0) / 1e3,

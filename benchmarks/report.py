@@ -111,6 +111,51 @@ def _dispatch_note(profile: dict, breakdowns: list) -> list[str]:
             f"with each other (batch {big}: {at_big}).", ""]
 
 
+# What each kind of kernel computes, for splitting a profile's time (benchmarks.kernel_profile's `kinds`: op
+# names without XLA's numeric suffix). `custom-call` stays apart: the profile does not say what it runs.
+_KERNEL_CLASSES = ("matmuls", "custom calls", "transposes", "element-wise and reductions", "kinds past the top list")
+
+
+def kernel_classes(q: dict, evaluations: int) -> dict[str, float]:
+    """ms per evaluation of one profiled program in each of _KERNEL_CLASSES.
+
+    Each kind's share of the kernel time times that time (`kernel_ms`; records made before it was kept
+    give their busy time, which also counts the copies); the kinds beyond the record's top list make
+    the last class, so the classes sum to the total.
+    """
+    total = q.get("kernel_ms", q["busy_ms"]) / evaluations
+    out = dict.fromkeys(_KERNEL_CLASSES, 0.0)
+    for k in q["kinds"]:
+        kind = k["kind"]
+        cls = ("matmuls" if kind in ("gemm_fusion_dot", "cublas-lt-matmul") or kind.startswith("cublas")
+               else "custom calls" if kind == "custom-call"
+               else "transposes" if "transpose" in kind else "element-wise and reductions")
+        out[cls] += k["share"] * total
+    out["kinds past the top list"] = total - sum(out.values())
+    return out
+
+
+def _excess_table(r: dict) -> list[str]:
+    """Where a large-batch profile's guided program spends more than twice its unguided one, per class."""
+    progs, n = r["programs"], r["evaluations"]
+    out = []
+    for g in (p for p in progs if p.startswith("guided")):
+        u = "unguided" + g[len("guided"):]
+        if not (progs.get(u, {}).get("kinds") and progs[g].get("kinds")):
+            continue
+        cu, cg = kernel_classes(progs[u], n), kernel_classes(progs[g], n)
+        basis = ("kernel time" if "kernel_ms" in progs[g] else
+                 "busy time (kernels and copies; this record predates `kernel_ms`) split by the kinds' shares")
+        out += [f"`{g}` against `{u}`, {basis} per evaluation by class (guided minus twice unguided is "
+                "what keeps the ratio above 2):", "",
+                "| class | unguided ms | guided ms | guided / unguided | guided - 2 x unguided ms |",
+                "|---|---|---|---|---|"]
+        rows = [(c, cu[c], cg[c]) for c in _KERNEL_CLASSES] + [("all", sum(cu.values()), sum(cg.values()))]
+        out += [f"| {c} | {a:.3f} | {b:.3f} | {b / a:.2f} | {b - 2 * a:+.3f} |" if a > 0 else
+                f"| {c} | {a:.3f} | {b:.3f} | | {b - 2 * a:+.3f} |" for c, a, b in rows] + [""]
+    return out
+
+
 def _block_table(rows: list[dict]) -> list[str]:
     """The table of benchmarks.fused_blocks' rows: one line per (batch, implementation), unguided and guided."""
     cells = {}
@@ -420,6 +465,7 @@ def main(argv=None) -> None:
             if q.get("kinds"):
                 out += [f"{n}, by kind (launches per run, share of kernel time): " + "; ".join(
                     f"`{k['kind']}` {k['per_run']:.0f} ({100 * k['share']:.0f}%)" for k in q["kinds"]) + ".", ""]
+        out += _excess_table(r)
     if gc or cc:
         out += ["## CPU figures (this project's 2-core development machine)", ""]
         if gc:

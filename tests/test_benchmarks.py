@@ -67,6 +67,35 @@ def test_layouts_section_reads_each_layout_and_its_ratio(tmp_path):
     assert _layouts_section(tmp_path, [{"ms_per_chunk": {"sampler_world_pallas": 1.0}}]) == []
 
 
+def test_kernel_classes_split_the_guided_excess_over_twice_unguided():
+    """Each kind's share times the kernel time, per evaluation, grouped by class; the classes sum to the total."""
+    from benchmarks.report import _excess_table, kernel_classes
+
+    u = {"kernel_ms": 40.0, "busy_ms": 41.0, "kinds": [{"kind": "gemm_fusion_dot", "share": 0.5},
+                                                        {"kind": "input_transpose_fusion", "share": 0.25},
+                                                        {"kind": "loop_add_fusion", "share": 0.25}]}
+    g = {"kernel_ms": 100.0, "busy_ms": 101.0, "kinds": [{"kind": "gemm_fusion_dot", "share": 0.3},
+                                                          {"kind": "cublas-lt-matmul", "share": 0.1},
+                                                          {"kind": "custom-call", "share": 0.1},
+                                                          {"kind": "wrapped_transpose", "share": 0.2},
+                                                          {"kind": "loop_multiply_fusion", "share": 0.3}]}
+    cu, cg = kernel_classes(u, 10), kernel_classes(g, 10)
+    assert cu == {"matmuls": 2.0, "custom calls": 0.0, "transposes": 1.0, "element-wise and reductions": 1.0,
+                  "kinds past the top list": 0.0}
+    assert cg["matmuls"] == pytest.approx(4.0) and cg["custom calls"] == pytest.approx(1.0)
+    assert cg["transposes"] == pytest.approx(2.0) and cg["element-wise and reductions"] == pytest.approx(3.0)
+    assert sum(cg.values()) == pytest.approx(10.0)
+    # A record without kernel_ms falls back to busy time; a top list short of 100% leaves the rest over.
+    assert kernel_classes({"busy_ms": 20.0, "kinds": [{"kind": "custom-call", "share": 0.75}]}, 2) == {
+        "matmuls": 0.0, "custom calls": 7.5, "transposes": 0.0, "element-wise and reductions": 0.0,
+        "kinds past the top list": 2.5}
+    lines = _excess_table({"evaluations": 10, "programs": {"unguided": u, "guided": g}})
+    assert "| matmuls | 2.000 | 4.000 | 2.00 | +0.000 |" in lines
+    assert "| custom calls | 0.000 | 1.000 | | +1.000 |" in lines
+    assert "| element-wise and reductions | 1.000 | 3.000 | 3.00 | +1.000 |" in lines
+    assert "| all | 4.000 | 10.000 | 2.50 | +2.000 |" in lines
+
+
 def test_hlo_counts_count_each_instruction_kind():
     from benchmarks.hlo_counts import counts, custom_call_targets
 
