@@ -127,7 +127,7 @@ def kernel_classes(q: dict, evaluations: int) -> dict[str, float]:
     out = dict.fromkeys(_KERNEL_CLASSES, 0.0)
     for k in q["kinds"]:
         kind = k["kind"]
-        cls = ("matmuls" if kind in ("gemm_fusion_dot", "cublas-lt-matmul") or kind.startswith("cublas")
+        cls = ("matmuls" if kind == "gemm_fusion_dot" or kind.startswith("cublas")
                else "custom calls" if kind == "custom-call"
                else "transposes" if "transpose" in kind else "element-wise and reductions")
         out[cls] += k["share"] * total
@@ -145,9 +145,9 @@ def _excess_table(r: dict) -> list[str]:
             continue
         cu, cg = kernel_classes(progs[u], n), kernel_classes(progs[g], n)
         basis = ("kernel time" if "kernel_ms" in progs[g] else
-                 "busy time (kernels and copies; this record predates `kernel_ms`) split by the kinds' shares")
-        out += [f"`{g}` against `{u}`, {basis} per evaluation by class (guided minus twice unguided is "
-                "what keeps the ratio above 2):", "",
+                 "busy time (kernels and copies; this record predates `kernel_ms`)")
+        out += [f"`{g}` against `{u}`: {basis} per evaluation, split by class with the kinds' shares (guided "
+                "minus twice unguided is what keeps the ratio above 2):", "",
                 "| class | unguided ms | guided ms | guided / unguided | guided - 2 x unguided ms |",
                 "|---|---|---|---|---|"]
         rows = [(c, cu[c], cg[c]) for c in _KERNEL_CLASSES] + [("all", sum(cu.values()), sum(cg.values()))]
