@@ -151,8 +151,8 @@ def _excess_table(r: dict) -> list[str]:
                 "| class | unguided ms | guided ms | guided / unguided | guided - 2 x unguided ms |",
                 "|---|---|---|---|---|"]
         rows = [(c, cu[c], cg[c]) for c in _KERNEL_CLASSES] + [("all", sum(cu.values()), sum(cg.values()))]
-        out += [f"| {c} | {a:.3f} | {b:.3f} | {b / a:.2f} | {b - 2 * a:+.3f} |" if a > 0 else
-                f"| {c} | {a:.3f} | {b:.3f} | | {b - 2 * a:+.3f} |" for c, a, b in rows] + [""]
+        out += [f"| {c} | {a:.3f} | {b:.3f} |{f' {b / a:.2f} ' if a > 0 else ' '}| {b - 2 * a:+.3f} |"
+                for c, a, b in rows] + [""]
     return out
 
 
