@@ -233,7 +233,15 @@ class MjxTask:
         Args:
           rng: PRNG key; initial state and disturbance use separate sub-keys.
         Returns:
-          The initial State (``info["step"] == 0``).
+          The initial State (``info["step"] == 0``). Its ``data`` holds the sampled
+          positions, velocities and goal markers; the quantities MuJoCo derives from
+          them (body poses, contacts, constraint forces) stay as ``mjx.make_data``
+          leaves them, as after ``mj_resetData``, until the first ``step`` computes
+          them. ``mjx.step`` recomputes all of them from the state before using any,
+          so an ``mjx.forward`` here would change no trajectory (bitwise; tested) but
+          would put a second copy of MuJoCo's pipeline, and about 10 s of XLA compile
+          on the CPU, into every program that resets (``mjx.forward(task.mjx_model,
+          state.data)`` computes them where they are wanted).
         """
         rng, init_key, kick_key = jax.random.split(rng, 3)
         qpos, qvel, task_info = self._sample_initial(init_key)
@@ -249,7 +257,6 @@ class MjxTask:
             qvel=qvel.astype(jnp.float32),
             mocap_pos=self._mocap_pos(condition),
         )
-        data = mjx.forward(self._mjx_model, data)
         obs = self._get_obs(data, info)
         success = self.success_now(obs, condition).astype(jnp.float32)
         return State(

@@ -118,6 +118,23 @@ def test_reset_and_step_shapes_and_no_nan(task: Compiled):
     assert np.allclose(np.asarray(env.decode(env.encode(obs))), obs, rtol=0, atol=1e-6)
 
 
+def test_reset_without_forward_changes_no_trajectory(task: Compiled):
+    """`reset` skips `mjx.forward` (sim/env.py): the first step recomputes what it would derive, so
+    a trajectory from the reset state equals, bitwise, one from the state forwarded first."""
+    from mujoco import mjx
+
+    states = task.reset(task.keys(3))
+    forwarded = states.replace(data=jax.jit(jax.vmap(lambda d: mjx.forward(task.env.mjx_model, d)))(states.data))
+    assert not np.array_equal(np.asarray(forwarded.data.xpos), np.asarray(states.data.xpos))  # forward did work
+    shape = (OPEN_LOOP_STEPS, BATCH, task.env.action_size)
+    actions = jax.random.uniform(jax.random.PRNGKey(4), shape, minval=-1, maxval=1)
+    (end_a, (obs_a, _, succ_a)), (end_b, (obs_b, _, succ_b)) = (task.open_loop(s, actions) for s in (states, forwarded))
+    np.testing.assert_array_equal(np.asarray(obs_a), np.asarray(obs_b))
+    np.testing.assert_array_equal(np.asarray(succ_a), np.asarray(succ_b))
+    for field in ("qpos", "qvel", "qacc", "xpos", "efc_force", "qacc_warmstart"):
+        np.testing.assert_array_equal(np.asarray(getattr(end_a.data, field)), np.asarray(getattr(end_b.data, field)))
+
+
 def test_expert_meets_bar(task: Compiled):
     obs, success, kick = task.expert_runs()
     final = success[:, -1] > 0.5
