@@ -234,8 +234,9 @@ def _noise(spec: RolloutSpec, key, slot_shape, d_a) -> JointChunk:
 
 def _sample(policy, spec: RolloutSpec, gparams, cond, constraints, delay, x0: JointChunk, world, world_state, overlap):
     """One chunk from noise `x0` under the mode's masks, with the world inside the scan."""
+    # The transitions released after the last evaluation run in `_hand_off`'s loop (release_all=False).
     common = dict(solver=solvers.make_solver(spec.solver), world=world, world_state=world_state,
-                  overlap_actions=overlap, window=spec.window, reuse=spec.native_every > 1)
+                  overlap_actions=overlap, window=spec.window, reuse=spec.native_every > 1, release_all=False)
     if spec.arch == "joint":
         field = lambda x, tau: policy.field(x, tau, cond)  # noqa: E731
         return samplers.sample_joint(field, x0, constraints, gparams, _schedules(spec, delay), **common)
@@ -251,7 +252,8 @@ def _sample_bid(policy, spec: RolloutSpec, gparams, cond, constraints, delay, ke
     """BID's backward coherence: the best of N native samples against the committed prefix.
 
     Candidates are sampled without feedback (mode NONE), so the environment runs
-    once, after the selection, on the same committed actions.
+    once, after the selection, on the same committed actions: all `delay` of them
+    in `_hand_off` (the result's `exec` has executed none).
     """
     none = dataclasses.replace(gparams, mode=jnp.asarray(masks.Mode.NONE, jnp.int32))
     keys = jax.random.split(key, spec.bid_samples)
@@ -260,8 +262,7 @@ def _sample_bid(policy, spec: RolloutSpec, gparams, cond, constraints, delay, ke
     w = constraints.action_weight[:, None]
     loss = jax.vmap(lambda a: jnp.sum(w * jnp.square(a - constraints.action_target)))(cands.x.a)
     best = jax.tree.map(lambda c: c[jnp.argmin(loss)], (cands.x, cands.diagnostics))
-    ex = samplers.execute(world, samplers.ExecState(world_state, constraints.feedback, jnp.zeros((), jnp.int32)),
-                          overlap, constraints.offsets, spec.window, delay)
+    ex = samplers.ExecState(world_state, constraints.feedback, jnp.zeros((), jnp.int32))
     return samplers.SampleResult(x=best[0], exec=ex, diagnostics=best[1], context=None)
 
 
@@ -272,15 +273,40 @@ def _committed(chunk_a: jax.Array, execution) -> jax.Array:
     return jnp.where((idx < horizon)[:, None], chunk_a[jnp.minimum(idx, horizon - 1)], 0.0)
 
 
-def _execute(world: samplers.World, state, hist: hs.History, actions, start, stop):
-    """Executes actions[start:stop] with no solver running; each goes straight into the history."""
+def _hand_off(world: samplers.World, ex: samplers.ExecState, hist: hs.History, y_a, chunk_a, offsets, window: int,
+              delay, s, t0):
+    """The rest of a wave after its solve, in one loop over transitions `ex.done .. max(delay, s) - 1`.
 
-    def body(j, carry):
-        state, hist = carry
-        state, z = world.step(state, actions[j])
-        return state, hs.append(hist, z, actions[j], state[1].t)
+    Transitions below `delay` are the committed overlap `y_a` that the clock released
+    after the last evaluation: observed as feedback, as inside the solve. At hand-off
+    the wave's observed transitions are promoted into the history; the new chunk's
+    actions `delay .. s - 1` then go straight into it. One loop for both kinds keeps
+    one copy of the environment step (most of the program's XLA compile) instead of
+    two; their latents wait in a [H] buffer until the promotion has run, so the
+    history's order is that of execution.
 
-    return jax.lax.fori_loop(start, stop, body, (state, hist))
+    Returns:
+      (ExecState after the wave's transitions, history for the next launch).
+    """
+    horizon = chunk_a.shape[0]
+    last = horizon - 1
+
+    def body(carry):
+        e, zs, ts = carry
+        j = e.done
+        overlap = j < delay
+        action = jnp.where(overlap, y_a[jnp.minimum(j, last)], chunk_a[jnp.minimum(j, last)])
+        state, z = world.step(e.world, action)
+        observed = fb.observe(e.feedback, z, offsets, window)
+        feedback = jax.tree.map(lambda new, old: jnp.where(overlap, new, old), observed, e.feedback)
+        i = jnp.minimum(j, last)
+        return samplers.ExecState(state, feedback, j + 1), zs.at[i].set(z), ts.at[i].set(state[1].t)
+
+    carry = (ex, jnp.zeros((horizon,) + hist.z.shape[1:], hist.z.dtype), jnp.zeros((horizon,), jnp.int32))
+    ex, zs, ts = jax.lax.while_loop(lambda c: c[0].done < jnp.maximum(delay, s), body, carry)
+    hist = hs.promote(hist, ex.feedback, y_a, delay, t0)
+    hist = jax.lax.fori_loop(delay, s, lambda j, h: hs.append(h, zs[j], chunk_a[j], ts[j]), hist)
+    return ex, hist
 
 
 def _wave(policy, env: EnvFns, spec: RolloutSpec, params: RolloutParams, carry: _Carry, w):
@@ -306,13 +332,13 @@ def _wave(policy, env: EnvFns, spec: RolloutSpec, params: RolloutParams, carry: 
         x0 = _noise(spec, key, constraints.feedback.target.shape, y_a.shape[-1])
         res = _sample(policy, spec, gparams, cond, constraints, delay, x0, world, carry.world, y_a)
     # Hand-off: observed transitions become history only now, before the next launch.
-    hist = hs.promote(carry.hist, res.exec.feedback, y_a, res.exec.done, t0)
-    state, hist = _execute(world, res.exec.world, hist, res.x.a, delay, s)
+    ex, hist = _hand_off(world, res.exec, carry.hist, y_a, res.x.a, constraints.offsets, spec.window, delay, s, t0)
+    state = ex.world
     diff = jnp.where((jnp.arange(spec.horizon) < delay)[:, None], res.x.a - y_a, 0.0)
     record = WaveRecord(
         t=t0, delay=delay, z_hat=res.x.z, a_hat=res.x.a, committed=y_a,
         prefix_error=jnp.sqrt(jnp.sum(diff**2) / jnp.maximum(delay * y_a.shape[-1], 1)),
-        history_t=carry.hist.t, feedback_rejected=res.exec.feedback.rejected, diagnostics=res.diagnostics,
+        history_t=carry.hist.t, feedback_rejected=ex.feedback.rejected, diagnostics=res.diagnostics,
     )
     return _Carry(state, hist, res.x.a, carry.task, carry.key), record
 

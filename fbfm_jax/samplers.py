@@ -331,6 +331,7 @@ def sample_joint(
     overlap_actions: jax.Array | None = None,
     window: int = 1,
     reuse: bool = False,
+    release_all: bool = True,
 ) -> SampleResult:
     """Joint FBFM (Q = X): one flow over [Z; A] with the block mask (Section 3.4).
 
@@ -348,6 +349,10 @@ def sample_joint(
       window: observations per slot target (static).
       reuse: honour `schedule.native` and reuse the native velocity and Jacobian at
         skipped evaluations (static).
+      release_all: execute, before returning, the transitions the clock releases after
+        the last evaluation (up to `schedule.released[-1]`, the delay) (static). False
+        leaves them to the caller, whose own loop goes on from `exec.done`; the closed
+        loop does, so that its program holds one copy of the environment step fewer.
     Returns:
       SampleResult with x the generated JointChunk.
     """
@@ -365,7 +370,8 @@ def sample_joint(
     stage = _Stage(field=lambda x, tau, snap: field(x, tau), constraint=constraint, split=lambda t: (t.z, t.a))
     run, ex0 = _start(constraints, world, world_state, overlap_actions, window)
     x, ex, diags = _guided_scan(stage, solver, x0, schedule, params.beta, reuse, run, ex0)
-    ex = run.release(ex, schedule.released[-1])
+    if release_all:
+        ex = run.release(ex, schedule.released[-1])
     return SampleResult(x=x, exec=ex, diagnostics=diags, context=None)
 
 
@@ -391,6 +397,7 @@ def sample_stagewise(
     overlap_actions: jax.Array | None = None,
     window: int = 1,
     reuse: bool = False,
+    release_all: bool = True,
 ) -> SampleResult:
     """Stage-wise FBFM (Q = Z, then Q = A), Section 3.3.
 
@@ -408,7 +415,9 @@ def sample_stagewise(
         clocks run on one environment (see `split_clock`).
       Other arguments as in `sample_joint`.
     Returns:
-      SampleResult with x = JointChunk(z=Z_hat, a=A_hat) and context = the final Z_check.
+      SampleResult with x = JointChunk(z=Z_hat, a=A_hat) and context = the final Z_check
+      (refreshed from the feedback of `exec`: with `release_all=False`, that of the last
+      action evaluation).
     """
     _check_chunk(JointChunk(z0, a0), constraints)
     gates = masks.mode_gates(params.mode)
@@ -425,7 +434,8 @@ def sample_stagewise(
         split=lambda t: (None, t),
     )
     a_hat, ex, diag_a = _guided_scan(action_stage, solver, a0, action_schedule, params.beta, reuse, run, ex)
-    ex = run.release(ex, action_schedule.released[-1])
+    if release_all:
+        ex = run.release(ex, action_schedule.released[-1])
     diags = jax.tree.map(lambda p, q: jnp.concatenate([p, q]), diag_z, diag_a)
     return SampleResult(x=JointChunk(z=z_hat, a=a_hat), exec=ex, diagnostics=diags, context=context(ex.feedback))
 

@@ -159,3 +159,16 @@ def test_bad_spec():
     with pytest.raises(ValueError, match="state_stride must divide horizon"):
         rollout.RolloutSpec(arch="joint", horizon=10, state_stride=4, n_hist=1, hist_stride=1,
                             episode_length=10, min_execution=5)
+
+
+@pytest.mark.parametrize("arch, kw, copies", [("joint", {}, 2), ("stagewise", {}, 3), ("joint", {"bid_samples": 2}, 1)])
+def test_program_holds_one_environment_step_per_flow_and_one_for_the_hand_off(arch, kw, copies):
+    """Each traced copy of the environment step is a copy of MuJoCo's pipeline in the compiled program
+    (most of its XLA compile): one inside each solver scan, one for the rest of the wave (BID's
+    candidates run without the world, so it has only the hand-off's)."""
+    env, traced = _env(), []
+    env = env._replace(step=lambda s, a, step=env.step: traced.append(1) or step(s, a))
+    policy = _joint_policy() if arch == "joint" else _stagewise_policy()
+    jax.eval_shape(lambda p, k: rollout.evaluate(policy, env, _spec(arch, **kw), p, k),
+                   _params([masks.Mode.FBFM]), jnp.stack([jax.random.PRNGKey(0)]))
+    assert len(traced) == copies

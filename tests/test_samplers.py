@@ -257,6 +257,35 @@ def test_stagewise_feedback_after_state_flow_refreshes_only_the_action_context(p
     assert rtc.diagnostics.tau.shape == (kz + ka,)
 
 
+def test_release_all_false_leaves_the_last_transitions_to_the_caller(problem):
+    """`release_all=False` returns after the last evaluation's release; executing the rest with
+    `samplers.execute` gives, bitwise, what the sampler gives with `release_all=True`."""
+    field, x0, committed, latents = problem
+    state_field, action_field = _stagewise_fields()
+    delay, kz, ka = 8, 4, 6
+    released = clock.uniform_clock(K, delay)  # [0, 0, 1, ..., 7, 8]: the 8th arrives after the last evaluation
+    rz, ra = samplers.split_clock(released, kz)
+    common = dict(world=samplers.replay_world(), world_state=(latents, 0), overlap_actions=committed)
+    params = samplers.guidance_params(mode=masks.Mode.FBFM)
+    runs = {
+        "joint": lambda release_all: samplers.sample_joint(
+            field, x0, _constraints(committed), params, samplers.make_schedule(solvers.flow_times(K), released),
+            release_all=release_all, **common),
+        "stagewise": lambda release_all: samplers.sample_stagewise(
+            state_field, action_field, x0.z, x0.a, _constraints(committed), params,
+            samplers.make_schedule(solvers.flow_times(kz), rz), samplers.make_schedule(solvers.flow_times(ka), ra),
+            release_all=release_all, **common),
+    }
+    for name, run in runs.items():
+        full, part = run(True), run(False)
+        assert int(full.exec.done) == delay and int(part.exec.done) == int(released[-2]) == delay - 1, name
+        assert int(part.exec.feedback.n_stream) == delay - 1 and bool(full.exec.feedback.observed[1]), name
+        assert not bool(part.exec.feedback.observed[1]), name  # slot 2 (offset 8) awaits the 8th transition
+        rest = samplers.execute(samplers.replay_world(), part.exec, committed, OFFSETS, 1, delay)
+        assert tree_equal(rest, full.exec) and tree_equal(part.x, full.x), name
+        assert tree_equal(part.diagnostics, full.diagnostics), name
+
+
 def test_stagewise_state_flow_is_guided_by_feedback(problem):
     _, x0, committed, latents = problem
     state_field, action_field = _stagewise_fields()
