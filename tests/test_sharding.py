@@ -17,9 +17,13 @@ SCRIPT = textwrap.dedent(
 
     d = tempfile.mkdtemp()
     save_random_checkpoint(d, "push", "joint")
-    cell = wiring.load_cell("push", "joint", checkpoints=d, num_steps=3, min_execution=8)
-    rows = [M.method_params(m, 16, delay=8, execution=8, kp=1.0, p_z=1.0, p_a=1.0, beta=10.0) for m in ("rtc", "fbfm")]
-    keys = ev.episode_keys(0, "push", 3)  # 2 x 3 = 6 episodes: padded to 8 over 4 devices
+    # The cell and rows of `fbfm eval ARGV` below: its one-process run over 4 devices then reuses this
+    # program from the persistent compilation cache.
+    cfg = ev.EvalConfig(tasks=("push",), methods=("rtc", "fbfm"), episodes=3, num_steps=3, checkpoints=d)
+    cell = ev.load_eval_cell(cfg, "push", "joint")
+    rows = [M.method_params(m, 16, delay=cfg.delay, execution=cfg.s, kp=cfg.kp, p_z=1.0, p_a=cfg.p_a, beta=cfg.beta)
+            for m in cfg.methods]
+    keys = ev.episode_keys(cfg.seed, "push", cfg.episodes)  # 2 x 3 = 6 episodes: padded to 8 over 4 devices
     four = ev.Runner(cell, mesh=sharding.mesh(jax.devices()))(rows, keys)
     one = ev.Runner(cell, mesh=sharding.mesh(jax.devices()[:1]))(rows, keys)
     diffs = {f: max(float(np.max(np.abs(np.asarray(a[f], float) - np.asarray(b[f], float))
@@ -87,8 +91,8 @@ def _eval_processes(root, argv, n, devices_each, logs, timeout=600):
 
 def test_two_processes_run_one_evaluation_equal_to_one_process(tmp_path):
     """Two processes of 2 devices each (the multi-host path on one machine): one program over the 4
-    devices, one result store written by process 0, equal to a single-process run; a rerun resumes
-    on both processes (no compile)."""
+    devices, one result store written by process 0, equal to a single-process run over 4 devices (which
+    the test above shows equal to one device); a rerun resumes on both processes (no compile)."""
     import numpy as np
 
     from tests.helpers import save_random_checkpoint
@@ -101,15 +105,16 @@ def test_two_processes_run_one_evaluation_equal_to_one_process(tmp_path):
     for d in logs:
         d.mkdir()
     two = _eval_processes(root, argv + ["--out", str(tmp_path / "two")], 2, 2, logs[0])
-    one = _eval_processes(root, argv + ["--out", str(tmp_path / "one")], 1, 1, logs[1])
+    one = _eval_processes(root, argv + ["--out", str(tmp_path / "one")], 1, 4, logs[1])
     assert "successes" in two[0] and "wrote" in two[0] and "wrote" in one[0]
     assert "successes" not in two[1] and "wrote" not in two[1]  # process 1 prints no table and writes nothing
     rec2, rec1 = (json.loads((tmp_path / d / "mh.json").read_text()) for d in ("two", "one"))
-    assert rec2["provenance"]["device"].endswith("x4") and rec1["provenance"]["device"].endswith("x1")
+    assert rec2["provenance"]["device"].endswith("x4") and rec1["provenance"]["device"].endswith("x4")
+    assert rec2["provenance"]["processes"] == 2 and rec1["provenance"]["processes"] == 1
     (chunk2,), (chunk1,) = (sorted((tmp_path / d / "mh").glob("*.npz")) for d in ("two", "one"))
     a, b = np.load(chunk2), np.load(chunk1)
     assert sorted(a.files) == sorted(b.files)
-    for f in a.files:  # 6 episodes padded to 8 over 4 devices of 2 processes, against 1 device
+    for f in a.files:  # 6 episodes padded to 8 over 4 devices, of 2 processes and of 1
         if f.endswith(("/success", "/length")):
             np.testing.assert_array_equal(a[f], b[f], err_msg=f)
         else:

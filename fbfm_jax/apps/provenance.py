@@ -39,6 +39,7 @@ def record(command: str | None = None) -> dict:
         "commit": commit(),
         "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         "device": f"{dev.platform}:{getattr(dev, 'device_kind', '?')} x{jax.device_count()}",
+        "processes": jax.process_count(),  # > 1: one evaluation over several hosts' devices
         "jax": jax.__version__,
         "python": platform.python_version(),
         "command": command or " ".join(["fbfm"] + sys.argv[1:]),
