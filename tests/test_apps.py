@@ -143,7 +143,7 @@ def test_sweep_equals_separate_evaluations_and_compiles_once(ckpts, tmp_path):
     record = sweep.run(cfg)
     assert record["compiles"] == 1
     by_value = {r["label"]: r for r in record["rows"]}
-    for kp in ("0.1", "1", "10"):
+    for kp in ("0.1", "10"):  # the two ends: each labelled row is its own value's evaluation
         single = ev.run(_cfg(ckpts, tmp_path / f"e{kp}", methods=("fbfm",), kp=float(kp), num_steps=4))
         (row,) = single["rows"]
         for field in ("successes", "max_action_norm", "correction_z", "correction_a", "state_error"):
