@@ -294,12 +294,10 @@ def _hand_off(world: samplers.World, ex: samplers.ExecState, hist: hs.History, y
     def body(carry):
         e, zs, ts = carry
         j = e.done
-        overlap = j < delay
-        action = jnp.where(overlap, y_a[jnp.minimum(j, last)], chunk_a[jnp.minimum(j, last)])
-        state, z = world.step(e.world, action)
+        i, overlap = jnp.minimum(j, last), j < delay
+        state, z = world.step(e.world, jnp.where(overlap, y_a[i], chunk_a[i]))
         observed = fb.observe(e.feedback, z, offsets, window)
         feedback = jax.tree.map(lambda new, old: jnp.where(overlap, new, old), observed, e.feedback)
-        i = jnp.minimum(j, last)
         return samplers.ExecState(state, feedback, j + 1), zs.at[i].set(z), ts.at[i].set(state[1].t)
 
     carry = (ex, jnp.zeros((horizon,) + hist.z.shape[1:], hist.z.dtype), jnp.zeros((horizon,), jnp.int32))

@@ -239,9 +239,9 @@ class MjxTask:
           leaves them, as after ``mj_resetData``, until the first ``step`` computes
           them. ``mjx.step`` recomputes all of them from the state before using any,
           so an ``mjx.forward`` here would change no trajectory (bitwise; tested) but
-          would put a second copy of MuJoCo's pipeline, and about 10 s of XLA compile
-          on the CPU, into every program that resets (``mjx.forward(task.mjx_model,
-          state.data)`` computes them where they are wanted).
+          would put one more copy of MuJoCo's pipeline, much of a program's XLA
+          compile (README, Performance), into every program that resets
+          (``mjx.forward(task.mjx_model, state.data)`` computes them where wanted).
         """
         rng, init_key, kick_key = jax.random.split(rng, 3)
         qpos, qvel, task_info = self._sample_initial(init_key)

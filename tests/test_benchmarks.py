@@ -192,3 +192,20 @@ def test_push_sequence_ending_stats_closed_form():
     assert s["failed_median_offset_along_ab_m"] == pytest.approx((0.03 - 0.05) / 2)
     assert s["failed_median_puck_to_b_m"] == pytest.approx((np.hypot(0.03, 0.12) + np.hypot(0.05, 0.04)) / 2)
     assert all(v is None for v in ending_stats(np.zeros((0, 9)), np.zeros((0, 4))).values())
+
+
+def test_program_outputs_compare_flags_every_kind_of_difference(tmp_path, capsys):
+    from benchmarks.program_outputs import differing, main
+
+    a = {"x": np.array([1.0, np.nan]), "n": np.arange(3), "only_a": np.zeros(1)}
+    assert differing(a, dict(a)) == []
+    b = {"x": np.array([1.0, np.nan]), "n": np.arange(3)}
+    assert differing(a, b) == ["only_a"]  # a missing array; NaN equals NaN
+    assert differing(b, {**b, "x": np.array([np.nextafter(1.0, 2.0), np.nan])}) == ["x"]  # one ulp
+    assert differing(b, {**b, "n": np.arange(3, dtype=np.int16)}) == ["n"]  # same values, other dtype
+    assert differing(b, {**b, "n": np.arange(3)[None]}) == ["n"]  # same values, other shape
+    np.savez(tmp_path / "a.npz", **b)
+    np.savez(tmp_path / "b.npz", **{**b, "x": np.array([2.0, np.nan])})
+    assert main(["--compare", str(tmp_path / "a.npz"), str(tmp_path / "a.npz")]) == 0
+    assert main(["--compare", str(tmp_path / "a.npz"), str(tmp_path / "b.npz")]) == 1
+    assert "2 arrays; 1 differ\n  x" in capsys.readouterr().out
