@@ -9,7 +9,7 @@ OLD=$1; OUT=${2:-results/gpu}; mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 base=${PYTHONPATH:+$PYTHONPATH:}
 A=${CLOSED_LOOP_ARGS:-"--batches 256,4096 --sections throughput,paper_sized"}
-for run in new1 old1 new2 old2; do
+for run in ${RUNS:-new1 old1 new2 old2}; do
   case $run in
     new*) path="$base$PWD"; commit=${FBFM_COMMIT:-unknown} ;;
     old*) path="$base$PWD/$OLD:$PWD"; commit=${FBFM_OLD_COMMIT:-old} ;;
