@@ -276,7 +276,8 @@ def _layouts_section(gpu: pathlib.Path, breakdowns: list) -> list[str]:
     other = {"sampler_world" + sfx for sfx in _LAYOUTS if sfx}  # a record that timed another layout's chunk
     chunks = [r for r in breakdowns if other & set(r["ms_per_chunk"])]
     guided = [r for r in (_load(f) for f in sorted(gpu.glob("bench_guidance_stagewise_*.json"))) if r]
-    if not (chunks or guided):
+    counts = [r for r in (_load(f) for f in sorted(gpu.glob("hlo_counts*.json"))) if r]
+    if not (chunks or guided or counts):
         return []
     out = ["## 11. Attention layouts (`DiTBlock.attention`, `--kernels xla_heads` / `xla_reduce`)", "",
            "The same blocks with their two attention contractions written three ways for XLA: `tokens` (einsums "
@@ -299,6 +300,20 @@ def _layouts_section(gpu: pathlib.Path, breakdowns: list) -> list[str]:
                     c = change.get("guided" + sfx)
                     out += [f"| {batch} | {name} | {v['unguided' + sfx]:.2f} | {v['guided' + sfx]:.2f} | "
                             f"{v['guided' + sfx] / v['unguided' + sfx]:.2f} | {'' if c is None else f'{c:.1e}'} |"]
+        out += [""]
+        if "gpu" in r["provenance"]["device"]:
+            out += ["On a GPU the largest change is far above the layout's rounding on the CPU (1e-5 at batch 64): "
+                    "float32 matmuls there run at JAX's default precision, which allows TF32 on an H100 "
+                    "(https://docs.jax.dev/en/latest/201/precision.html), so a reordered contraction rounds "
+                    "at about 1e-3 (the batch-1 row), and the guided scans, pulled toward random targets, can "
+                    "amplify that in their least stable samples; not separated by a run at `highest` precision.", ""]
+    for r in counts:
+        progs = r["programs"]
+        out += [f"What XLA compiles each 10-evaluation scan into at batch {r['batch']} on {r['device']} "
+                f"(`python -m benchmarks.hlo_counts`; {_prov(r)}):", "",
+                "| program | fusions | dots | transposes | cuBLAS calls |", "|---|---|---|---|---|"]
+        out += [f"| {name} | {c['fusions']} | {c['dots']} | {c['transposes']} | "
+                f"{sum(c.get('custom_call_targets', {}).values())} |" for name, c in progs.items()]
         out += [""]
     for g in guided:
         out += [f"The stage-wise model's guided / unguided with `--kernels {g['kernels']}`. {_prov(g)}", ""]

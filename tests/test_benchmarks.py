@@ -65,6 +65,11 @@ def test_layouts_section_reads_each_layout_and_its_ratio(tmp_path):
     assert "| 4096 | heads | 40.00 | 100.00 | 2.50 | 2.0e-06 |" in lines
     assert not any("pallas" in line for line in lines)  # the fused blocks are section 10's
     assert _layouts_section(tmp_path, [{"ms_per_chunk": {"sampler_world_pallas": 1.0}}]) == []
+    counts = {"guided_heads": {"fusions": 112, "dots": 40, "custom_calls": 0, "transposes": 24,
+                               "custom_call_targets": {"__cublas$lt$matmul": 29}}}
+    (tmp_path / "hlo_counts_b4096.json").write_text(
+        json.dumps({"provenance": prov, "batch": 4096, "device": "X", "programs": counts}))
+    assert "| guided_heads | 112 | 40 | 24 | 29 |" in _layouts_section(tmp_path, [])
 
 
 def test_kernel_classes_split_the_guided_excess_over_twice_unguided():
