@@ -1,21 +1,22 @@
 #!/usr/bin/env bash
-# The blocks' attention layouts (models.layers.ATTENTION: "tokens", the default; "heads"; "reduce") on one GPU:
+# The blocks' attention layouts (models.layers.ATTENTION: "tokens"; "heads", the GPU default since 2026-12-17;
+# "reduce") on one GPU:
 #   bash benchmarks/gpu_layouts.sh OUTDIR
 # 0. benchmarks.hlo_counts at batch 4096: what each layout's scans compile into on this GPU (custom-call
 #    targets included, which the profile names only `custom-call`), their optimised HLO kept in $OUT/hlo;
 # 1. benchmarks.latency_breakdown: the batch-1 chunk (sampler, with the world inside) in each layout, and the
 #    10-evaluation unguided and guided scans at batch 1, 1024 and 4096 (their ratio is section 1's);
 # 2. benchmarks.kernel_profile at batch 1: kernels per evaluation, busy and idle device time, per layout;
-# 3. benchmarks.guidance guided / unguided of the stage-wise model at 256 to 4096, default and heads-first.
+# 3. benchmarks.guidance guided / unguided of the stage-wise model at 256 to 4096, default and tokens.
 # Each step runs in its own process under a time limit and saves its rows as it measures them.
 source "$(dirname "$0")/gpu_steps.sh" "${1:-}"
-step hlo_counts_b4096 ${LIMIT_HLO:-60} benchmarks.hlo_counts --batch 4096 --variants plain,_heads,_reduce \
+step hlo_counts_b4096 ${LIMIT_HLO:-60} benchmarks.hlo_counts --batch 4096 --variants plain,_tokens,_reduce \
   --dump "$OUT/hlo" --out "$OUT/hlo_counts_b4096.json"
 step latency_breakdown_layouts ${LIMIT_LATENCY:-250} benchmarks.latency_breakdown --repeats 20 \
-  --variant-batches 1,1024,4096 --variants plain,_heads,_reduce --out "$OUT/latency_breakdown_layouts.json"
-step kernel_profile_layouts ${LIMIT_PROFILE:-110} benchmarks.kernel_profile --kernels xla_heads,xla_reduce \
+  --variant-batches 1,1024,4096 --variants plain,_tokens,_reduce --out "$OUT/latency_breakdown_layouts.json"
+step kernel_profile_layouts ${LIMIT_PROFILE:-110} benchmarks.kernel_profile --kernels xla_tokens,xla_reduce \
   --no-unroll --runs 5 --repeats 50 --out "$OUT/kernel_profile_layouts.json"
-for k in xla xla_heads; do
+for k in xla xla_tokens; do
   step bench_guidance_stagewise_$k ${LIMIT_GUIDANCE:-85} benchmarks.guidance --kernels $k --sections overhead \
     --archs stagewise --batches 256,1024,4096 --out "$OUT/bench_guidance_stagewise_$k.json"
 done

@@ -45,12 +45,13 @@ from fbfm_jax.masks import JointChunk
 # GELU and softmax differentiated by JAX through their primitives, as before 2026-12-14, whose records
 # name the hand-written derivatives `_lean` instead; kernels: one of `models.policy.KERNELS`, "pallas" =
 # `models.fused`, one kernel per block and one per block pullback, "pallas_rows16": with row tiles of 16;
-# "xla_heads" / "xla_reduce": the blocks' attention written heads-first / as fused broadcast-reduce,
-# `models.layers.ATTENTION`).
+# "xla_tokens" / "xla_heads" / "xla_reduce": the blocks' attention in one layout, `models.layers.ATTENTION`;
+# the plain "xla" takes the backend's default layout, heads-first on a GPU since 2026-12-17).
 VARIANTS = (("", 1, False, None, "xla"), ("_unroll", K, False, None, "xla"), ("_fused", 1, True, None, "xla"),
             ("_fused_unroll", K, True, None, "xla"), ("_autodiff", 1, False, False, "xla"),
             ("_pallas", 1, False, None, "pallas"), ("_pallas_rows16", 1, False, None, "pallas_rows16"),
-            ("_heads", 1, False, None, "xla_heads"), ("_reduce", 1, False, None, "xla_reduce"))
+            ("_heads", 1, False, None, "xla_heads"), ("_reduce", 1, False, None, "xla_reduce"),
+            ("_tokens", 1, False, None, "xla_tokens"))
 
 
 def scan_variant_programs(graphdef, params, cfg, batch: int = 1, variants=VARIANTS[:1]) -> dict:

@@ -268,7 +268,12 @@ def _fused_section(gpu: pathlib.Path, cpu: pathlib.Path, breakdowns: list) -> li
     return out + stopped
 
 
-_LAYOUTS = {"": "tokens (default)", "_heads": "heads", "_reduce": "reduce"}  # latency_breakdown suffix -> layout
+_LAYOUTS = {"": "default", "_tokens": "tokens", "_heads": "heads", "_reduce": "reduce"}  # suffix -> layout
+
+
+def _layout_name(sfx: str, r: dict) -> str:
+    """The plain scan's layout is the backend's default one (`default_attention`; "tokens" before the key)."""
+    return f"{r['provenance'].get('default_attention', 'tokens')} (default)" if sfx == "" else _LAYOUTS[sfx]
 
 
 def _layouts_section(gpu: pathlib.Path, breakdowns: list) -> list[str]:
@@ -288,18 +293,19 @@ def _layouts_section(gpu: pathlib.Path, breakdowns: list) -> list[str]:
         ms = r["ms_per_chunk"]
         out += [f"{_prov(r)}", "", "| layout | batch-1 chunk ms (sampler) | with the world inside ms |",
                 "|---|---|---|"]
-        out += [f"| {name} | {ms['sampler' + sfx]:.2f} | {ms['sampler_world' + sfx]:.2f} |"
-                for sfx, name in _LAYOUTS.items() if "sampler_world" + sfx in ms]
+        out += [f"| {_layout_name(sfx, r)} | {ms['sampler' + sfx]:.2f} | {ms['sampler_world' + sfx]:.2f} |"
+                for sfx in _LAYOUTS if "sampler_world" + sfx in ms]
         out += ["", "The 10-evaluation scans (joint model), ms per chunk:", "",
-                "| batch | layout | unguided ms | guided ms | guided / unguided | guided: largest change vs tokens |",
+                "| batch | layout | unguided ms | guided ms | guided / unguided | guided: largest change vs default |",
                 "|---|---|---|---|---|---|"]
         for batch, v in r.get("variants_ms_per_chunk", {}).items():
             change = r.get("variants_max_abs_change", {}).get(batch, {})
-            for sfx, name in _LAYOUTS.items():
+            for sfx in _LAYOUTS:
                 if "guided" + sfx in v and "unguided" + sfx in v:
                     c = change.get("guided" + sfx)
-                    out += [f"| {batch} | {name} | {v['unguided' + sfx]:.2f} | {v['guided' + sfx]:.2f} | "
-                            f"{v['guided' + sfx] / v['unguided' + sfx]:.2f} | {'' if c is None else f'{c:.1e}'} |"]
+                    u, g = v['unguided' + sfx], v['guided' + sfx]
+                    out += [f"| {batch} | {_layout_name(sfx, r)} | {u:.2f} | {g:.2f} | {g / u:.2f} | "
+                            f"{'' if c is None else f'{c:.1e}'} |"]
         out += [""]
         if "gpu" in r["provenance"]["device"]:
             out += ["On a GPU the largest change is far above the layout's rounding on the CPU (1e-5 at batch 64): "

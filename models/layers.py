@@ -85,6 +85,20 @@ def _softmax_jvp(primals, tangents):
 # once to [heads, ..., n, d] and contracts there; "reduce" writes them as broadcast products summed over
 # d and over the keys, which XLA fuses without GEMMs (for few tokens, where attention is latency bound).
 ATTENTION = ("tokens", "heads", "reduce")
+# "auto", the default: the layout measured fastest on the backend the block is traced for. On an H100 heads-first
+# made the guided evaluation 7-10% faster at batch 1 to 4096 with the unguided one unchanged (guided / unguided
+# at batch 4096 2.29 -> 2.10 joint, 2.25 -> 2.11 stage-wise); on the CPU it was slower than "tokens" (benchmarks/
+# RESULTS.md section 11).
+AUTO_ATTENTION = {"gpu": "heads"}  # backend -> layout; any other backend: "tokens"
+
+
+def attention_layout(attention: str, backend: str | None = None) -> str:
+    """The layout `attention` (one of ATTENTION or "auto") means on `backend` (default: JAX's default backend)."""
+    if attention == "auto":
+        return AUTO_ATTENTION.get(backend or jax.default_backend(), "tokens")
+    if attention not in ATTENTION:
+        raise ValueError(f"DiTBlock.attention must be one of {ATTENTION} or 'auto'; got {attention!r}")
+    return attention
 
 
 def _modulate(x, shift, scale):
@@ -104,15 +118,16 @@ class DiTBlock(nnx.Module):
     merged model to get JAX's own derivatives (`_autodiff` in benchmarks).
 
     `attention` (a Python attribute too): one of ATTENTION, how the attention
-    contractions are written for XLA; the field and its pullback agree across
-    layouts to float32 rounding (tests/test_models.py). `models.policy`'s
-    kernels "xla_heads" and "xla_reduce" select the other two.
+    contractions are written for XLA, or "auto" (the default), the one
+    `attention_layout` picks for the backend at trace time; the field and its
+    pullback agree across layouts to float32 rounding (tests/test_models.py).
+    `models.policy`'s kernels "xla_tokens", "xla_heads" and "xla_reduce" fix one.
     """
 
     lean_vjp: bool = True
     # How attention is written for XLA (a Python attribute; see ATTENTION). The arithmetic is the same in
     # every layout; only the order of float additions and which kernels XLA emits differ.
-    attention: str = "tokens"
+    attention: str = "auto"
 
     def __init__(self, width: int, heads: int, mlp_ratio: float, *, rngs: nnx.Rngs, dtype=jnp.float32):
         self.heads, self.dtype = heads, dtype
@@ -126,21 +141,20 @@ class DiTBlock(nnx.Module):
         self.ada = nnx.Linear(width, 6 * width, rngs=rngs, kernel_init=nnx.initializers.zeros_init())
 
     def _attention(self, x):
-        if self.attention not in ATTENTION:
-            raise ValueError(f"DiTBlock.attention must be one of {ATTENTION}; got {self.attention!r}")
+        layout = attention_layout(self.attention)
         *lead, n, w = x.shape
         h, d = self.heads, w // self.heads
         qkv = self.qkv(x).reshape(*lead, n, 3, h, d)  # column s W + h d + j of the projection
         sm = softmax if self.lean_vjp else (lambda u: jax.nn.softmax(u, axis=-1))
         scale = 1.0 / math.sqrt(d)
-        if self.attention == "heads":
+        if layout == "heads":
             # One explicit transpose puts (q|k|v, head) in front of the batch, so that both attention
             # matmuls are batched GEMMs over leading dimensions and XLA inserts no operand transposes.
             q, k, v = jnp.moveaxis(qkv, (-3, -2), (0, 1))  # each [heads, ..., n, d]
             logits = jnp.einsum("h...qd,h...kd->h...qk", q, k) * scale
             attn = sm(logits.astype(jnp.float32)).astype(v.dtype)
             out = jnp.moveaxis(jnp.einsum("h...qk,h...kd->h...qd", attn, v), 0, -2).reshape(*lead, n, w)
-        elif self.attention == "reduce":
+        elif layout == "reduce":
             # Few tokens: both contractions as broadcast products reduced in one fusion each (no GEMM,
             # no materialised transpose); the products [..., n, heads, n, d] exist only inside them.
             q, k, v = qkv[..., 0, :, :], qkv[..., 1, :, :], qkv[..., 2, :, :]

@@ -30,13 +30,15 @@ def _task(norm: Normalizer, cond: Condition, condition_map: str) -> jax.Array:
     return norm.c(cmap.apply(condition_map, cond.task, z_t))
 
 
-# "xla": the model as written. "xla_heads", "xla_reduce": the same blocks with their attention written in
-# another layout for XLA (`models.layers.ATTENTION`: q, k, v transposed once to heads-first, or both
-# contractions as fused broadcast-reduce; same arithmetic, other float rounding). "pallas": each transformer
+# "xla": the model as written, its attention in the layout measured fastest on the backend
+# (`models.layers.attention_layout("auto")`: heads-first on a GPU, "tokens" elsewhere). "xla_tokens",
+# "xla_heads", "xla_reduce": the same blocks with their attention in one layout for XLA
+# (`models.layers.ATTENTION`: einsums over [..., n, heads, d], q, k, v transposed once to heads-first, or
+# both contractions as fused broadcast-reduce; same arithmetic, other float rounding). "pallas": each transformer
 # block one fused kernel (one program per sample) and its token pullback another (`models.fused`; inference
 # only, float32). "pallas_rowsR": the same with each sample split into row tiles of R query rows, one program
 # each (more programs for a small batch).
-_ATTENTION = {"xla": "tokens", "xla_heads": "heads", "xla_reduce": "reduce"}  # kernels -> DiTBlock.attention
+_ATTENTION = {"xla": "auto", "xla_tokens": "tokens", "xla_heads": "heads", "xla_reduce": "reduce"}  # -> attention
 _FUSED_ROWS = {"pallas": 0, "pallas_rows16": 16, "pallas_rows32": 32}  # kernels -> models.fused.pack's rows
 KERNELS = (*_ATTENTION, *_FUSED_ROWS)
 

@@ -96,6 +96,13 @@ def test_eval_resumes_finished_chunks(ckpts, tmp_path, monkeypatch):
     path.write_bytes(path.read_bytes() + b"\0")
     with pytest.raises(ValueError, match="different configuration"):
         ev.run(dataclasses.replace(cfg, checkpoints=str(moved)))
+    # The default kernels' attention layout depends on the backend (heads-first on a GPU, where "xla" meant
+    # "tokens" before): a store is continued only in the layout it was made in.
+    from models import layers
+    assert not {"kernels", "attention"} & set(ev.resume_key(cfg))  # CPU stores from before still resume
+    monkeypatch.setattr(layers.jax, "default_backend", lambda: "gpu")
+    assert ev.resume_key(cfg)["attention"] == "heads"
+    assert "attention" not in ev.resume_key(dataclasses.replace(cfg, kernels="xla_tokens"))
 
 
 def test_eval_with_fused_kernels_matches_xla(push_eval):
@@ -119,7 +126,7 @@ def test_eval_with_fused_kernels_matches_xla(push_eval):
         (["eval", "--disturb", "sometimes"], "disturb must be"),
         (["eval", "--beta", "0"], "beta must be > 0"),
         (["eval", "--kernels", "triton"],
-         "kernels must be one of xla|xla_heads|xla_reduce|pallas|pallas_rows16|pallas_rows32"),
+         "kernels must be one of xla|xla_tokens|xla_heads|xla_reduce|pallas|pallas_rows16|pallas_rows32"),
         (["eval", "--kernels", "pallas_rows16", "--dtype", "bfloat16"], "pallas ones with dtype float32"),
         (["sweep", "--param", "kp", "--values", "0.1", "-1"], "log axis and must be > 0"),
         (["sweep", "--param", "gamma"], "param must be one of"),

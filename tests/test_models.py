@@ -327,7 +327,7 @@ def test_attention_layouts_keep_the_field_and_its_pullback(arch="joint"):  # sta
         use_kernels(model, kernels)
         return pullback()
 
-    ref_v, ref_g = pulled("xla")
+    ref_v, ref_g = pulled("xla_tokens")
     assert {blk.attention for b in wam.backbones(model) for blk in b.blocks} == {"tokens"}
     for kernels, layout in (("xla_heads", "heads"), ("xla_reduce", "reduce")):
         v, g = pulled(kernels)
@@ -341,6 +341,33 @@ def test_attention_layouts_keep_the_field_and_its_pullback(arch="joint"):  # sta
     use_kernels(model, "xla")
     blk = wam.backbones(model)[0].blocks[0]
     blk.attention = "flash"
-    with pytest.raises(ValueError, match=r"DiTBlock.attention must be one of \('tokens', 'heads', 'reduce'\)"):
+    with pytest.raises(ValueError, match=r"attention must be one of \('tokens', 'heads', 'reduce'\) or 'auto'"):
         field(x)
     assert layers.ATTENTION == ("tokens", "heads", "reduce")
+
+
+def test_default_attention_is_the_backends_fastest_layout(monkeypatch, arch="stagewise"):
+    # "xla" (the default kernels) leaves the blocks at "auto": heads-first where JAX's default backend is
+    # a GPU, "tokens" elsewhere, decided when the field is traced; the sample is bitwise the fixed layout's.
+    from models import layers
+    from models.policy import use_kernels
+    assert layers.attention_layout("auto", "gpu") == "heads"
+    assert layers.attention_layout("auto", "cpu") == layers.attention_layout("auto", "tpu") == "tokens"
+    assert layers.attention_layout("reduce", "gpu") == "reduce"  # a fixed layout is kept on every backend
+    model, field, x, pullback = _random_field(arch, model_seed=3, key_seed=4)
+    use_kernels(model, "xla")
+    assert {blk.attention for b in wam.backbones(model) for blk in b.blocks} == {"auto"}
+    outputs = {}
+    for backend in ("cpu", "gpu"):
+        monkeypatch.setattr(layers.jax, "default_backend", lambda b=backend: b)
+        use_kernels(model, "xla")
+        outputs["auto", backend] = pullback()
+        use_kernels(model, {"cpu": "xla_tokens", "gpu": "xla_heads"}[backend])
+        outputs["fixed", backend] = pullback()
+    for backend in ("cpu", "gpu"):
+        for p, q in zip(jax.tree.leaves(outputs["auto", backend]), jax.tree.leaves(outputs["fixed", backend]),
+                        strict=True):
+            assert jnp.array_equal(p, q)
+    # and the two backends' programs do differ (the layouts round differently), so the check can fail
+    assert any(not jnp.array_equal(p, q) for p, q in zip(jax.tree.leaves(outputs["auto", "cpu"]),
+                                                       jax.tree.leaves(outputs["auto", "gpu"]), strict=True))

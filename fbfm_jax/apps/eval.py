@@ -45,7 +45,7 @@ class RunFlags:
     clock: str = "lockstep"  # lockstep | uniform
     native_every: int = 1  # evaluate the model every n-th solver step (Jacobian reuse in between)
     dtype: str = "float32"  # model compute: float32 | bfloat16 (guidance scalars stay float32)
-    kernels: str = "xla"  # transformer blocks: xla | xla_heads | xla_reduce (attention layouts) | pallas | pallas_rows16 | pallas_rows32 (models.fused, float32; slower on a GPU)  # noqa: E501
+    kernels: str = "xla"  # transformer blocks: xla (attention heads-first on a GPU, else tokens) | xla_tokens | xla_heads | xla_reduce (attention layouts) | pallas | pallas_rows16 | pallas_rows32 (models.fused, float32; slower on a GPU)  # noqa: E501
     seed: int = 0
     name: str = "eval"
     out: str = "results"
@@ -296,6 +296,11 @@ def resume_key(cfg) -> dict:
     key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("progress", "out")}
     if key.get("kernels") == "xla":  # the default, and the only kind before the flag: older stores still resume
         del key["kernels"]
+        from models.layers import attention_layout
+
+        layout = attention_layout("auto")  # "xla" meant "tokens" everywhere before the per-backend default
+        if layout != "tokens":  # so a GPU store made in the old layout is not continued in the new one
+            key["attention"] = layout
     tasks = key["tasks"] if "tasks" in key else (key["task"],)
     archs = key["archs"] if "archs" in key else (key["arch"],)
     key["checkpoints"] = {f"{t}_{a}": _file_digest(wiring.checkpoint_path(cfg.checkpoints, t, a))
