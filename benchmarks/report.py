@@ -327,6 +327,19 @@ def _layouts_section(gpu: pathlib.Path, breakdowns: list) -> list[str]:
     return out
 
 
+def _reference_table(ref: dict) -> list[str]:
+    """Section 2's table: our traced sweep against the reference structure's static one."""
+    return [f"Batch {ref['batch']}, one 10-step guided chunk of the joint model.", "",
+            "| | ours (traced) | reference (static) |", "|---|---|---|",
+            f"| compiles for 5 delays x 3 modes | {ref['ours_compiles']} | {ref['reference_compiles']} |",
+            f"| wall time of that sweep (compile included), s | {ref['ours_sweep_wall_s']:.1f} | "
+            f"{ref['reference_sweep_wall_s']:.1f} |",
+            f"| ms per chunk, compiled | {ref['ours_ms_per_chunk']:.2f} | {ref['reference_ms_per_chunk']:.2f} |",
+            "", f"Sweep speed-up {ref['sweep_speedup']:.1f}x; per-chunk speed-up "
+            f"{ref['per_chunk_speedup']:.2f}x (XLA batches vmap(vjp) as well as a batched vjp: the gain is "
+            "the compiles).", ""]
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--gpu", default=str(ROOT / "results" / "gpu"))
@@ -345,19 +358,9 @@ def main(argv=None) -> None:
         plot_scaling(g, c, pathlib.Path(a.out).with_name("batch_scaling.png"))
         out += ["## 1. Guidance overhead (one solver evaluation, 10-step scans)", "", _prov(g), ""]
         out += overhead_table(g) + ["", "![batch scaling](batch_scaling.png)", ""]
-        ref = g.get("reference")
-        if ref:
-            out += ["## 2. Against RTC's reference structure (per-sample vmap of vjp, static settings)", "",
-                    f"Batch {ref['batch']}, one 10-step guided chunk of the joint model.", "",
-                    "| | ours (traced) | reference (static) |", "|---|---|---|",
-                    f"| compiles for 5 delays x 3 modes | {ref['ours_compiles']} | {ref['reference_compiles']} |",
-                    f"| wall time of that sweep (compile included), s | {ref['ours_sweep_wall_s']:.1f} | "
-                    f"{ref['reference_sweep_wall_s']:.1f} |",
-                    f"| ms per chunk, compiled | {ref['ours_ms_per_chunk']:.2f} | "
-                    f"{ref['reference_ms_per_chunk']:.2f} |",
-                    "", f"Sweep speed-up {ref['sweep_speedup']:.1f}x; per-chunk speed-up "
-                    f"{ref['per_chunk_speedup']:.2f}x (XLA batches vmap(vjp) as well as a batched vjp: the gain is "
-                    "the compiles).", ""]
+        if g.get("reference"):
+            out += ["## 2. Against RTC's reference structure (per-sample vmap of vjp, static settings)", ""]
+            out += _reference_table(g["reference"])
         out += ["## 3. Real-time latency: one whole FBFM chunk at batch 1", "",
                 "| model | solver steps | model evaluations (Jacobian reuse in between) | ms per chunk | "
                 "ms per guided evaluation |", "|---|---|---|---|---|"]
@@ -497,6 +500,9 @@ def main(argv=None) -> None:
             out += [_prov(cc), "", "| episodes | run s | compile s | environment steps / s |", "|---|---|---|---|"]
             out += [f"| {r['episodes']} | {r['run_s']:.2f} | {r['compile_s']:.1f} | {r['env_steps_per_s']:,.0f} |"
                     for r in cc["throughput"]] + [""]
+    for r in (_load(f) for f in sorted(cpu.glob("guidance_reference*.json"))):
+        if r and r.get("reference"):
+            out += ["Section 2's comparison on the CPU. " + _prov(r), ""] + _reference_table(r["reference"])
     out += _fused_section(gpu, cpu, breakdowns)
     out += _layouts_section(gpu, breakdowns)
     lean = [r for r in (_load(f) for d in (gpu, cpu) for f in sorted(d.glob("lean_vjp*.json"))) if r]
