@@ -86,7 +86,7 @@ def _softmax_jvp(primals, tangents):
 # d and over the keys, which XLA fuses without GEMMs (for few tokens, where attention is latency bound).
 ATTENTION = ("tokens", "heads", "reduce")
 # "auto", the default: the layout measured fastest on the backend the block is traced for. On an H100 heads-first
-# made the guided evaluation 7-10% faster at batch 1 to 4096 with the unguided one unchanged (guided / unguided
+# made the guided evaluation 5-10% faster at batch 1 to 4096 with the unguided one unchanged (guided / unguided
 # at batch 4096 2.29 -> 2.10 joint, 2.25 -> 2.11 stage-wise); on the CPU it was slower than "tokens" (benchmarks/
 # RESULTS.md section 11).
 AUTO_ATTENTION = {"gpu": "heads"}  # backend -> layout; any other backend: "tokens"
