@@ -43,6 +43,14 @@ _FUSED_ROWS = {"pallas": 0, "pallas_rows16": 16, "pallas_rows32": 32}  # kernels
 KERNELS = (*_ATTENTION, *_FUSED_ROWS)
 
 
+def attention_of(kernels: str) -> str | None:
+    """The attention layout the "xla..." `kernels` trace on this backend (None for the fused "pallas..." ones,
+    which have their own attention): what a record should name, since "xla" means one per backend."""
+    from models.layers import attention_layout
+
+    return attention_layout(_ATTENTION[kernels]) if kernels in _ATTENTION else None
+
+
 def use_kernels(model, kernels: str) -> None:
     """Switch a merged model to `kernels` (one of KERNELS): the "xla..." ones set every block's attention
     layout ("xla" the default one); the "pallas..." ones pack the blocks for `models.fused`."""

@@ -109,7 +109,10 @@ def test_eval_with_fused_kernels_matches_xla(push_eval):
     """`--kernels pallas` (models.fused, Pallas' interpreter on the CPU) runs the same closed loop."""
     cfg, record = push_eval
     xla = record["rows"]
-    fused = ev.run(dataclasses.replace(cfg, kernels="pallas", name="fused"))["rows"]
+    fused_record = ev.run(dataclasses.replace(cfg, kernels="pallas", name="fused"))
+    fused = fused_record["rows"]
+    # the record names the layout the default kernels traced here; the fused blocks have their own attention
+    assert record["attention"] == "tokens" and fused_record["attention"] is None
     for a, b in zip(xla, fused, strict=True):
         assert (a["arch"], a["method"], a["successes"]) == (b["arch"], b["method"], b["successes"])
         for key in ("state_error", "prefix_error", "correction_a", "correction_z", "max_action_norm"):
@@ -148,7 +151,7 @@ def test_sweep_equals_separate_evaluations_and_compiles_once(ckpts, tmp_path):
     cfg = sweep.SweepConfig(task="push", arch="joint", param="kp", values=("0.1", "1", "10"), episodes=3, num_steps=4,
                             checkpoints=str(ckpts), out=str(tmp_path), progress=False)
     record = sweep.run(cfg)
-    assert record["compiles"] == 1
+    assert record["compiles"] == 1 and record["attention"] == "tokens"  # the CPU layout of --kernels xla
     by_value = {r["label"]: r for r in record["rows"]}
     for kp in ("0.1", "10"):  # the two ends: each labelled row is its own value's evaluation
         single = ev.run(_cfg(ckpts, tmp_path / f"e{kp}", methods=("fbfm",), kp=float(kp), num_steps=4))

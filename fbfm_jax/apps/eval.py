@@ -273,7 +273,10 @@ def run(cfg: EvalConfig) -> dict:
             cells[f"{task}/{arch}"] = {"timing": cell["timing"], "p_z": cell["p_z"], "spec": cell["spec"]}
     if bar is not None:
         bar.close()
-    record = {"config": dataclasses.asdict(cfg), "provenance": provenance.record(), "seed": cfg.seed,
+    from models.policy import attention_of
+
+    record = {"config": dataclasses.asdict(cfg), "provenance": provenance.record(),
+              "attention": attention_of(cfg.kernels), "seed": cfg.seed,  # attention: the layout --kernels meant here
               "wall_s": time.time() - t_start, "cells": cells, "rows": rows,
               "methods": {m: M.DESCRIPTIONS[m] for m in cfg.methods}}
     if sharding.is_main():

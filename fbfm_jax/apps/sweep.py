@@ -132,7 +132,10 @@ def run(cfg: SweepConfig) -> dict:
     else:
         evaluate(grid)
     rows = summarize(cfg, done) if main else []
-    record = {"config": dataclasses.asdict(cfg), "provenance": provenance.record(), "rows": rows,
+    from models.policy import attention_of
+
+    record = {"config": dataclasses.asdict(cfg), "provenance": provenance.record(),
+              "attention": attention_of(cfg.kernels), "rows": rows,  # attention: the layout --kernels meant here
               "compiles": runner.compiles, "compile_s": runner.compile_s, "run_s": runner.run_s,
               "order": list(done)}
     if main:
