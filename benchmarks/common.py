@@ -80,13 +80,9 @@ def write(path: pathlib.Path, record: dict, module: str | None = None) -> None:
     import sys
 
     from fbfm_jax.apps import provenance, reporting
-    from models.layers import attention_layout
 
     command = " ".join(["python -m " + (module or pathlib.Path(sys.argv[0]).stem)] + sys.argv[1:])
-    # what `--kernels xla` (the default) meant on this backend: records before 2026-12-17 lack the key
-    # and meant "tokens" everywhere
-    prov = {**provenance.record(command), "default_attention": attention_layout("auto")}
-    reporting.write_json(path, {"provenance": prov, **record})
+    reporting.write_json(path, {"provenance": provenance.record(command), **record})
     print(f"wrote {path}", flush=True)
 
 

@@ -8,16 +8,17 @@
 #    10-evaluation unguided and guided scans at batch 1, 1024 and 4096 (their ratio is section 1's);
 # 2. benchmarks.kernel_profile at batch 1: kernels per evaluation, busy and idle device time, per layout;
 # 3. benchmarks.guidance guided / unguided of the stage-wise model at 256 to 4096, default and tokens.
-# Each step runs in its own process under a time limit and saves its rows as it measures them.
+# Each step runs in its own process under a time limit and saves its rows as it measures them. The outputs are
+# named *_vs_tokens: the records of 2026-12-17 (tree 3eca011) under the plain names timed plain = tokens.
 source "$(dirname "$0")/gpu_steps.sh" "${1:-}"
 step hlo_counts_b4096 ${LIMIT_HLO:-60} benchmarks.hlo_counts --batch 4096 --variants plain,_tokens,_reduce \
-  --dump "$OUT/hlo" --out "$OUT/hlo_counts_b4096.json"
+  --dump "$OUT/hlo" --out "$OUT/hlo_counts_b4096_vs_tokens.json"
 step latency_breakdown_layouts ${LIMIT_LATENCY:-250} benchmarks.latency_breakdown --repeats 20 \
-  --variant-batches 1,1024,4096 --variants plain,_tokens,_reduce --out "$OUT/latency_breakdown_layouts.json"
+  --variant-batches 1,1024,4096 --variants plain,_tokens,_reduce --out "$OUT/latency_breakdown_layouts_vs_tokens.json"
 step kernel_profile_layouts ${LIMIT_PROFILE:-110} benchmarks.kernel_profile --kernels xla_tokens,xla_reduce \
-  --no-unroll --runs 5 --repeats 50 --out "$OUT/kernel_profile_layouts.json"
+  --no-unroll --runs 5 --repeats 50 --out "$OUT/kernel_profile_layouts_vs_tokens.json"
 for k in xla xla_tokens; do
   step bench_guidance_stagewise_$k ${LIMIT_GUIDANCE:-85} benchmarks.guidance --kernels $k --sections overhead \
-    --archs stagewise --batches 256,1024,4096 --out "$OUT/bench_guidance_stagewise_$k.json"
+    --archs stagewise --batches 256,1024,4096 --out "$OUT/bench_guidance_stagewise_vs_tokens_$k.json"
 done
 echo "done after $(( $(date +%s) - start )) s"

@@ -1,6 +1,6 @@
 """What XLA compiles each scan variant into: fusions, dots and transposes in the optimised program.
 
-    python -m benchmarks.hlo_counts --batch 1 --variants plain,_heads,_reduce
+    python -m benchmarks.hlo_counts --batch 1 --variants plain,_tokens,_heads,_reduce
 
 A backend's own count of the kernels a program is made of, without a profiler:
 the optimised HLO of each 10-evaluation scan of `benchmarks.latency_breakdown`
@@ -65,7 +65,7 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="push")
     p.add_argument("--batch", type=int, default=1)
-    p.add_argument("--variants", default="plain,_heads,_reduce",
+    p.add_argument("--variants", default="plain,_tokens,_heads,_reduce",
                    help=f"latency_breakdown VARIANTS to compile ('plain' is the unsuffixed scan); "
                         f"of {[v[0] or 'plain' for v in VARIANTS]}")
     p.add_argument("--out", default="benchmarks/results/cpu/hlo_counts.json")

@@ -24,7 +24,10 @@ def _prov(r: dict) -> str:
     p = r["provenance"]
     stopped = (" (partial: the run stopped at its time limit; these are the rows it measured)"
                if r.get("partial") else "")
-    return f"{p['device']}, JAX {p['jax']}, commit {p['commit']}, {p['date']}; command: `{p['command']}`{stopped}"
+    # `--kernels xla` (and a plain scan) traces attention heads-first on a GPU since commit 788fbf6: say which
+    layout = f", attention {p['default_attention']} by default" if p.get("default_attention") else ""
+    return (f"{p['device']}, JAX {p['jax']}, commit {p['commit']}{layout}, {p['date']}; command: "
+            f"`{p['command']}`{stopped}")
 
 
 def overhead_table(g: dict) -> list[str]:
@@ -280,15 +283,17 @@ def _layouts_section(gpu: pathlib.Path, breakdowns: list) -> list[str]:
     """Section 11: the blocks' attention layouts (`models.layers.ATTENTION`) in the chunk and the scans."""
     other = {"sampler_world" + sfx for sfx in _LAYOUTS if sfx}  # a record that timed another layout's chunk
     chunks = [r for r in breakdowns if other & set(r["ms_per_chunk"])]
-    guided = [r for r in (_load(f) for f in sorted(gpu.glob("bench_guidance_stagewise_*.json"))) if r]
+    guided = [r for r in (_load(f) for pattern in ("bench_guidance_stagewise_*.json", "bench_guidance_layout_*.json")
+                          for f in sorted(gpu.glob(pattern))) if r]
     counts = [r for r in (_load(f) for f in sorted(gpu.glob("hlo_counts*.json"))) if r]
     if not (chunks or guided or counts):
         return []
-    out = ["## 11. Attention layouts (`DiTBlock.attention`, `--kernels xla_heads` / `xla_reduce`)", "",
+    out = ["## 11. Attention layouts (`DiTBlock.attention`, `--kernels xla_tokens` / `xla_heads` / `xla_reduce`)", "",
            "The same blocks with their two attention contractions written three ways for XLA: `tokens` (einsums "
            "over [..., n, heads, d], XLA transposes the operands), `heads` (q, k, v transposed once to heads-first) "
            "and `reduce` (broadcast products summed in one fusion each, no GEMM). "
-           "`python -m benchmarks.latency_breakdown --variants plain,_heads,_reduce`.", ""]
+           "`python -m benchmarks.latency_breakdown --variants plain,_tokens,_heads,_reduce` (the plain scan: the "
+           "backend's default layout, `tokens` in records before commit 788fbf6, heads-first on a GPU since).", ""]
     for r in chunks:
         ms = r["ms_per_chunk"]
         out += [f"{_prov(r)}", "", "| layout | batch-1 chunk ms (sampler) | with the world inside ms |",
@@ -318,11 +323,14 @@ def _layouts_section(gpu: pathlib.Path, breakdowns: list) -> list[str]:
         out += [f"What XLA compiles each 10-evaluation scan into at batch {r['batch']} on {r['device']} "
                 f"(`python -m benchmarks.hlo_counts`; {_prov(r)}):", "",
                 "| program | fusions | dots | transposes | cuBLAS calls |", "|---|---|---|---|---|"]
-        out += [f"| {name} | {c['fusions']} | {c['dots']} | {c['transposes']} | "
-                f"{sum(c.get('custom_call_targets', {}).values())} |" for name, c in progs.items()]
+        default = r["provenance"].get("default_attention", "tokens")
+        out += [f"| {name}{'' if '_' in name else f' ({default})'} | {c['fusions']} | {c['dots']} | "
+                f"{c['transposes']} | {sum(c.get('custom_call_targets', {}).values())} |" for name, c in progs.items()]
         out += [""]
     for g in guided:
-        out += [f"The stage-wise model's guided / unguided with `--kernels {g['kernels']}`. {_prov(g)}", ""]
+        archs = sorted({row["arch"] for row in g["overhead"]})
+        out += [f"Guided / unguided of the {' and '.join(archs)} model{'s' if len(archs) > 1 else ''} with "
+                f"`--kernels {g['kernels']}`. {_prov(g)}", ""]
         out += overhead_table(g) + [""]
     return out
 
@@ -435,8 +443,8 @@ def main(argv=None) -> None:
                     "the scan fully unrolled, `_fused`: one matmul for all adaLN modulations; `_lean` (records before "
                     "2026-12-14): GELU and softmax with hand-written derivatives, `_autodiff` (later records, where "
                     "those are the default): with JAX's own; `_pallas`: the fused Pallas blocks of `models.fused`, "
-                    "`_pallas_rows16` the same in row tiles of 16, section 10; `_heads` / `_reduce`: the attention "
-                    "layouts, section 11):", ""] + variant_lines + [""]
+                    "`_pallas_rows16` the same in row tiles of 16, section 10; `_tokens` / `_heads` / `_reduce`: the "
+                    "attention layouts, section 11):", ""] + variant_lines + [""]
     all_profiles = [r for r in (_load(f) for f in sorted(gpu.glob("kernel_profile*.json"))) if r]
     kernel_profiles = [r for r in all_profiles if r.get("batch", 1) == 1]
     large_batch = [r for r in all_profiles if r.get("batch", 1) > 1]

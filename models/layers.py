@@ -85,10 +85,10 @@ def _softmax_jvp(primals, tangents):
 # once to [heads, ..., n, d] and contracts there; "reduce" writes them as broadcast products summed over
 # d and over the keys, which XLA fuses without GEMMs (for few tokens, where attention is latency bound).
 ATTENTION = ("tokens", "heads", "reduce")
-# "auto", the default: the layout measured fastest on the backend the block is traced for. On an H100 heads-first
-# made the guided evaluation 5-10% faster at batch 1 to 4096 with the unguided one unchanged (guided / unguided
-# at batch 4096 2.29 -> 2.10 joint, 2.25 -> 2.11 stage-wise); on the CPU it was slower than "tokens" (benchmarks/
-# RESULTS.md section 11).
+# "auto", the default: the layout measured fastest on JAX's default backend when the block is traced (not
+# the device a program is placed on). On an H100 heads-first made the guided evaluation 5-10% faster at batch
+# 1 to 4096 with the unguided one unchanged (guided / unguided at batch 4096 2.29 -> 2.10 joint, 2.25 -> 2.11
+# stage-wise); on the CPU it was not faster (slower guided at batch 64; benchmarks/RESULTS.md section 11).
 AUTO_ATTENTION = {"gpu": "heads"}  # backend -> layout; any other backend: "tokens"
 
 

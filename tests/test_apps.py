@@ -96,13 +96,17 @@ def test_eval_resumes_finished_chunks(ckpts, tmp_path, monkeypatch):
     path.write_bytes(path.read_bytes() + b"\0")
     with pytest.raises(ValueError, match="different configuration"):
         ev.run(dataclasses.replace(cfg, checkpoints=str(moved)))
-    # The default kernels' attention layout depends on the backend (heads-first on a GPU, where "xla" meant
-    # "tokens" before): a store is continued only in the layout it was made in.
+    # XLA's blocks are keyed by the attention layout they trace (heads-first on a GPU for the default
+    # kernels, where "xla" meant "tokens" before): a store is continued only in the layout it was made in,
+    # and the "tokens" program, the only one before the flag, keeps the old key under either name.
     from models import layers
-    assert not {"kernels", "attention"} & set(ev.resume_key(cfg))  # CPU stores from before still resume
-    monkeypatch.setattr(layers.jax, "default_backend", lambda: "gpu")
-    assert ev.resume_key(cfg)["attention"] == "heads"
-    assert "attention" not in ev.resume_key(dataclasses.replace(cfg, kernels="xla_tokens"))
+    for backend, default_key in (("cpu", set()), ("gpu", {"attention"})):
+        monkeypatch.setattr(layers.jax, "default_backend", lambda b=backend: b)
+        assert {"kernels", "attention"} & set(ev.resume_key(cfg)) == default_key
+        assert not {"kernels", "attention"} & set(ev.resume_key(dataclasses.replace(cfg, kernels="xla_tokens")))
+        assert ev.resume_key(dataclasses.replace(cfg, kernels="xla_heads"))["attention"] == "heads"
+        assert ev.resume_key(dataclasses.replace(cfg, kernels="pallas"))["kernels"] == "pallas"
+    assert ev.resume_key(cfg) == ev.resume_key(dataclasses.replace(cfg, kernels="xla_heads"))  # on the "gpu"
 
 
 def test_eval_with_fused_kernels_matches_xla(push_eval):
@@ -112,7 +116,8 @@ def test_eval_with_fused_kernels_matches_xla(push_eval):
     fused_record = ev.run(dataclasses.replace(cfg, kernels="pallas", name="fused"))
     fused = fused_record["rows"]
     # the record names the layout the default kernels traced here; the fused blocks have their own attention
-    assert record["attention"] == "tokens" and fused_record["attention"] is None
+    from models.layers import attention_layout
+    assert record["attention"] == attention_layout("auto") and fused_record["attention"] is None
     for a, b in zip(xla, fused, strict=True):
         assert (a["arch"], a["method"], a["successes"]) == (b["arch"], b["method"], b["successes"])
         for key in ("state_error", "prefix_error", "correction_a", "correction_z", "max_action_norm"):
@@ -151,7 +156,7 @@ def test_sweep_equals_separate_evaluations_and_compiles_once(ckpts, tmp_path):
     cfg = sweep.SweepConfig(task="push", arch="joint", param="kp", values=("0.1", "1", "10"), episodes=3, num_steps=4,
                             checkpoints=str(ckpts), out=str(tmp_path), progress=False)
     record = sweep.run(cfg)
-    assert record["compiles"] == 1 and record["attention"] == "tokens"  # the CPU layout of --kernels xla
+    assert record["compiles"] == 1 and record["attention"] in ("tokens", "heads")  # what --kernels xla traced
     by_value = {r["label"]: r for r in record["rows"]}
     for kp in ("0.1", "10"):  # the two ends: each labelled row is its own value's evaluation
         single = ev.run(_cfg(ckpts, tmp_path / f"e{kp}", methods=("fbfm",), kp=float(kp), num_steps=4))

@@ -30,6 +30,8 @@ def test_a_benchmark_stopped_early_keeps_the_rows_it_measured(tmp_path):
     first = json.loads(path.read_text())
     assert first["partial"] is True and first["rows"] == [{"batch": 1}]
     assert first["provenance"]["command"].startswith("python -m benchmarks.x")
+    from models.layers import attention_layout
+    assert first["provenance"]["default_attention"] == attention_layout("auto")  # what `xla` traced here
     assert "partial: the run stopped at its time limit" in _prov(first)
     record["rows"].append({"batch": 64})
     write(path, record, "benchmarks.x")
@@ -70,6 +72,15 @@ def test_layouts_section_reads_each_layout_and_its_ratio(tmp_path):
     (tmp_path / "hlo_counts_b4096.json").write_text(
         json.dumps({"provenance": prov, "batch": 4096, "device": "X", "programs": counts}))
     assert "| guided_heads | 112 | 40 | 24 | 29 |" in _layouts_section(tmp_path, [])
+    # since the per-backend default, a record names the plain scan's layout; `_tokens` is the old program
+    new = {**r, "provenance": {**prov, "default_attention": "heads"},
+           "variants_ms_per_chunk": {"4096": {"unguided": 40.0, "guided": 100.0, "unguided_tokens": 50.0,
+                                              "guided_tokens": 110.0}}, "variants_max_abs_change": {}}
+    lines = _layouts_section(tmp_path / "none", [new])
+    assert "| heads (default) | 4.00 | 5.00 |" in lines
+    assert "| 4096 | heads (default) | 40.00 | 100.00 | 2.50 |  |" in lines
+    assert "| 4096 | tokens | 50.00 | 110.00 | 2.20 |  |" in lines
+    assert any("attention heads by default" in line for line in lines)
 
 
 def test_kernel_classes_split_the_guided_excess_over_twice_unguided():

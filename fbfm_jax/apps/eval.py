@@ -297,13 +297,13 @@ def resume_key(cfg) -> dict:
     location (the store's own place), with the checkpoints named by content (so a clone elsewhere
     resumes, and a retrained model never does)."""
     key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("progress", "out")}
-    if key.get("kernels") == "xla":  # the default, and the only kind before the flag: older stores still resume
-        del key["kernels"]
-        from models.layers import attention_layout
+    from models.policy import attention_of
 
-        layout = attention_layout("auto")  # "xla" meant "tokens" everywhere before the per-backend default
-        if layout != "tokens":  # so a GPU store made in the old layout is not continued in the new one
-            key["attention"] = layout
+    layout = attention_of(key["kernels"])  # None for the fused blocks, which keep their flag in the key
+    if layout is not None:  # XLA's blocks are keyed by the layout they trace, whichever flag names it:
+        del key["kernels"]  # "tokens" (the only program before the flag) has no key, so older stores resume
+        if layout != "tokens":  # with xla on the CPU or xla_tokens anywhere; a GPU store made with xla
+            key["attention"] = layout  # before commit 788fbf6 (tokens) is not continued heads-first
     tasks = key["tasks"] if "tasks" in key else (key["task"],)
     archs = key["archs"] if "archs" in key else (key["arch"],)
     key["checkpoints"] = {f"{t}_{a}": _file_digest(wiring.checkpoint_path(cfg.checkpoints, t, a))

@@ -43,4 +43,15 @@ def record(command: str | None = None) -> dict:
         "jax": jax.__version__,
         "python": platform.python_version(),
         "command": command or " ".join(["fbfm"] + sys.argv[1:]),
+        # what a model merged without `models.policy.use_kernels` (and `--kernels xla`) traces its attention
+        # as on this backend; records before commit 788fbf6 lack the key and meant "tokens" everywhere
+        "default_attention": _default_attention(),
     }
+
+
+def _default_attention() -> str | None:
+    try:  # models (flax) is optional here: fbfm_jax itself never needs it
+        from models.layers import attention_layout
+    except ImportError:
+        return None
+    return attention_layout("auto")
