@@ -128,3 +128,20 @@ def test_bad_input_raises(field, kwargs, match):
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         guidance.guided_velocity(field, x, 0.5, args["target"], args["weight"], beta=args["beta"])
+
+
+def test_the_core_library_imports_neither_flax_nor_mujoco():
+    # fbfm_jax's algorithm (everything outside fbfm_jax.apps, which wires in models and sim) is pure JAX:
+    # a fresh interpreter that imports every core module has loaded no flax, optax or mujoco.
+    import pathlib
+    import subprocess
+    import sys
+
+    core = sorted(p.stem for p in (pathlib.Path(guidance.__file__).parent).glob("*.py") if p.stem != "__init__")
+    assert {"guidance", "samplers", "rollout", "masks", "solvers"} <= set(core)
+    code = ("import sys, importlib\n"
+            f"for m in {core!r}: importlib.import_module('fbfm_jax.' + m)\n"
+            "print(sorted(m for m in ('flax', 'optax', 'mujoco') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout + out.stderr
