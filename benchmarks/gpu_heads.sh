@@ -3,7 +3,7 @@
 # against the "tokens" layout it replaced there (`--kernels xla_tokens`). On an H100 (2026-12-17, RESULTS.md
 # section 11) heads-first lowered guided / unguided at batch 4096 from 2.29 to 2.10 (joint scans) and 2.25 to
 # 2.11 (stage-wise) and made the guided evaluation 5-10% faster; this command checks the change, on one machine:
-#   bash benchmarks/gpu_heads.sh OUTDIR        (mujoco importable for step 2)
+#   bash benchmarks/gpu_heads.sh OUTDIR        (mujoco importable for step 2: benchmarks/pack_mujoco_site.sh)
 # 1. section 1's guided / unguided of both models at 256, 1024 and 4096, default and tokens;
 # 2. the same `fbfm eval` (push, joint and stage-wise, NONE and FBFM, 1000 episodes, same seed) in both
 #    layouts, so that the episodes pair: success and its change by, for each arch and method,
