@@ -7,7 +7,7 @@
 # 1. benchmarks.latency_breakdown: the batch-1 chunk (sampler, with the world inside) in each layout, and the
 #    10-evaluation unguided and guided scans at batch 1, 1024 and 4096 (their ratio is section 1's);
 # 2. benchmarks.kernel_profile at batch 1: kernels per evaluation, busy and idle device time, per layout;
-# 3. benchmarks.guidance guided / unguided of the stage-wise model at 256 to 4096, default and tokens.
+# (section 1's guided / unguided of both models in the two layouts: benchmarks/gpu_heads.sh, step 1.)
 # Each step runs in its own process under a time limit and saves its rows as it measures them. The outputs are
 # named *_vs_tokens: the records of 2026-12-17 (tree 3eca011) under the plain names timed plain = tokens.
 source "$(dirname "$0")/gpu_steps.sh" "${1:-}"
@@ -17,8 +17,4 @@ step latency_breakdown_layouts ${LIMIT_LATENCY:-250} benchmarks.latency_breakdow
   --variant-batches 1,1024,4096 --variants plain,_tokens,_reduce --out "$OUT/latency_breakdown_layouts_vs_tokens.json"
 step kernel_profile_layouts ${LIMIT_PROFILE:-110} benchmarks.kernel_profile --kernels xla_tokens,xla_reduce \
   --no-unroll --runs 5 --repeats 50 --out "$OUT/kernel_profile_layouts_vs_tokens.json"
-for k in xla xla_tokens; do
-  step bench_guidance_stagewise_$k ${LIMIT_GUIDANCE:-85} benchmarks.guidance --kernels $k --sections overhead \
-    --archs stagewise --batches 256,1024,4096 --out "$OUT/bench_guidance_stagewise_vs_tokens_$k.json"
-done
 echo "done after $(( $(date +%s) - start )) s"

@@ -295,10 +295,10 @@ def _hand_off(world: samplers.World, ex: samplers.ExecState, hist: hs.History, y
         e, zs, ts = carry
         j = e.done
         i, overlap = jnp.minimum(j, last), j < delay
-        state, z = world.step(e.world, jnp.where(overlap, y_a[i], chunk_a[i]))
-        observed = fb.observe(e.feedback, z, offsets, window)
-        feedback = jax.tree.map(lambda new, old: jnp.where(overlap, new, old), observed, e.feedback)
-        return samplers.ExecState(state, feedback, j + 1), zs.at[i].set(z), ts.at[i].set(state[1].t)
+        nxt, z = samplers.transition(world, e, jnp.where(overlap, y_a[i], chunk_a[i]), offsets, window)
+        # only the committed overlap is feedback; the new chunk's own actions go straight to the history
+        feedback = jax.tree.map(lambda new, old: jnp.where(overlap, new, old), nxt.feedback, e.feedback)
+        return nxt._replace(feedback=feedback), zs.at[i].set(z), ts.at[i].set(nxt.world[1].t)
 
     carry = (ex, jnp.zeros((horizon,) + hist.z.shape[1:], hist.z.dtype), jnp.zeros((horizon,), jnp.int32))
     ex, zs, ts = jax.lax.while_loop(lambda c: c[0].done < jnp.maximum(delay, s), body, carry)

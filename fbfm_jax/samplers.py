@@ -178,6 +178,12 @@ class _Carry(NamedTuple):
     exec: ExecState
 
 
+def transition(world: World, ex: ExecState, action, offsets, window: int) -> tuple[ExecState, jax.Array]:
+    """One environment step from `ex` with `action`, its latent observed as feedback; also returns the latent."""
+    state, latent = world.step(ex.world, action)
+    return ExecState(state, fb.observe(ex.feedback, latent, offsets, window), ex.done + 1), latent
+
+
 def execute(world: World | None, ex: ExecState, actions, offsets, window: int, upto) -> ExecState:
     """Executes committed actions until `upto` transitions have happened, observing each.
 
@@ -192,8 +198,7 @@ def execute(world: World | None, ex: ExecState, actions, offsets, window: int, u
         return ex
 
     def body(e: ExecState) -> ExecState:
-        state, latent = world.step(e.world, actions[jnp.minimum(e.done, actions.shape[0] - 1)])
-        return ExecState(state, fb.observe(e.feedback, latent, offsets, window), e.done + 1)
+        return transition(world, e, actions[jnp.minimum(e.done, actions.shape[0] - 1)], offsets, window)[0]
 
     return jax.lax.while_loop(lambda e: e.done < upto, body, ex)
 

@@ -49,9 +49,7 @@ def record(command: str | None = None) -> dict:
     }
 
 
-def _default_attention() -> str | None:
-    try:  # models (flax) is optional here: fbfm_jax itself never needs it
-        from models.layers import attention_layout
-    except ImportError:
-        return None
+def _default_attention() -> str:
+    from models.layers import attention_layout  # here, not at import: the core library needs no flax
+
     return attention_layout("auto")
