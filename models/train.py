@@ -26,7 +26,7 @@ import optax
 from flax import nnx, serialization
 
 from models import checkpoint, condition_map, dataset, objective, wam
-from models.config import GPU_SCALE, WAMConfig
+from models.config import ARCHS, GPU_SCALE, WAMConfig
 from models.normalize import fit
 
 
@@ -38,7 +38,8 @@ class TrainConfig:
     arch: str = "joint"  # joint | stagewise | world
     steps: int = 20000
     out: str = "runs/push_joint"
-    data: str = ""  # demonstrations: directory or .npz, several comma-separated ("" = data/<task>, generated if missing)  # noqa: E501
+    # demonstrations: directory or .npz, several comma-separated ("" = data/<task>, generated if missing)
+    data: str = ""
     episodes: int = 2000  # demonstrations to generate when `data` has none
     batch_size: int = 256
     lr: float = 3e-4
@@ -63,6 +64,16 @@ class TrainConfig:
     progress: bool = True
 
     def __post_init__(self):
+        from sim import registry
+
+        # Checked here, before any demonstrations are generated for the run.
+        if self.arch not in ARCHS:
+            raise ValueError(f"arch must be one of {ARCHS}; got {self.arch!r}")
+        tasks = registry.ALL if self.arch == "world" else registry.AGENT_TASKS
+        if self.task not in tasks:
+            scenes = ", ".join(t for t in registry.ALL if t not in registry.AGENT_TASKS)
+            raise ValueError(f"task must be one of {tasks} for arch {self.arch!r} (scenes without an agent, "
+                             f"{scenes}, take --arch world); got {self.task!r}")
         for name in ("steps", "batch_size", "val_every", "steps_per_call", "episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")

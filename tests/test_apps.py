@@ -143,11 +143,56 @@ def test_eval_with_fused_kernels_matches_xla(push_eval):
         (["sweep", "--param", "gamma"], "param must be one of"),
         (["sweep", "--bisect", "3", "--lo", "1", "--hi", "0.1"], "0 < lo < hi"),
         (["predict", "--coverage", "-2"], "coverage must list slot counts >= 0"),
+        (["eval", "--p-z", "-1"], "p_z must be one of ('1', 'rms', 'l1') or a number > 0; got -1.0"),
+        (["eval", "--disturb", "goal_radius=abc"], "disturb: the value of 'goal_radius' must be a number; got 'abc'"),
+        (["eval", "--tasks", "ball_collision"], "the tasks with an agent (scenes without one, ball_collision, "
+                                                "are for fbfm predict)"),
+        (["sweep", "--task", "ball_collision"], "the tasks with an agent"),
+        # checked before any demonstrations are generated (a missing .npz would fail otherwise)
+        (["train", "--arch", "foo", "--data", "/nonexistent/demos.npz"],
+         "arch must be one of ('joint', 'stagewise', 'world'); got 'foo'"),
+        (["train", "--task", "ball_collision", "--arch", "joint", "--data", "/nonexistent/demos.npz"],
+         "(scenes without an agent, ball_collision, take --arch world); got 'ball_collision'"),
     ],
 )
 def test_invalid_flags_exit_with_a_clear_message(argv, message, capsys):
     assert cli.main(argv) == 2
-    assert message in " ".join(capsys.readouterr().err.split())
+    assert message in " ".join(capsys.readouterr().err.replace("\u2502", " ").split())  # tyro boxes its errors
+
+
+def test_flags_the_checkpoint_rejects_are_named_and_leave_no_store(ckpts, tmp_path, capsys):
+    """Delay and execution are checked against the checkpoint's chunk length (16 for the tiny models)
+    before a store is written, so the corrected rerun of the same --name is not refused."""
+    common = ["--checkpoints", str(ckpts), "--out", str(tmp_path / "out"), "--no-progress", "--name", "n"]
+    cases = [
+        (["eval", "--delay", "9"], "delay must lie in [0, 8] for the 16-action chunks of push/joint"),
+        (["eval", "--delay", "4", "--execution", "13"],
+         "execution must be 0 (s = delay) or lie in [max(delay, 1), H - delay] = [4, 12] for the 16-action chunks "
+         "of push/joint with delay 4; got 13"),
+        (["eval", "--archs", "stagewise", "--delay", "0", "--execution", "17"], "= [1, 16] for the 16-action chunks "
+                                                                                "of push/stagewise with delay 0"),
+        (["sweep", "--param", "delay", "--values", "4", "9"], "delay must lie in [0, 8]"),
+    ]
+    for argv, message in cases:
+        assert cli.main(argv + common) == 2
+        assert message in " ".join(capsys.readouterr().err.split())
+    assert not (tmp_path / "out").exists()
+
+
+def test_sweep_checks_the_protocols_it_runs(ckpts):
+    """A swept delay runs with s = max(--execution, delay): those pairs pass the check, a delay past H / 2
+    does not."""
+    cell = wiring.load_cell("push", "joint", checkpoints=ckpts)
+    grid = sweep.parse_values("delay", ("0", "2", "8"))
+    cfg = sweep.SweepConfig(param="delay", values=("0", "2", "8"), execution=4, checkpoints=str(ckpts))
+    assert sweep.protocols(cfg, grid) == [(0, 4), (2, 4), (8, 8)]
+    assert sweep.protocols(dataclasses.replace(cfg, execution=0), grid) == [(0, 0), (2, 0), (8, 0)]
+    assert sweep.protocols(dataclasses.replace(cfg, param="kp", values=("1",)), []) == [(8, 4)]
+    ev.check_protocol(cell, sweep.protocols(cfg, grid))
+    ev.check_protocol(cell, [(8, 8), (0, 16), (3, 13)])
+    for bad in [(9, 0), (4, 13), (0, 17), (2, 1)]:
+        with pytest.raises(ValueError, match="must"):
+            ev.check_protocol(cell, [bad])
 
 
 def test_unknown_checkpoint_is_explained(tmp_path, capsys):

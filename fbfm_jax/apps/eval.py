@@ -45,7 +45,9 @@ class RunFlags:
     clock: str = "lockstep"  # lockstep | uniform
     native_every: int = 1  # evaluate the model every n-th solver step (Jacobian reuse in between)
     dtype: str = "float32"  # model compute: float32 | bfloat16 (guidance scalars stay float32)
-    kernels: str = "xla"  # transformer blocks: xla (attention heads-first on a GPU, else tokens) | xla_tokens | xla_heads | xla_reduce (attention layouts) | pallas | pallas_rows16 | pallas_rows32 (models.fused, float32; slower on a GPU)  # noqa: E501
+    # transformer blocks: xla (attention heads-first on a GPU, else tokens) | xla_tokens | xla_heads | xla_reduce
+    # (attention layouts) | pallas | pallas_rows16 | pallas_rows32 (models.fused, float32; slower on a GPU)
+    kernels: str = "xla"
     seed: int = 0
     name: str = "eval"
     out: str = "results"
@@ -63,6 +65,7 @@ class RunFlags:
                 raise ValueError(f"{name} must be > 0; got {getattr(self, name)}")
         if self.solver not in ("euler", "ab2") or self.clock not in ("lockstep", "uniform"):
             raise ValueError(f"solver must be euler|ab2 and clock lockstep|uniform; got {self.solver}, {self.clock}")
+        M.parse_p_z(self.p_z)
         env_overrides(self.disturb)
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dtype must be float32 or bfloat16; got {self.dtype!r}")
@@ -78,11 +81,35 @@ class RunFlags:
 
 
 def check_tasks(tasks) -> None:
+    """Closed-loop commands run tasks with an agent; the others are prediction-only scenes."""
     from sim import registry
 
-    bad = [t for t in tasks if t not in registry.ALL]
+    bad = [t for t in tasks if t not in registry.AGENT_TASKS]
     if bad or not tasks:
-        raise ValueError(f"tasks must be a non-empty subset of {tuple(registry.ALL)}; got {tuple(tasks)}")
+        scenes = ", ".join(t for t in registry.ALL if t not in registry.AGENT_TASKS)
+        raise ValueError(f"tasks must be a non-empty subset of {registry.AGENT_TASKS}, the tasks with an agent "
+                         f"(scenes without one, {scenes}, are for fbfm predict); got {tuple(tasks)}")
+
+
+def check_protocol(cell: wiring.Cell, protocols) -> None:
+    """(delay, execution) pairs of the `--delay` (or swept delay values) and `--execution` flags against the
+    cell's chunk length H; an execution of 0 stands for s = delay.
+
+    The delay's actions execute while the next chunk is generated, so the execution
+    horizon s must cover them and leave as many committed actions for the next
+    chunk to inherit: delay <= s <= H - delay (RTC's protocol), hence delay <= H // 2.
+    Checked before any result is stored, with the flags' names.
+    """
+    horizon = cell.ckpt.config.horizon
+    where = f"the {horizon}-action chunks of {cell.task}/{cell.arch}"
+    for delay, execution in protocols:
+        if not 0 <= delay <= horizon // 2:
+            raise ValueError(f"delay must lie in [0, {horizon // 2}] for {where} (s covers the delay and leaves "
+                             f"as many committed actions to the next chunk); got {delay}")
+        lo, hi = max(delay, 1), horizon - delay
+        if execution and not lo <= execution <= hi:
+            raise ValueError(f"execution must be 0 (s = delay) or lie in [max(delay, 1), H - delay] = [{lo}, {hi}] "
+                             f"for {where} with delay {delay}; got {execution}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,7 +145,10 @@ def env_overrides(disturb: str) -> dict:
         if "=" not in item:
             raise ValueError(f"disturb must be 'default', 'off' or 'key=value,...'; got {disturb!r}")
         k, v = item.split("=", 1)
-        out[k.strip()] = float(v)
+        try:
+            out[k.strip()] = float(v)
+        except ValueError:
+            raise ValueError(f"disturb: the value of {k.strip()!r} must be a number; got {v!r}") from None
     return out
 
 
@@ -195,9 +225,25 @@ def load_eval_cell(cfg, task: str, arch: str) -> wiring.Cell:
                             kernels=cfg.kernels)
 
 
-def run_cell(cfg: EvalConfig, task: str, arch: str, cell_dir: pathlib.Path, bar=None, mesh=None) -> dict:
+def load_checked_cell(cfg, task: str, arch: str, protocols, min_execution: int) -> wiring.Cell:
+    """The cell of `task`/`arch`, its checkpoint's chunk length checked against the (delay, execution) pairs
+    (`check_protocol`) before the spec takes `min_execution`, whose own check would not name the flags."""
+    cell = load_eval_cell(dataclasses.replace(cfg, delay=0, execution=0), task, arch)  # min_execution 1 until then
+    check_protocol(cell, protocols)
+    return wiring.with_spec(cell, min_execution=min_execution)
+
+
+def load_checked_cells(cfg: EvalConfig) -> dict[tuple[str, str], wiring.Cell]:
+    """Every (task, arch) cell of `cfg`, loaded and checked against the flags before anything is stored: a
+    bad flag then leaves no store behind that would refuse the corrected rerun of the same --name."""
+    protocol = [(cfg.delay, cfg.execution)]
+    return {(t, a): load_checked_cell(cfg, t, a, protocol, cfg.s) for t in cfg.tasks for a in cfg.archs}
+
+
+def run_cell(cfg: EvalConfig, task: str, arch: str, cell_dir: pathlib.Path, bar=None, mesh=None,
+             cell: wiring.Cell | None = None) -> dict:
     """Runs (or resumes) one (task, arch) cell; returns {method: {metric: [episodes]}}, timings."""
-    cell = load_eval_cell(cfg, task, arch)
+    cell = cell or load_eval_cell(cfg, task, arch)
     ck = cell.ckpt.config
     p_z = M.resolve_p_z(cfg.p_z, cfg.delay, ck.horizon, ck.state_stride, ck.d_z, ck.d_a)
     kw = dict(delay=cfg.delay, execution=cfg.s, kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta)
@@ -271,15 +317,16 @@ def run(cfg: EvalConfig) -> dict:
     """The whole evaluation; returns the record also written to results/<name>.json."""
     out = pathlib.Path(cfg.out)
     cell_dir = out / cfg.name
+    t_start = time.time()
+    loaded = load_checked_cells(cfg)
     cell_dir.mkdir(parents=True, exist_ok=True)
     _check_resume(cell_dir, cfg)
-    t_start = time.time()
     total = len(cfg.tasks) * len(cfg.archs) * len(cfg.methods) * cfg.episodes
     bar = reporting.progress(total, "eval episodes", cfg.progress and sharding.is_main())
     rows, cells = [], {}
     for task in cfg.tasks:
         for arch in cfg.archs:
-            cell = run_cell(cfg, task, arch, cell_dir, bar)
+            cell = run_cell(cfg, task, arch, cell_dir, bar, cell=loaded.pop((task, arch)))
             rows += summarize(task, arch, cell["results"]) if cell["results"] else []
             cells[f"{task}/{arch}"] = {"timing": cell["timing"], "reused_episodes": cell["reused_episodes"],
                                        "p_z": cell["p_z"], "spec": cell["spec"]}

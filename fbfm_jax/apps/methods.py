@@ -39,6 +39,20 @@ def check_methods(names) -> None:
         raise ValueError(f"methods must be a non-empty subset of {tuple(METHODS)}; got {tuple(names)}")
 
 
+def parse_p_z(p_z: str) -> str | float:
+    """The `--p-z` flag as a rule name ("one", "rms", "l1"; "1" is "one") or a positive number."""
+    rule = {"1": "one"}.get(p_z, p_z)
+    if rule in precondition.P_Z_RULES:
+        return rule
+    try:
+        value = float(p_z)
+    except ValueError:
+        raise ValueError(f"p_z must be one of ('1', 'rms', 'l1') or a positive number; got {p_z!r}") from None
+    if not value > 0:
+        raise ValueError(f"p_z must be one of ('1', 'rms', 'l1') or a number > 0; got {value}")
+    return value
+
+
 def resolve_p_z(p_z: str, delay: int, horizon: int, stride: int, d_z: int, d_a: int) -> float:
     """p_z from a rule name ("1", "one", "rms", "l1") or a number.
 
@@ -46,17 +60,11 @@ def resolve_p_z(p_z: str, delay: int, horizon: int, stride: int, d_z: int, d_a: 
     delay * d_a committed action coordinates and n_Z = (slots realized within
     the delay) * d_z state coordinates (the paper's 56 and 9600).
     """
-    rule = {"1": "one"}.get(p_z, p_z)
-    if rule in precondition.P_Z_RULES:
-        n_z = min(delay // stride, horizon // stride) * d_z
-        return float(precondition.p_z_balance(rule, delay * d_a, n_z))
-    try:
-        value = float(p_z)
-    except ValueError:
-        raise ValueError(f"p_z must be one of ('1', 'rms', 'l1') or a positive number; got {p_z!r}") from None
-    if not value > 0:
-        raise ValueError(f"p_z must be > 0; got {value}")
-    return value
+    rule = parse_p_z(p_z)
+    if isinstance(rule, float):
+        return rule
+    n_z = min(delay // stride, horizon // stride) * d_z
+    return float(precondition.p_z_balance(rule, delay * d_a, n_z))
 
 
 def method_params(name: str, horizon: int, *, delay: int, execution: int, kp: float, p_z: float,

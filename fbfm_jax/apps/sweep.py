@@ -82,6 +82,14 @@ def parse_values(param: str, values) -> list[tuple[str, float | str]]:
     return out
 
 
+def protocols(cfg: SweepConfig, grid) -> list[tuple[int, int]]:
+    """The (delay, execution) pairs the sweep runs, for `eval.check_protocol` (execution 0: s = delay). A swept
+    delay runs with s = max(--execution, delay, 1), as `_row_params` sets it."""
+    if cfg.param != "delay":
+        return [(cfg.delay, cfg.execution)]
+    return [(int(v), cfg.execution and max(cfg.execution, int(v))) for _, v in grid]
+
+
 def _row_params(cfg: SweepConfig, cell, value) -> tuple:
     ck = cell.ckpt.config
     delay = int(value) if cfg.param == "delay" else cfg.delay
@@ -97,12 +105,13 @@ def _row_params(cfg: SweepConfig, cell, value) -> tuple:
 def run(cfg: SweepConfig) -> dict:
     out = pathlib.Path(cfg.out)
     store = out / cfg.name
-    store.mkdir(parents=True, exist_ok=True)
-    ev._check_resume(store, cfg)
     grid = parse_values(cfg.param, cfg.values) if not cfg.bisect else []
     min_s = min([max(cfg.execution, int(v), 1) for _, v in grid] if cfg.param == "delay" else [cfg.s])
-    cell = ev.load_eval_cell(dataclasses.replace(cfg, execution=min_s if cfg.param == "delay" else cfg.execution),
-                             cfg.task, cfg.arch)
+    # The cell and the swept delays are checked before the store exists: a bad value leaves nothing
+    # behind that would refuse the corrected rerun of the same --name.
+    cell = ev.load_checked_cell(cfg, cfg.task, cfg.arch, protocols(cfg, grid), min_s)
+    store.mkdir(parents=True, exist_ok=True)
+    ev._check_resume(store, cfg)
     runner = ev.Runner(cell)
     keys = ev.episode_keys(cfg.seed, cfg.task, cfg.episodes)
     done: dict[str, dict] = {}
