@@ -94,9 +94,8 @@ def test_eval_resumes_finished_chunks(ckpts, tmp_path, monkeypatch):
     assert [r["successes"] for r in first["rows"]] == [r["successes"] for r in third["rows"]]
     with pytest.raises(ValueError, match="different configuration"):
         ev.run(dataclasses.replace(cfg, kp=2.0))
-    # A retrained (here: altered) checkpoint is a different configuration.
-    path = moved / "push_stagewise.ckpt"
-    path.write_bytes(path.read_bytes() + b"\0")
+    # A retrained (here: re-initialised) checkpoint is a different configuration.
+    save_random_checkpoint(moved, "push", "stagewise", seed=1)
     with pytest.raises(ValueError, match="different configuration"):
         ev.run(dataclasses.replace(cfg, checkpoints=str(moved)))
     # XLA's blocks are keyed by the attention layout they trace (heads-first on a GPU for the default
