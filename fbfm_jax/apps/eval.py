@@ -243,7 +243,7 @@ def load_checked_cells(cfg: EvalConfig) -> dict[tuple[str, str], wiring.Cell]:
 def run_cell(cfg: EvalConfig, task: str, arch: str, cell_dir: pathlib.Path, bar=None, mesh=None,
              cell: wiring.Cell | None = None) -> dict:
     """Runs (or resumes) one (task, arch) cell; returns {method: {metric: [episodes]}}, timings."""
-    cell = cell or load_eval_cell(cfg, task, arch)
+    cell = cell if cell is not None else load_eval_cell(cfg, task, arch)
     ck = cell.ckpt.config
     p_z = M.resolve_p_z(cfg.p_z, cfg.delay, ck.horizon, ck.state_stride, ck.d_z, ck.d_a)
     kw = dict(delay=cfg.delay, execution=cfg.s, kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta)
