@@ -240,11 +240,10 @@ def load_checked_cells(cfg: EvalConfig) -> dict[tuple[str, str], wiring.Cell]:
     return {(t, a): load_checked_cell(cfg, t, a, protocol, cfg.s) for t in cfg.tasks for a in cfg.archs}
 
 
-def run_cell(cfg: EvalConfig, task: str, arch: str, cell_dir: pathlib.Path, bar=None, mesh=None,
-             cell: wiring.Cell | None = None) -> dict:
-    """Runs (or resumes) one (task, arch) cell; returns {method: {metric: [episodes]}}, timings."""
-    cell = cell if cell is not None else load_eval_cell(cfg, task, arch)
-    ck = cell.ckpt.config
+def run_cell(cfg: EvalConfig, cell: wiring.Cell, cell_dir: pathlib.Path, bar=None, mesh=None) -> dict:
+    """Runs (or resumes) one (task, arch) cell (from `load_checked_cells`); returns {method: {metric:
+    [episodes]}}, timings."""
+    task, arch, ck = cell.task, cell.arch, cell.ckpt.config
     p_z = M.resolve_p_z(cfg.p_z, cfg.delay, ck.horizon, ck.state_stride, ck.d_z, ck.d_a)
     kw = dict(delay=cfg.delay, execution=cfg.s, kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta)
     keys_all = episode_keys(cfg.seed, task, cfg.episodes)
@@ -326,7 +325,7 @@ def run(cfg: EvalConfig) -> dict:
     rows, cells = [], {}
     for task in cfg.tasks:
         for arch in cfg.archs:
-            cell = run_cell(cfg, task, arch, cell_dir, bar, cell=loaded.pop((task, arch)))
+            cell = run_cell(cfg, loaded.pop((task, arch)), cell_dir, bar)
             rows += summarize(task, arch, cell["results"]) if cell["results"] else []
             cells[f"{task}/{arch}"] = {"timing": cell["timing"], "reused_episodes": cell["reused_episodes"],
                                        "p_z": cell["p_z"], "spec": cell["spec"]}

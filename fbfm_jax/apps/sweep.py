@@ -82,12 +82,16 @@ def parse_values(param: str, values) -> list[tuple[str, float | str]]:
     return out
 
 
+def _execution(cfg: SweepConfig, delay: int) -> int:
+    """The execution horizon s of a row with `delay`: --execution raised to cover the delay (s = delay at 0)."""
+    return max(cfg.execution, delay, 1)
+
+
 def protocols(cfg: SweepConfig, grid) -> list[tuple[int, int]]:
-    """The (delay, execution) pairs the sweep runs, for `eval.check_protocol` (execution 0: s = delay). A swept
-    delay runs with s = max(--execution, delay, 1), as `_row_params` sets it."""
+    """The (delay, execution) pairs the sweep runs, for `eval.check_protocol` (execution 0: s = delay)."""
     if cfg.param != "delay":
         return [(cfg.delay, cfg.execution)]
-    return [(int(v), cfg.execution and max(cfg.execution, int(v))) for _, v in grid]
+    return [(int(v), cfg.execution and _execution(cfg, int(v))) for _, v in grid]
 
 
 def _row_params(cfg: SweepConfig, cell, value) -> tuple:
@@ -96,7 +100,7 @@ def _row_params(cfg: SweepConfig, cell, value) -> tuple:
     p_z = value if cfg.param == "p_z" else cfg.p_z
     p_z = M.resolve_p_z(str(p_z) if not isinstance(p_z, float) else repr(p_z), delay, ck.horizon,
                         ck.state_stride, ck.d_z, ck.d_a)
-    kw = dict(delay=delay, execution=max(cfg.execution, delay, 1), kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta)
+    kw = dict(delay=delay, execution=_execution(cfg, delay), kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta)
     if cfg.param in ("kp", "beta"):
         kw[cfg.param] = float(value)
     return M.method_params(cfg.method, ck.horizon, **kw), kw
@@ -106,7 +110,7 @@ def run(cfg: SweepConfig) -> dict:
     out = pathlib.Path(cfg.out)
     store = out / cfg.name
     grid = parse_values(cfg.param, cfg.values) if not cfg.bisect else []
-    min_s = min([max(cfg.execution, int(v), 1) for _, v in grid] if cfg.param == "delay" else [cfg.s])
+    min_s = min([_execution(cfg, int(v)) for _, v in grid] if cfg.param == "delay" else [cfg.s])
     # The cell and the swept delays are checked before the store exists: a bad value leaves nothing
     # behind that would refuse the corrected rerun of the same --name.
     cell = ev.load_checked_cell(cfg, cfg.task, cfg.arch, protocols(cfg, grid), min_s)
