@@ -206,7 +206,7 @@ def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: 
     `with_world=False` runs the same sampler without executing anything (no
     release loop), which isolates the cost of the in-scan execution.
     `native_every = n > 1` evaluates the model at every n-th solver step and
-    reuses the native velocity and endpoint Jacobian in between (App. B; `fbfm
+    reuses the native velocity and endpoint Jacobian in between (App. C; `fbfm
     eval --native-every n`): K solver steps for ceil(K / n) model evaluations.
     `kernels` as in `models.policy.policy`.
     """

@@ -15,7 +15,7 @@ the evaluation uses:
 4. `sampler_world`: the same with a replayed latent stream executed inside
    the scan (the data-dependent release loop of the pseudo-asynchronous clock);
 5. `sampler_world_reuse2`: that chunk with the model evaluated at every second
-   solver step and its velocity and endpoint Jacobian reused in between (App. B).
+   solver step and its velocity and endpoint Jacobian reused in between (App. C).
 
 The gaps between consecutive rows say what each layer costs. With
 `--variant-batches` the two scans are also timed with candidate optimisations
@@ -93,7 +93,7 @@ def breakdown(task: str, repeats: int, variant_batches=(), variants=VARIANTS, sa
     ms |= _scans(graphdef, params, cfg, repeats)
     ms["sampler"] = latency(graphdef, params, cfg, repeats, with_world=False)["ms_per_chunk"]
     ms["sampler_world"] = latency(graphdef, params, cfg, repeats, with_world=True)["ms_per_chunk"]
-    # The same chunk with every second model evaluation replaced by Jacobian reuse (App. B).
+    # The same chunk with every second model evaluation replaced by Jacobian reuse (App. C).
     ms["sampler_world_reuse2"] = latency(graphdef, params, cfg, repeats, with_world=True,
                                          native_every=2)["ms_per_chunk"]
     saved(record)

@@ -1,4 +1,4 @@
-"""The pseudo-asynchronous clock as data (Section 4.2, App. B).
+"""The pseudo-asynchronous clock as data (Section 4.2, App. C).
 
 A wave solves the next chunk with K solver evaluations while `delay` committed
 actions of the previous chunk execute. The clock says how many of those

@@ -1,4 +1,4 @@
-"""Versioned feedback state and the rolling causal state target (App. B).
+"""Versioned feedback state and the rolling causal state target (App. C).
 
 During a wave, encoded observations arrive one transition at a time. They are
 kept in causal order in a rolling buffer whose entry 0 is the launch

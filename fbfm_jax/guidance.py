@@ -1,4 +1,4 @@
-"""The FBFM guided field and its guidance weight (eq. fbfm-guided-field, App. C).
+"""The FBFM guided field and its guidance weight (eq. fbfm-guided-field, App. B).
 
 With flow time `tau` (0 = noise, 1 = data) and native velocity `v = field(x, tau)`,
 the clean endpoint is `x1_hat = x + (1 - tau) v` (eq. clean-endpoint-estimate)
@@ -49,7 +49,7 @@ class GuidanceAux(NamedTuple):
 
 
 def guidance_weight(tau: jax.Array, beta: jax.Array | float = 10.0) -> jax.Array:
-    """Clipped pseudoinverse-guidance weight for few-step flow matching (App. C).
+    """Clipped pseudoinverse-guidance weight for few-step flow matching (App. B).
 
     lam = min(beta, (1 - tau) / (tau r2)),  r2 = (1 - tau)^2 / (tau^2 + (1 - tau)^2),
     which simplifies to (tau^2 + (1 - tau)^2) / (tau (1 - tau)). It diverges at both
@@ -153,7 +153,7 @@ def guide_from_linearization(
 
     The endpoint, residual, correction and weight are always formed from the
     current sample `x` and flow time `tau`; only `v` and the Jacobian behind
-    `pullback` may come from an earlier native evaluation (App. B, "Joint
+    `pullback` may come from an earlier native evaluation (App. C, "Joint
     Endpoint Guidance": reuse at skipped model evaluations). At a fresh
     evaluation this is exactly eq. fbfm-guided-field.
 

@@ -1,4 +1,4 @@
-"""The model's real interaction history and its one-chunk promotion rule (App. B).
+"""The model's real interaction history and its one-chunk promotion rule (App. C).
 
 The solver-start history H_t holds only observation-action pairs available when
 the active solver was launched. Observations collected while a solver runs

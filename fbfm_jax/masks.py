@@ -34,7 +34,7 @@ __all__ = [
 
 
 class Mode(enum.IntEnum):
-    """The three modes of one code path; they differ only in masks (App. B)."""
+    """The three modes of one code path; they differ only in masks (App. C)."""
 
     NONE = 0  # both masks zero: the native sampler
     RTC = 1  # previous-action mask only

@@ -1,7 +1,7 @@
 """The modality preconditioner P = blkdiag(kp p_z I, p_a I) (eq. joint-preconditioner).
 
 `p_z` balances the scale of the state residual against the action residual;
-`kp` is the separate proportional state-feedback gain (App. D). The paper's
+`kp` is the separate proportional state-feedback gain (App. E). The paper's
 screening compares three values of `p_z` built from the active coordinate
 counts n_A and n_Z: 1 (unattenuated), sqrt(n_A / n_Z) (RMS balance) and
 n_A / n_Z (L1 coefficient-mass balance, the selected one).
@@ -21,7 +21,7 @@ P_Z_RULES = ("one", "rms", "l1")
 
 
 def p_z_balance(rule: str, n_a, n_z) -> jax.Array:
-    """The state preconditioner value of a screening rule (App. D, Table P_Z).
+    """The state preconditioner value of a screening rule (App. E, Table P_Z).
 
     Args:
       rule: "one" -> 1, "rms" -> sqrt(n_A / n_Z), "l1" -> n_A / n_Z.

@@ -1,4 +1,4 @@
-"""The closed loop under the pseudo-asynchronous protocol (Section 4.2, App. B).
+"""The closed loop under the pseudo-asynchronous protocol (Section 4.2, App. C).
 
 One episode is one `lax.scan` over waves. Wave w launches the next chunk from
 the solver-start history at time t; while its sampler runs, the environment

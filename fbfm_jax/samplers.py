@@ -1,7 +1,7 @@
 """Joint and stage-wise FBFM samplers: one `lax.scan` over solver evaluations.
 
 Modes NONE, RTC and FBFM are one code path: a traced mode only gates the
-action and state masks (App. B), so one compiled sampler runs all three and
+action and state masks (App. C), so one compiled sampler runs all three and
 `vmap` over modes, gains, delays or release schedules just works.
 
 The environment can run inside the scan (the pseudo-asynchronous clock,
@@ -55,7 +55,7 @@ PyTree = Any
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class GuidanceParams:
-    """Traced guidance knobs of one sample (App. D)."""
+    """Traced guidance knobs of one sample (App. E)."""
 
     mode: jax.Array  # [] int32: a masks.Mode value
     kp: jax.Array  # []: proportional state gain
@@ -129,7 +129,7 @@ def replay_world() -> World:
 
 
 class StepDiagnostics(NamedTuple):
-    """Per-evaluation records, stacked by the scan (App. B, "Diagnostics")."""
+    """Per-evaluation records, stacked by the scan (App. C, "Diagnostics")."""
 
     tau: jax.Array  # []: flow time of the evaluation
     lam: jax.Array  # []: guidance weight
@@ -255,7 +255,7 @@ def _guided_scan(stage: _Stage, solver, x0, schedule: Schedule, beta, reuse: boo
         v_guided, aux = guidance.guide_from_linearization(
             v, pullback, carry.x, tau, target, weight, precond=precond, beta=beta
         )
-        # Safeguard (App. B): a non-finite guided update falls back to the native one.
+        # Safeguard (App. C): a non-finite guided update falls back to the native one.
         finite = _all_finite(v_guided)
         v_used = jax.tree.map(lambda a, b: jnp.where(finite, a, b), v_guided, v)
         x_next, solver_state = solver.update(carry.solver, carry.x, v_used, v, h)
@@ -474,7 +474,7 @@ def sample_states(
 
     With `replay_world()` and a precomputed latent sequence this is the
     prediction-only use: measurements are released by `schedule.released` and
-    constrain the slots they realize (Section 5.4, App. E). FBFM mode enables the
+    constrain the slots they realize (Section 5.4, App. F). FBFM mode enables the
     state mask; NONE and RTC leave the prediction open loop.
 
     Args:

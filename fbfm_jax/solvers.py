@@ -8,7 +8,7 @@ A solver is a frozen dataclass (static: hashable, closed over by `jit`) with
 `v_used` is the velocity that moves the sample (the guided one, or the native
 one when guidance is off or rejected); `v_native` is the model's own velocity.
 Multistep solvers keep only native velocities in their history, so guidance
-never propagates through the solver's memory (App. B: the cache "never stores
+never propagates through the solver's memory (App. C: the cache "never stores
 or recursively propagates" the guided field).
 
 Native evaluations may be skipped: `native_schedule` marks which solver steps

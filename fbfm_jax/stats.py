@@ -2,7 +2,7 @@
 
 Success rates get Wilson score intervals; paired method comparisons (same
 initial states, same noise) get the exact two-sided McNemar test, i.e. a
-binomial test on the discordant pairs, as the paper reports (App. D).
+binomial test on the discordant pairs, as the paper reports (App. E).
 """
 
 from __future__ import annotations

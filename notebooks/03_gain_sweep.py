@@ -18,7 +18,7 @@
 #
 # `kp` and `p_z` are traced rollout parameters, so a sweep stacks (values x
 # episodes) into one batch: one compile, every value on the same episode keys
-# (paired). This reproduces the shape of the paper's App. D search: success and
+# (paired). This reproduces the shape of the paper's App. E search: success and
 # the maximum executed action norm against the state gain.
 
 # %%

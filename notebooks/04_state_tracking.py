@@ -19,7 +19,7 @@
 # The state-only world model predicts 30 slots (120 control steps, 6 s) of two
 # rolling, colliding balls from a short history: open loop, or with FBFM
 # feedback from the simulated episode covering the first 10, 20 or all 30
-# slots (Section 5.4, App. E). The error is the ball-centre distance to the
+# slots (Section 5.4, App. F). The error is the ball-centre distance to the
 # simulated reference.
 
 # %%

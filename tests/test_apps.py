@@ -213,7 +213,7 @@ def test_sweep_equals_separate_evaluations_and_compiles_once(ckpts, tmp_path):
 
 
 def test_bisection_follows_the_papers_order():
-    # Scores of the paper's screening (App. D): the proposals must be its geometric midpoints.
+    # Scores of the paper's screening (App. E): the proposals must be its geometric midpoints.
     table = {0.001: 0.55, 1.0: 0.65, 100.0: 0.0, 0.0316228: 0.8, 0.177828: 0.6, 0.0749894: 0.7, 0.0486968: 0.8}
 
     def score(points):

@@ -1,4 +1,4 @@
-"""Tests of the pseudo-asynchronous clock (Section 4.2, App. B)."""
+"""Tests of the pseudo-asynchronous clock (Section 4.2, App. C)."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,4 @@
-"""Tests of the versioned feedback state and the rolling causal target (App. B)."""
+"""Tests of the versioned feedback state and the rolling causal target (App. C)."""
 
 import jax
 import jax.numpy as jnp

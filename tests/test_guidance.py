@@ -1,4 +1,4 @@
-"""Tests of the guided field and the guidance weight (eq. fbfm-guided-field, App. C)."""
+"""Tests of the guided field and the guidance weight (eq. fbfm-guided-field, App. B)."""
 
 import jax
 import jax.numpy as jnp

@@ -1,4 +1,4 @@
-"""Tests of the modality preconditioner and the p_z screening rules (App. D)."""
+"""Tests of the modality preconditioner and the p_z screening rules (App. E)."""
 
 import numpy as np
 import pytest

@@ -15,7 +15,7 @@ def test_wilson_known_values():
 
 
 def test_mcnemar_matches_the_paper():
-    # App. D: L1-mass gains 21 successes over RMS and loses 7: exact two-sided p = 0.01254.
+    # App. E: L1-mass gains 21 successes over RMS and loses 7: exact two-sided p = 0.01254.
     a = np.array([True] * 7 + [False] * 21 + [True] * 50)
     b = np.array([False] * 7 + [True] * 21 + [True] * 50)
     p, b_only, a_only = stats.mcnemar_exact(a, b)

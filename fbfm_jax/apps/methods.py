@@ -1,7 +1,7 @@
 """The compared methods as rows of traced rollout parameters.
 
 Within an architecture every method shares the checkpoint, noise, solver
-budget and pseudo-clock; they differ only in masks (App. B), in the delay
+budget and pseudo-clock; they differ only in masks (App. C), in the delay
 (the native synchronous reference waits for each chunk) or, for BID, in
 sampling N native chunks and keeping the one most coherent with the
 committed prefix.

@@ -1,4 +1,4 @@
-"""`fbfm predict`: the state-prediction coverage ablation (Section 5.4, App. E).
+"""`fbfm predict`: the state-prediction coverage ablation (Section 5.4, App. F).
 
 On `ball_collision`, the state-only world model predicts 30 future slots
 (stride 4: 120 control steps) from a launch history, open loop (mode NONE)

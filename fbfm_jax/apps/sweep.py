@@ -4,7 +4,7 @@ A grid sweep stacks (values x episodes) rollout parameters into one batch, so
 the whole sweep is one `vmap`ped program: no Python loop over values, one
 compile. Every value runs the same episode keys, so values are paired.
 
-`--bisect N` reproduces the paper's kp search (App. D): the log-range
+`--bisect N` reproduces the paper's kp search (App. E): the log-range
 endpoints and the unit gain first (one call), then N rounds that
 each evaluate the geometric midpoint between the best point and its better
 neighbour (one call each, all rounds sharing one compiled program).
@@ -164,7 +164,7 @@ def bisection(lo: float, hi: float, rounds: int, score):
     `score(points)` evaluates [(label, value)] and returns {label: success}. Start:
     lo, the unit gain 1 (the geometric midpoint if 1 is outside (lo, hi)) and hi,
     as the paper's 0.001, 1, 100; each round: the geometric midpoint between the
-    best point and its better-scoring neighbour (App. D, Table kp-screening).
+    best point and its better-scoring neighbour (App. E, Table kp-screening).
     """
     centre = 1.0 if lo < 1.0 < hi else math.sqrt(lo * hi)
     pts = [(_label(x), x) for x in (lo, centre, hi)]
