@@ -92,8 +92,11 @@ def prefix_weights(delay, end, horizon: int, schedule: str) -> jax.Array:
     """RTC's soft prefix over a chunk of `horizon` steps.
 
     Weight 1 before `delay`, a ramp towards 0 on [delay, end), and 0 from `end` on.
-    Schedules: "zeros" (hard prefix of `delay`, eq. hard-overlap-action-mask),
-    "ones" (1 until `end`), "linear" (the ramp w), "exp" (w * expm1(w) / (e - 1)).
+    Schedules: "zeros" (RTC's hard prefix: 1 on the `delay` committed steps only),
+    "ones" (1 on the whole aligned overlap [0, end): eq. hard-overlap-action-mask,
+    whose support is the overlap "independently of the current execution pointer"),
+    "linear" (the ramp w), "exp" (w * expm1(w) / (e - 1)). "zeros" and "ones"
+    coincide when `end == delay` (d = H - s, both of the paper's settings).
 
     Args:
       delay: number of committed actions executed during generation; int, may be traced.

@@ -36,8 +36,14 @@ def test_prefix_traced_delay_equals_eager():
 
 
 def test_action_weights_use_the_overlap_end():
-    # H=16, delay 4, execution 8: overlap is 16 - 8 = 8 steps, 4 of them committed.
-    np.testing.assert_allclose(masks.action_weights(4, 8, 16, "linear"), masks.prefix_weights(4, 8, 16, "linear"))
+    # H=16, delay 4, execution 8: overlap is 16 - 8 = 8 steps, 4 of them committed; ramp (8 - i) / 5 on [4, 8).
+    np.testing.assert_allclose(masks.action_weights(4, 8, 16, "linear"),
+                               [1, 1, 1, 1, 0.8, 0.6, 0.4, 0.2] + [0] * 8, atol=1e-6)
+    # eq. hard-overlap-action-mask: 1[i in I^A] on the whole aligned overlap [0, H - s), whatever the delay;
+    # RTC's "zeros" keeps only the committed steps, and the two agree when d = H - s.
+    np.testing.assert_array_equal(masks.action_weights(4, 8, 16, "ones"), np.arange(16) < 8)
+    np.testing.assert_array_equal(masks.action_weights(4, 8, 16, "zeros"), np.arange(16) < 4)
+    np.testing.assert_array_equal(masks.action_weights(8, 8, 16, "zeros"), masks.action_weights(8, 8, 16, "ones"))
 
 
 def test_state_weights_follow_release_steps():
