@@ -8,7 +8,15 @@ the one place that wires the `models` and `sim` packages in).
 """
 
 from fbfm_jax import clock, feedback, guidance, history, masks, precondition, rollout, samplers, solvers, stats
-from fbfm_jax.clock import custom_clock, lockstep_clock, slot_offsets, slot_release_steps, uniform_clock
+from fbfm_jax.clock import (
+    CLOCKS,
+    block_clock,
+    custom_clock,
+    lockstep_clock,
+    slot_offsets,
+    slot_release_steps,
+    uniform_clock,
+)
 from fbfm_jax.feedback import FeedbackState, feedback_init, install, observe, slot_weights
 from fbfm_jax.guidance import (
     GuidanceAux,
@@ -77,8 +85,8 @@ __all__ = [
     "Mode", "MODES", "PREFIX_SCHEDULES", "JointChunk", "prefix_weights", "action_weights", "state_weights",
     "joint_weights", "mode_gates", "schedule_code", "P_Z_RULES", "p_z_balance", "preconditioner",
     # feedback and clock
-    "FeedbackState", "feedback_init", "install", "observe", "slot_weights", "lockstep_clock", "uniform_clock",
-    "custom_clock", "slot_offsets", "slot_release_steps",
+    "FeedbackState", "feedback_init", "install", "observe", "slot_weights", "CLOCKS", "lockstep_clock",
+    "uniform_clock", "block_clock", "custom_clock", "slot_offsets", "slot_release_steps",
     # solvers and samplers
     "Euler", "AdamsBashforth2", "make_solver", "flow_times", "native_schedule", "Schedule", "make_schedule",
     "Constraints", "GuidanceParams", "guidance_params", "World", "replay_world", "StepDiagnostics",

@@ -20,14 +20,14 @@ import numpy as np
 
 from fbfm_jax import validation
 
-__all__ = ["lockstep_clock", "uniform_clock", "custom_clock", "slot_offsets", "slot_release_steps"]
+__all__ = ["CLOCKS", "lockstep_clock", "uniform_clock", "block_clock", "custom_clock", "slot_offsets",
+           "slot_release_steps"]
 
 
 def lockstep_clock(num_evals: int, delay) -> jax.Array:
-    """Each executed action releases the next block of evaluations (DreamZero's clock).
+    """Evaluation k runs once floor(k * delay / K) + 1 transitions are observed (DreamZero's clock).
 
-    Evaluation k runs after transition floor(k * delay / K) has been observed, so
-    the first evaluation already sees one transition and the last sees all
+    The first evaluation already sees one transition and the last sees all
     `delay` (8 native evaluations over 8 actions gives released = [1, 2, ..., 8]).
 
     Args:
@@ -48,8 +48,9 @@ def uniform_clock(num_evals: int, delay) -> jax.Array:
     """Solver and environment run at constant rates over the same interval.
 
     Evaluation k starts at time k / K of the wave, when floor(k * delay / K)
-    transitions have finished (26 evaluations over 16 transitions releases the
-    last ones near the end of the solve, as LingBot-VA's schedule does).
+    transitions have finished: the first evaluation sees none, and the last
+    transition arrives only after the solve (at the hand-off). Unlike
+    `block_clock` no transition leads its evaluations.
 
     Returns:
       [K + 1] int32 released counts.
@@ -58,6 +59,32 @@ def uniform_clock(num_evals: int, delay) -> jax.Array:
     k = jnp.arange(num_evals + 1)
     delay = jnp.asarray(delay, jnp.int32)
     return ((k * delay) // num_evals).astype(jnp.int32)
+
+
+def block_clock(num_evals: int, delay) -> jax.Array:
+    """Each transition releases the next even block of evaluations (LingBot-VA's clock, App. C).
+
+    Transition j (1-based) releases evaluations floor((j - 1) K / delay) to
+    floor(j K / delay) - 1, so evaluation k sees released[k] = ceil((k + 1) delay / K)
+    transitions. For LingBot-VA's 26 video evaluations over 16 transitions the
+    first 15 transitions release 24 evaluations and the 16th the last two, so
+    the first complete target reaches the last numerical update (index 24). It
+    equals `lockstep_clock` when K is a multiple of `delay`; otherwise each
+    evaluation sees at least as many transitions as under the lockstep clock.
+
+    Returns:
+      [K + 1] int32 released counts.
+    """
+    _check(num_evals, delay)
+    k = jnp.arange(num_evals + 1)
+    delay = jnp.asarray(delay, jnp.int32)
+    # ceil(a / K) for a >= 0 in integers: (a + K - 1) // K.
+    released = jnp.minimum(delay, ((k + 1) * delay + num_evals - 1) // num_evals)
+    return released.at[num_evals].set(delay).astype(jnp.int32)
+
+
+# The named clocks of `RolloutSpec.clock` and the apps' `--clock`.
+CLOCKS = {"lockstep": lockstep_clock, "uniform": uniform_clock, "block": block_clock}
 
 
 def custom_clock(released, delay) -> jax.Array:

@@ -98,14 +98,14 @@ class RolloutSpec:
     num_steps: int = 10  # solver steps (joint; stage-wise: state flow)
     action_steps: int = 10  # stage-wise action-flow steps
     solver: str = "euler"
-    clock: str = "lockstep"  # "lockstep" or "uniform" (fbfm_jax.clock)
+    clock: str = "lockstep"  # a name in fbfm_jax.clock.CLOCKS: "lockstep", "uniform" or "block"
     native_every: int = 1  # evaluate the model every n-th solver step, reuse in between
     window: int = 1  # observations per slot target
     bid_samples: int = 0  # > 0: BID, best of N native samples by backward loss
 
     def __post_init__(self):
         validation.check_choice("arch", self.arch, ("joint", "stagewise"))
-        validation.check_choice("clock", self.clock, ("lockstep", "uniform"))
+        validation.check_choice("clock", self.clock, tuple(clocks.CLOCKS))
         validation.check_choice("solver", self.solver, tuple(solvers.SOLVERS))
         for name in ("horizon", "state_stride", "n_hist", "hist_stride", "episode_length",
                      "min_execution", "num_steps", "action_steps", "native_every", "window"):
@@ -217,7 +217,7 @@ class _Carry(NamedTuple):
 
 def _schedules(spec: RolloutSpec, delay):
     """Solver schedules of one wave: joint -> one Schedule; stage-wise -> two."""
-    clock = clocks.lockstep_clock if spec.clock == "lockstep" else clocks.uniform_clock
+    clock = clocks.CLOCKS[spec.clock]
     def one(k, released):
         native = solvers.native_schedule(k, math.ceil(k / spec.native_every))
         return samplers.make_schedule(solvers.flow_times(k), released, native)

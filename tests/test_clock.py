@@ -16,18 +16,43 @@ def test_lockstep_dreamzero_schedule():
     np.testing.assert_array_equal(clock.lockstep_clock(5, 0), np.zeros(6))
 
 
-def test_uniform_lingbot_schedule():
+def test_uniform_schedule():
+    # Evaluation k starts at k / K of the wave: floor(16 k / 26) transitions done; the 16th arrives after the solve.
     r = np.asarray(clock.uniform_clock(26, 16))
-    assert r[0] == 0 and r[-1] == 16 and np.all(np.diff(r) >= 0)
-    # The last transition is released only near the end of the solve.
-    assert int(np.argmax(r >= 16)) == 26
-    assert r[24] == 14
+    np.testing.assert_array_equal(r, (np.arange(27) * 16) // 26)
+    assert r[0] == 0 and r[25] == 15 and r[26] == 16
 
 
-def test_clock_traced_delay_equals_eager():
-    f = jax.jit(lambda d: clock.lockstep_clock(10, d))
+def test_block_clock_is_lingbots_schedule():
+    # App. C: 26 video evaluations over 16 transitions; "the first 15 transitions have released 24 evaluations,
+    # and the final transition releases the remaining two", so evaluation 24 (the last numerical update) sees all 16.
+    r = np.asarray(clock.block_clock(26, 16))
+    assert int(np.sum(r[:26] <= 15)) == 24 and r[24] == 16 and r[25] == 16 and r[26] == 16
+    # Transition j releases evaluations floor((j - 1) 26 / 16) .. floor(26 j / 16) - 1,
+    # i.e. r[k] = ceil(16 (k + 1) / 26).
+    np.testing.assert_array_equal(r[:26], [-(-16 * (k + 1) // 26) for k in range(26)])
+    block = [(26 * j) // 16 - (26 * (j - 1)) // 16 for j in range(1, 17)]
+    np.testing.assert_array_equal(np.bincount(r[:26])[1:], block)
+    np.testing.assert_array_equal(clock.block_clock(5, 0), np.zeros(6))
+
+
+def test_block_clock_leads_the_lockstep_clock():
+    # The two agree when each transition releases a whole number of evaluations (DreamZero's 8 and 16 over 8);
+    # otherwise no evaluation sees fewer transitions under the block clock.
+    for k, d in [(8, 8), (16, 8), (24, 8), (9, 3)]:
+        np.testing.assert_array_equal(clock.block_clock(k, d), clock.lockstep_clock(k, d))
+    for k in range(1, 31):
+        for d in range(0, 17):
+            b, lock = np.asarray(clock.block_clock(k, d)), np.asarray(clock.lockstep_clock(k, d))
+            assert np.all(b >= lock) and b[-1] == d and np.all(np.diff(b) >= 0), (k, d)
+
+
+@pytest.mark.parametrize("name", sorted(clock.CLOCKS))
+def test_clock_traced_delay_equals_eager(name):
+    make = clock.CLOCKS[name]
+    f = jax.jit(lambda d: make(10, d))
     for d in range(0, 17):
-        np.testing.assert_array_equal(f(d), clock.lockstep_clock(10, d))
+        np.testing.assert_array_equal(f(d), make(10, d))
 
 
 def test_slot_release_steps():

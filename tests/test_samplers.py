@@ -162,17 +162,17 @@ def test_changing_traced_values_does_not_recompile(problem):
         dict(mode=1, kp=0.5, beta=5.0, delay=4, sched="exp", clk=clock.uniform_clock),
         dict(mode=0, kp=3.0, beta=1.0, delay=2, sched="linear", clk=clock.lockstep_clock),
         dict(mode=2, kp=1.0, beta=10.0, delay=6, sched="ones", clk=clock.uniform_clock),
+        dict(mode=2, kp=1.0, beta=10.0, delay=6, sched="ones", clk=clock.block_clock),
     ]
+    # The inputs are built first: only the sampler's compiles are counted, not eager jnp ops.
+    inputs = [(samplers.guidance_params(mode=s["mode"], kp=s["kp"], beta=s["beta"]),
+               _constraints(committed, delay=s["delay"], execution=8, schedule=s["sched"]),
+               samplers.make_schedule(solvers.flow_times(K), s["clk"](K, s["delay"]))) for s in settings]
     with count_traces() as traces:
-        outs = []
-        for s in settings:
-            cons = _constraints(committed, delay=s["delay"], execution=8, schedule=s["sched"])
-            sched = samplers.make_schedule(solvers.flow_times(K), s["clk"](K, s["delay"]))
-            params = samplers.guidance_params(mode=s["mode"], kp=s["kp"], beta=s["beta"])
-            outs.append(run(params, cons, sched))
+        outs = [run(*args) for args in inputs]
         jax.block_until_ready(outs)
     assert traces["n"] == 1
-    assert not tree_equal(outs[0], outs[1])
+    assert not tree_equal(outs[0], outs[1]) and not tree_equal(outs[3], outs[4])  # the clock is data too
 
 
 def test_reuse_with_every_step_native_matches_plain(problem):

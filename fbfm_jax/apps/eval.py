@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fbfm_jax import stats
+from fbfm_jax import clock, stats
 from fbfm_jax.apps import methods as M
 from fbfm_jax.apps import provenance, reporting, sharding, wiring
 
@@ -42,7 +42,7 @@ class RunFlags:
     num_steps: int = 10  # solver steps (stage-wise: state flow)
     action_steps: int = 10  # stage-wise action-flow steps
     solver: str = "euler"  # euler | ab2
-    clock: str = "lockstep"  # lockstep | uniform
+    clock: str = "lockstep"  # lockstep | uniform | block (fbfm_jax.clock.CLOCKS)
     native_every: int = 1  # evaluate the model every n-th solver step (Jacobian reuse in between)
     dtype: str = "float32"  # model compute: float32 | bfloat16 (guidance scalars stay float32)
     # transformer blocks: xla (attention heads-first on a GPU, else tokens) | xla_tokens | xla_heads | xla_reduce
@@ -63,8 +63,9 @@ class RunFlags:
         for name in ("kp", "p_a", "beta"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0; got {getattr(self, name)}")
-        if self.solver not in ("euler", "ab2") or self.clock not in ("lockstep", "uniform"):
-            raise ValueError(f"solver must be euler|ab2 and clock lockstep|uniform; got {self.solver}, {self.clock}")
+        if self.solver not in ("euler", "ab2") or self.clock not in clock.CLOCKS:
+            raise ValueError(f"solver must be euler|ab2 and clock {'|'.join(clock.CLOCKS)}; got {self.solver}, "
+                             f"{self.clock}")
         M.parse_p_z(self.p_z)
         env_overrides(self.disturb)
         if self.dtype not in ("float32", "bfloat16"):

@@ -32,7 +32,7 @@ class PredictConfig:
     coverage: tuple[int, ...] = (0, 10, 20, 30)  # slots with feedback (0: open loop)
     launch: int = 40  # control step of the launch (the history ends here)
     num_steps: int = 20  # solver steps
-    clock: str = "uniform"  # measurements released across the solve: uniform | lockstep
+    clock: str = "uniform"  # measurements released across the solve: uniform | lockstep | block
     kp: float = 1.0
     beta: float = 10.0
     seed: int = 0
@@ -47,8 +47,9 @@ class PredictConfig:
                              f"{self.episodes}, {self.num_steps}, {self.launch}")
         if not self.coverage or any(c < 0 for c in self.coverage):
             raise ValueError(f"coverage must list slot counts >= 0; got {self.coverage}")
-        if self.clock not in ("uniform", "lockstep") or not (self.kp > 0 and self.beta > 0):
-            raise ValueError("clock must be uniform|lockstep, and kp and beta must be > 0")
+        if self.clock not in clock.CLOCKS or not (self.kp > 0 and self.beta > 0):
+            raise ValueError(f"clock must be one of {'|'.join(clock.CLOCKS)}, and kp and beta must be > 0; got "
+                             f"{self.clock!r}, {self.kp}, {self.beta}")
 
 
 def _reference(env, keys, length: int):
@@ -73,7 +74,7 @@ def predict_fn(ckpt, cfg: PredictConfig):
     mc = ckpt.config
     offsets = clock.slot_offsets(mc.n_slots, mc.state_stride)
     taus = solvers.flow_times(cfg.num_steps)
-    make_clock = clock.uniform_clock if cfg.clock == "uniform" else clock.lockstep_clock
+    make_clock = clock.CLOCKS[cfg.clock]
 
     def run(params, latents, coverage, key):
         field = world_field(ckpt.graphdef, params, ckpt.normalizer)
