@@ -101,6 +101,7 @@ class RolloutSpec:
     clock: str = "lockstep"  # a name in fbfm_jax.clock.CLOCKS: "lockstep", "uniform" or "block"
     native_every: int = 1  # evaluate the model every n-th solver step, reuse in between
     window: int = 1  # observations per slot target
+    encoder_stride: int = 0  # transitions between a target window's observations and refreshes (0: state_stride)
     bid_samples: int = 0  # > 0: BID, best of N native samples by backward loss
 
     def __post_init__(self):
@@ -117,6 +118,9 @@ class RolloutSpec:
             raise ValueError(f"min_execution must lie in [1, horizon={self.horizon}]; got {self.min_execution}")
         if self.bid_samples < 0:
             raise ValueError(f"bid_samples must be >= 0; got {self.bid_samples}")
+        if self.encoder_stride < 0 or (self.encoder_stride and self.state_stride % self.encoder_stride):
+            raise ValueError(f"encoder_stride must be 0 or a divisor of state_stride={self.state_stride}; "
+                             f"got {self.encoder_stride}")
 
     @property
     def n_slots(self) -> int:
@@ -318,7 +322,7 @@ def _wave(policy, env: EnvFns, spec: RolloutSpec, params: RolloutParams, carry: 
     d_z = carry.hist.z.shape[-1]
     constraints = samplers.Constraints(
         action_target=y_a, action_weight=w_a,
-        feedback=fb.feedback_init(log.z[t0], spec.n_slots, d_z * spec.window, spec.horizon),
+        feedback=fb.feedback_init(log.z[t0], spec.n_slots, d_z * spec.window, spec.horizon, spec.encoder_stride),
         offsets=clocks.slot_offsets(spec.n_slots, spec.state_stride),
     )
     world = _world(env, policy.decode_action)

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from fbfm_jax import clock, feedback
 
@@ -54,17 +55,82 @@ def test_observe_installs_slots_at_their_stride_only():
 
 
 def test_window_pads_missing_left_history_with_launch_observation():
-    # Slots every 2 transitions, 3 observations per target: the first window reaches before the launch.
+    # Slots every 2 transitions, 3 observations per target, spaced by the slot's span (the default stride):
+    # the first window reaches before the launch, so its older entries are the launch latent.
     offsets = clock.slot_offsets(2, 2)
     st = _fresh(window=3, n_slots=2)
     for j in range(1, 5):
         st = feedback.observe(st, jnp.array([j, 10 * j], jnp.float32), offsets, window=3)
     launch = [100.0, 101.0]
-    np.testing.assert_array_equal(st.target[0], launch + [1, 10, 2, 20])
-    np.testing.assert_array_equal(st.target[1], [2, 20, 3, 30, 4, 40])
+    np.testing.assert_array_equal(st.target[0], launch + launch + [2, 20])
+    np.testing.assert_array_equal(st.target[1], launch + [2, 20, 4, 40])
+    assert int(st.version) == 2 and int(st.rejected) == 0
+
+
+def _rolling(n, window, encoder_stride, offsets, latents=None):
+    """Observes transitions 1..n (latent j = [j] unless given) from a launch latent [0]; returns the states."""
+    st = feedback.feedback_init(jnp.zeros(1), len(offsets), window, 24, encoder_stride)
+    states = []
+    for j in range(1, n + 1):
+        st = feedback.observe(st, jnp.array([j], jnp.float32) if latents is None else latents[j - 1],
+                              jnp.asarray(offsets), window=window)
+        states.append(st)
+    return states
+
+
+def test_rolling_target_is_dreamzeros():
+    # App. C: a latent slot reads an anchor and four images at a three-action stride; during an eight-action
+    # overlap the first slot is refreshed after action 3 with [0, 0, 0, 0, 3] and after action 6 with
+    # [0, 0, 0, 3, 6], and the second slot stays unmasked. Slots of 12 actions here (4 images x 3).
+    states = _rolling(8, window=5, encoder_stride=3, offsets=[12, 24])
+    assert [int(s.version) for s in states] == [0, 0, 1, 1, 1, 2, 2, 2]
+    np.testing.assert_array_equal(states[2].target[0], [0, 0, 0, 0, 3])
+    np.testing.assert_array_equal(states[5].target[0], [0, 0, 0, 3, 6])
+    np.testing.assert_array_equal(states[7].target, [[0, 0, 0, 3, 6], [0, 0, 0, 0, 0]])
+    assert [bool(s.observed[0]) for s in states] == [False, False] + [True] * 6
+    assert not any(bool(s.observed[1]) for s in states) and int(states[-1].rejected) == 0
+    # Past the overlap: the full window at the slot's time, then the second slot's first refresh at 15.
+    late = _rolling(15, window=5, encoder_stride=3, offsets=[12, 24])
+    np.testing.assert_array_equal(late[11].target[0], [0, 3, 6, 9, 12])
+    np.testing.assert_array_equal(late[14].target, [[0, 3, 6, 9, 12], [3, 6, 9, 12, 15]])
+    assert int(late[-1].version) == 5
+
+
+def test_rolling_refresh_keeps_the_last_finite_target():
+    bad = [jnp.array([jnp.nan if j == 6 else j], jnp.float32) for j in range(1, 9)]
+    st = _rolling(8, window=2, encoder_stride=3, offsets=[12, 24], latents=bad)[-1]
+    np.testing.assert_array_equal(st.target[0], [0, 3])  # the refresh at 6 read a NaN: rejected, counted
+    assert int(st.version) == 1 and int(st.rejected) == 1 and bool(st.observed[0])
+
+
+def test_encoder_stride_of_the_slot_span_is_the_default():
+    for window in (1, 3):
+        a = _rolling(16, window, 0, [4, 8, 12, 16])
+        b = _rolling(16, window, 4, [4, 8, 12, 16])
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_array_equal(x.target, y.target)
+            assert int(x.version) == int(y.version)
+    # With one observation per target, slot i is its state at transition 4 (i + 1), installed exactly then.
+    st = _rolling(16, 1, 0, [4, 8, 12, 16])
+    assert [int(s.version) for s in st] == [j // 4 for j in range(1, 17)]
+    np.testing.assert_array_equal(st[-1].target[:, 0], [4, 8, 12, 16])
+
+
+def test_encoder_stride_is_traced():
+    f = jax.jit(lambda e: feedback.observe(feedback.observe(feedback.observe(
+        feedback.feedback_init(jnp.zeros(1), 2, 2, 8, e), jnp.ones(1), jnp.array([4, 8]), 2),
+        2 * jnp.ones(1), jnp.array([4, 8]), 2), 3 * jnp.ones(1), jnp.array([4, 8]), 2))
+    assert int(f(0).version) == 0 and int(f(1).version) == 3 and int(f(2).version) == 1
+    np.testing.assert_array_equal(f(1).target[0], [2, 3])
+    np.testing.assert_array_equal(f(2).target[0], [0, 2])
 
 
 def test_non_finite_observation_is_rejected_and_counted():
     offsets = clock.slot_offsets(2, 1)
     st = feedback.observe(_fresh(n_slots=2), jnp.array([jnp.inf, 0.0]), offsets)
     assert int(st.rejected) == 1 and int(st.version) == 0 and not bool(st.observed[0])
+
+
+def test_bad_encoder_stride():
+    with pytest.raises(ValueError, match=r"encoder_stride must lie in \[0, 16\]"):
+        feedback.feedback_init(jnp.zeros(2), 4, 2, 16, encoder_stride=-1)
