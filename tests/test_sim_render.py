@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from sim import registry, render
-from sim.render_draw import CAPTION_HEIGHT, MujocoDrawer, SceneSpec
+from sim.render_draw import CAPTION_HEIGHT
 
 TILE = 96
 
@@ -24,10 +24,14 @@ def _straight_push_rollout(steps: int = 20) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _mujoco_available() -> bool:
+    """Whether MuJoCo can render offscreen here: probed on an empty model, so that an error of our own
+    drawer (SceneSpec, MujocoDrawer) fails the test instead of skipping it."""
+    import mujoco
+
     try:
-        MujocoDrawer(SceneSpec.from_env(registry.load("push")), 32).close()
+        mujoco.Renderer(mujoco.MjModel.from_xml_string("<mujoco/>"), 32, 32).close()
         return True
-    except Exception:  # noqa: BLE001 - no EGL on this machine
+    except Exception:  # noqa: BLE001 - no EGL / OpenGL context on this machine
         return False
 
 
