@@ -1,7 +1,11 @@
-"""Test-session set-up: persistent compilation cache and strict numerics.
+"""Test-session set-up: environment defaults and the persistent compilation cache.
 
-The cache lets repeated CI runs and the notebook kernels reuse XLA programs
-compiled by earlier tests, which keeps the suite within its CPU budget.
+Sets MUJOCO_GL=egl, no GPU memory preallocation and small notebook sizes (unless
+already set), and points JAX's persistent compilation cache at `.jax_cache` (or
+$FBFM_JAX_CACHE), so that repeated CI runs and the notebook kernels reuse XLA
+programs compiled by earlier tests, which keeps the suite within its CPU budget.
+No numerics checks are switched on: NaN and Inf propagate as JAX does by
+default, and tests that care about them assert on them explicitly.
 """
 
 import os
@@ -21,7 +25,8 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-# NaNs must surface as failures of the assertions that look for them, not as
-# silent propagation; debug_nans stays off because several tests feed NaNs on
-# purpose to check that they are rejected.
+# jax_debug_nans stays off (JAX's default): several tests feed NaNs or produce
+# non-finite updates on purpose to check that the library rejects them, so a
+# non-finite value is caught only by the assertions that look for it. Implicit
+# rank promotion is allowed, as by default; stated here so that it is explicit.
 jax.config.update("jax_numpy_rank_promotion", "allow")

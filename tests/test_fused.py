@@ -5,6 +5,8 @@ arithmetic, padding and custom VJP; `test_kernels_lower_to_triton` checks that
 both kernels lower to Triton IR for CUDA (what runs on the GPU), without one.
 """
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -302,10 +304,22 @@ def test_padded_rows_may_hold_anything(split_case, rows):
 
 
 def test_row_tiled_kernels_lower_to_triton(split_case, monkeypatch):
-    """The row-tiled forward and pullback (three outputs) lower to Triton IR for CUDA; the tiles' sum stays in XLA."""
+    """The row-tiled forward and pullback lower to Triton IR for CUDA; the pullback has three outputs (gx2 and
+    gh1 by row tile, every tile's key/value share [B, tiles, Tp, Wp]), and the tiles' sum stays in XLA."""
     blk, x, mod, gy = split_case
     g = _split_geometry(blk, 16)
     packed = fused.Packed(g, (fused.pack_block(blk, g),))
     text = _cuda_module(lambda x: fused.run_blocks(packed, x, [mod]), x, gy, monkeypatch)
     assert text.count("__gpu$xla.gpu.triton") == 2
     assert 'name = "forward_kernel"' in text and 'name = "pullback_kernel"' in text
+    calls = {("forward" if 'name = "forward_kernel"' in line else "pullback"): line
+             for line in text.splitlines() if "stablehlo.custom_call @__gpu$xla.gpu.triton" in line}
+    assert len(calls) == 2
+    rows, tiles = f"tensor<2x{g.tp}x{g.wp}xf32>", f"tensor<2x{g.tiles}x{g.tp}x{g.wp}xf32>"
+    assert (g.tp, g.wp, g.tiles) == (64, 64, 3)
+    assert re.search(rf"-> {rows} loc", calls["forward"])  # one output: y
+    assert re.search(rf"-> \({rows}, {rows}, {tiles}\) loc", calls["pullback"])
+    out = re.match(r"\s*%(\w+):3 = ", calls["pullback"]).group(1)
+    # The shares of the third output are summed over the tile axis by an XLA reduction, outside any kernel.
+    assert re.search(rf"stablehlo\.reduce\(%{out}#2 init: %\w+\) applies stablehlo\.add across dimensions = \[1\] : "
+                     rf"\({re.escape(tiles)}, tensor<f32>\) -> {re.escape(rows)}", text)

@@ -144,19 +144,34 @@ def test_joint_jacobian_has_state_to_action_block(trained_joint):
 
 
 def test_models_accept_batches_and_single_samples():
+    """Every row of a batched call equals the single-sample call on that row: distinct random inputs and
+    flow times per row, every output of every flow. Batched and unbatched float32 matmuls may sum in another
+    order: outputs are O(1), so rtol = atol = 1e-5 (~100 ulp) is far below a mix-up of rows (they differ by
+    > 1e-2, checked)."""
+    b, n_slots, h = 3, TINY["horizon"] // TINY["state_stride"], TINY["horizon"]
+    ks = jax.random.split(jax.random.PRNGKey(4), 5)
+    z, hist = jax.random.normal(ks[0], (b, n_slots, 4)), jax.random.normal(ks[1], (b, TINY["n_hist"], 4))
+    a, task = jax.random.normal(ks[2], (b, h, 2)), jax.random.normal(ks[3], (b, 2))
+    ctx, tau = jax.random.normal(ks[4], (b, n_slots, 4)), jnp.array([0.1, 0.5, 0.9])
     for arch in ("joint", "stagewise", "world"):
         kw = dict(TINY) | ({"d_a": 0} if arch == "world" else {})
         model = _randomize_heads(wam.build(WAMConfig(arch=arch, **kw)))
-        z, hist, task = jnp.ones((3, 2, 4)), jnp.zeros((3, 2, 4)), jnp.zeros((3, 2))
         if arch == "joint":
-            out = model(z, jnp.ones((3, 8, 2)), jnp.full(3, 0.5), hist, task)[1]
-            single = model(z[0], jnp.ones((8, 2)), 0.5, hist[0], task[0])[1]
+            calls = {"joint": (model, (z, a, tau, hist, task))}
         elif arch == "stagewise":
-            out = model.state(z, jnp.full(3, 0.5), hist, task)
-            single = model.state(z[0], 0.5, hist[0], task[0])
+            calls = {"state": (model.state, (z, tau, hist, task)), "action": (model.action, (a, tau, hist, task, ctx))}
         else:
-            out, single = model(z, jnp.full(3, 0.5), hist, task), model(z[0], 0.5, hist[0], task[0])
-        np.testing.assert_allclose(out[0], single, rtol=1e-5, atol=1e-6)
+            calls = {"world": (model, (z, tau, hist, task))}
+        for name, (fn, args) in calls.items():
+            fn = jax.jit(fn)  # closes over the weights; one compile per batch shape
+            out = jax.tree.leaves(fn(*args))  # joint: (v_z, v_a)
+            for i in range(b):
+                single = jax.tree.leaves(fn(*(x[i] for x in args)))
+                for o, one in zip(out, single, strict=True):
+                    assert o.shape == (b,) + one.shape
+                    np.testing.assert_allclose(o[i], one, rtol=1e-5, atol=1e-5, err_msg=f"{arch}/{name} row {i}")
+            for o in out:
+                assert float(jnp.abs(o[0] - o[1]).max()) > 1e-2 and float(jnp.abs(o[1] - o[2]).max()) > 1e-2
 
 
 def test_config_validation():

@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fbfm_jax import masks, rollout
+from fbfm_jax import clock, masks, rollout, samplers
+from fbfm_jax import feedback as fb
 from fbfm_jax.masks import JointChunk
 from tests.helpers import mlp_field
 
@@ -112,26 +113,151 @@ def test_history_promotion_never_duplicates(joint_runs):
     assert np.all(ht[:, 1:, -1] == t[:, 1:])
 
 
-def test_history_matches_the_log(joint_runs):
-    res = joint_runs
+def _simulate(z0, actions):
+    """The point mass of `_env` in closed form, in float32 as the library runs it: latents after each action."""
+    p, v, out = z0[:2], z0[2:], [z0]
+    for a in actions:
+        v = np.float32(0.9) * v + np.float32(0.1) * np.clip(a, -1, 1)
+        p = p + np.float32(0.1) * v
+        out.append(np.concatenate([p, v]))
+    return np.stack(out)
+
+
+def _check_log(res, steps):
+    """The log is the environment's trajectory under the executed chunks, each step logged once."""
+    z, act, waves = (np.asarray(x) for x in (res.log.z, res.log.action, res.waves.a_hat))
+    for b, n in enumerate(steps):
+        assert int(res.log.t[b]) == n
+        # Re-simulated from z[0] and the logged actions. Same float32 operations in the same order: only
+        # XLA's evaluation of them may differ (observed: 1 ulp, 1.2e-7 at |z| <= 2); atol 1e-6 is 8 ulp, far
+        # below the effect of any slip: the same actions applied one step late differ by > 1e-3.
+        np.testing.assert_allclose(z[b, : n + 1], _simulate(z[b, 0], act[b, :n]), rtol=0, atol=1e-6)
+        assert np.abs(z[b, 1 : n + 1] - _simulate(z[b, 0], np.concatenate([act[b, :1] * 0, act[b, : n - 1]]))[1:]
+                      ).max() > 1e-3
+        assert not np.any(z[b, n + 1 :]) and not np.any(act[b, n:])  # nothing beyond the executed steps
+        # Wave w executes its committed overlap (the previous chunk aligned to this one), then its own actions
+        # delay .. s - 1: bitwise the chunks' values (decode_action is the identity).
+        s = int(res.waves.t[b, 1] - res.waves.t[b, 0])
+        for w in range(waves.shape[1]):
+            t0, d = int(res.waves.t[b, w]), int(res.waves.delay[b, w])
+            assert t0 == w * s and d == (0 if w == 0 else int(res.waves.delay[b, 1]))
+            ran = np.concatenate([np.asarray(res.waves.committed[b, w, :d]), waves[b, w, d:s]])
+            np.testing.assert_array_equal(act[b, t0 : t0 + s], ran)
+            if w:  # the committed overlap is the previous chunk from its execution horizon on
+                np.testing.assert_array_equal(res.waves.committed[b, w, : H - s], waves[b, w - 1, s:])
+
+
+def test_log_is_the_closed_form_trajectory_of_the_executed_chunks(joint_runs):
     # Every executed step was logged once: T / s waves of s actions.
-    assert int(res.log.t[0]) == 6 * 8
+    _check_log(joint_runs, [6 * 8] * 3)
 
 
-def test_stagewise_and_bid_run_and_pair():
+def _history_copying_policy():
+    """A joint policy whose state slots land exactly on its history tokens (slot i on token min(i, n_hist - 1)).
+
+    v_z = (target - x_z) / (1 - tau) makes x_z - target shrink by (1 - h / (1 - tau)) per Euler step, 0 at the
+    last one; its actions come from a random field conditioned on the history, so that the world moves.
+    """
+    f = mlp_field(jax.random.PRNGKey(0), H * DA, width=48, cond_dim=3 * DZ)
+
+    def field(x, tau, cond):
+        target = jnp.concatenate([cond.history, cond.history[-1:]])
+        return JointChunk((target - x.z) / (1.0 - tau), f(x.a.ravel(), tau, cond.history.ravel()).reshape(H, DA))
+
+    return rollout.JointPolicy(field=field, decode_action=lambda a: a, action_size=DA)
+
+
+def test_history_matches_the_log():
+    """The history the model is conditioned on at each launch is the logged trajectory at the times the wave
+    records (padding: the reset latent), read out through a policy that copies its history into its slots.
+    Mode NONE (no guidance: the slots are the native flow's), several (delay, execution) pairs."""
+    pairs = ((8, 8), (3, 8), (5, 11))
+    ps = [rollout.rollout_params(H, mode=masks.Mode.NONE, delay=d, execution=s) for d, s in pairs]
+    keys = jnp.stack([jax.random.PRNGKey(i) for i in range(len(pairs))])
+    res = jax.jit(lambda p, k: rollout.evaluate(_history_copying_policy(), _env(), _spec(), p, k))(
+        jax.tree.map(lambda *x: jnp.stack(x), *ps), keys)
+    _check_log(res, [6 * s for _, s in pairs])
+    assert int(res.promotion_mismatches.sum()) == 0
+    z, ht, z_hat = np.asarray(res.log.z), np.asarray(res.waves.history_t), np.asarray(res.waves.z_hat)
+    slots = [0, 1, 2, 2]  # slot i copies token min(i, 2)
+    for b, (_, s) in enumerate(pairs):
+        for w in range(ht.shape[1]):
+            times = ht[b, w, ::4]  # the tokens: every hist_stride-th entry, newest = the launch
+            assert times[-1] == w * s
+            tokens = z[b, np.maximum(times, 0)]  # padding (-1) repeats z[0]
+            # The last Euler step computes x + h (y - x) / h with h = 1/8 (exact): y up to the rounding of
+            # y - x and of the sum, |x - y| / 8 + |y| ulps (|.| <= 3 here): < 1e-6.
+            np.testing.assert_allclose(z_hat[b, w], tokens[slots], rtol=0, atol=1e-6, err_msg=f"row {b}, wave {w}")
+            # One step off in time would be seen (the point moves by > 1e-3 per step).
+            later = z[b, np.where(times >= 0, times + 1, 0)]
+            assert np.abs(z_hat[b, w] - later[slots]).max() > 1e-3
+
+
+def _bid_candidates(policy, spec, key, res, w):
+    """BID's candidates of wave w, rebuilt from the wave's record: launch conditioning from the logged history,
+    the committed prefix, the wave's noise keys, sampled natively (mode NONE) without the world."""
+    t0, delay = res.waves.t[0, w], res.waves.delay[0, w]
+    hist_z = res.log.z[0][jnp.maximum(res.waves.history_t[0, w], 0)]  # shown equal in test_history_matches_the_log
+    cond = rollout.Condition(history=hist_z[::4], task=jnp.zeros(2))
+    committed = res.waves.committed[0, w]
+    constraints = samplers.Constraints(
+        action_target=committed, action_weight=(jnp.arange(H) < delay).astype(jnp.float32),
+        feedback=fb.feedback_init(res.log.z[0, t0], N, DZ, H), offsets=clock.slot_offsets(N, STRIDE))
+    none = samplers.guidance_params(mode=masks.Mode.NONE)
+    keys = jax.random.split(jax.random.fold_in(rollout.split_episode_key(key)[1], w), spec.bid_samples)
+
+    def one(k):
+        x0 = rollout._noise(spec, k, (N, DZ), DA)
+        return rollout._sample(policy, spec, none, cond, constraints, delay, x0, None, None, committed).x
+
+    return jax.vmap(one)(keys)
+
+
+def test_stagewise_modes_pair_and_bid_picks_the_most_coherent_candidate():
     keys = jnp.stack([jax.random.PRNGKey(5)] * 3)
     modes = [masks.Mode.NONE, masks.Mode.RTC, masks.Mode.FBFM]
     res = jax.jit(lambda p, k: rollout.evaluate(_stagewise_policy(), _env(), _spec("stagewise"), p, k))(
         _params(modes), keys)
+    # Paired: the first chunk is awaited (delay 0: no prefix, no feedback), so the first wave is bitwise the
+    # same in every mode, and so is what it executes.
+    assert [int(d) for d in res.waves.delay[0]] == [0] + [8] * 5
+    for m in (1, 2):
+        np.testing.assert_array_equal(res.waves.z_hat[0, 0], res.waves.z_hat[m, 0])
+        np.testing.assert_array_equal(res.waves.a_hat[0, 0], res.waves.a_hat[m, 0])
+        np.testing.assert_array_equal(res.log.z[0, : 8 + 1], res.log.z[m, : 8 + 1])
+    # Stage-wise RTC guides only the action flow: wave 1 launches on the same history (t <= 8) and noise, so
+    # its state flow is NONE's bitwise; its actions are not.
+    np.testing.assert_array_equal(res.waves.z_hat[0, 1], res.waves.z_hat[1, 1])
+    assert float(jnp.abs(res.waves.a_hat[0, 1] - res.waves.a_hat[1, 1]).max()) > 1e-2
     err = np.asarray(res.waves.prefix_error[:, 1:]).mean(axis=1)
-    assert err[1] < 0.1 * err[0]
-    assert res.waves.diagnostics.tau.shape == (3, 6, 14)
-    bid = jax.jit(lambda p, k: rollout.evaluate(_joint_policy(), _env(), _spec(bid_samples=4), p, k))(
-        _params([masks.Mode.NONE]), keys[:1])
-    ref = jax.jit(lambda p, k: rollout.evaluate(_joint_policy(), _env(), _spec(), p, k))(
-        _params([masks.Mode.NONE]), keys[:1])
-    # Best of 4 by backward loss is at least as coherent as a single sample on average.
-    assert float(bid.waves.prefix_error[0, 1:].mean()) <= float(ref.waves.prefix_error[0, 1:].mean())
+    assert err[1] < 0.1 * err[0]  # RTC follows the committed prefix
+    # The flow times of every evaluation: 8 state steps k / 8, then 6 action steps k / 6.
+    taus = np.concatenate([np.arange(8) / 8, np.arange(6) / 6])
+    np.testing.assert_allclose(res.waves.diagnostics.tau, np.broadcast_to(taus, (3, 6, 14)), rtol=0, atol=1e-7)
+
+    # BID: each wave's chunk is, of its candidates, the one of least backward loss sum_i w_i |a_i - Y_i|^2.
+    spec, key, policy = _spec(bid_samples=4), jax.random.PRNGKey(5), _joint_policy()
+    bid = jax.jit(lambda p, k: rollout.evaluate(policy, _env(), spec, p, k))(_params([masks.Mode.NONE]), key[None])
+    rebuild = jax.jit(lambda w: _bid_candidates(policy, spec, key, bid, w))
+    picks = []
+    for w in range(spec.num_waves):
+        cands = rebuild(w)
+        a, committed = np.asarray(cands.a, np.float64), np.asarray(bid.waves.committed[0, w], np.float64)
+        d = int(bid.waves.delay[0, w])
+        weight = (np.arange(H) < d)[:, None]  # the "zeros" schedule: 1 on the committed prefix, 0 elsewhere
+        loss = np.sum(weight * (a - committed) ** 2, axis=(1, 2))
+        best = int(np.argmin(loss))  # wave 0 (no prefix): all losses 0, the first candidate
+        if w:  # a clear winner: no tie that rounding could break either way
+            assert np.sort(loss)[1] - loss[best] > 1e-3 * loss[best]
+            np.testing.assert_allclose(bid.waves.prefix_error[0, w], np.sqrt(loss[best] / (d * DA)), rtol=1e-5)
+        # The record is that candidate (up to float32 rounding of a batched vs a rebuilt solve: chunk values
+        # <= 5, observed <= 5e-7), and no other candidate (each lies > 0.1 away).
+        for field in ("a", "z"):
+            rec, c = np.asarray(getattr(bid.waves, field + "_hat")[0, w]), np.asarray(getattr(cands, field))
+            dist = np.abs(c - rec).max(axis=(1, 2))
+            assert dist[best] < 1e-5 and np.delete(dist, best).min() > 0.1, (w, field, dist)
+        picks.append(best)
+    assert len(set(picks[1:])) > 1  # the selection is no fixed index (not "always the first candidate")
 
 
 def test_synchronous_mode_has_no_overlap():
@@ -172,3 +298,21 @@ def test_program_holds_one_environment_step_per_flow_and_one_for_the_hand_off(ar
     jax.eval_shape(lambda p, k: rollout.evaluate(policy, env, _spec(arch, **kw), p, k),
                    _params([masks.Mode.FBFM]), jnp.stack([jax.random.PRNGKey(0)]))
     assert len(traced) == copies
+
+
+def test_encoder_stride_refreshes_slots_at_aligned_offsets():
+    """The rolling causal target in the closed loop: with an encoder stride of 2 (slots of 4 transitions) each
+    slot is refreshed twice while its span executes, and the state mask opens at the second transition."""
+    modes = [masks.Mode.FBFM]
+    key = jax.random.PRNGKey(7)[None]
+    runs = [jax.jit(lambda p, k, e=e: rollout.evaluate(_joint_policy(), _env(), _spec(encoder_stride=e), p, k))(
+        _params(modes), key) for e in (0, 2)]
+    # Wave 1: 8 evaluations over the 8 committed transitions, lockstep: evaluation k sees k + 1 of them.
+    d0, d2 = (r.waves.diagnostics for r in runs)
+    np.testing.assert_array_equal(d0.released[0, 1], np.arange(1, 9))
+    np.testing.assert_array_equal(d0.version[0, 1], [0, 0, 0, 1, 1, 1, 1, 2])
+    np.testing.assert_array_equal(d2.version[0, 1], [0, 1, 1, 2, 2, 3, 3, 4])
+    np.testing.assert_array_equal(d0.active_z[0, 1], [0, 0, 0, 4, 4, 4, 4, 8])
+    np.testing.assert_array_equal(d2.active_z[0, 1], [0, 4, 4, 4, 4, 8, 8, 8])
+    with pytest.raises(ValueError, match="encoder_stride must be 0 or a divisor of state_stride=4"):
+        _spec(encoder_stride=3)

@@ -37,7 +37,9 @@ def test_shards_and_meta(push_dataset):
     )
     assert [s["episodes"] for s in meta["shards"]] == [4, 4, 2]
     assert meta["task_config"]["episode_length"] == 40 and meta["data_config"]["seed"] == 3
-    assert 0.0 <= meta["success_rate"] <= 1.0
+    # The recorded rate is the mean of the stored per-episode flags (here 6 of 10 reach the goal).
+    flags = np.concatenate([np.load(data.shard_path(cfg.out, i))["success"] for i in range(3)])
+    assert flags.shape == (10,) and meta["success_rate"] == summary["success_rate"] == float(flags.mean())
     with np.load(data.shard_path(cfg.out, 2)) as shard:
         assert shard["obs"].shape == (2, 41, 8) and shard["obs"].dtype == np.float32
         assert shard["action"].shape == (2, 40, 2) and shard["label"].shape == (2, 40, 2)
@@ -52,10 +54,27 @@ def test_load_concatenates_and_noise_is_injected(push_dataset):
     env = data.make_env(cfg)
     assert np.all(np.abs(loaded["action"]) <= 1.0)
     assert np.all(np.abs(loaded["label"]) <= 1.0 + 1e-6)
-    gap = np.abs(loaded["action"] - loaded["label"])
-    assert 0.02 < gap.mean() < 0.2, (
-        f"executed-vs-label gap {gap.mean():.3f} does not match noise std 0.1"
-    )
+    # Every episode is noisy (noisy_fraction 1) at the configured std.
+    np.testing.assert_array_equal(loaded["noise_std"], np.full(10, cfg.action_noise, np.float32))
+    # executed = clip(label + n), n an AR(1) process: n_t = rho n_{t-1} + sqrt(1 - rho^2) std eps_t, stationary
+    # std 0.1 from t = 0 (sim/rollout.py). Where |label| <= 0.6, clipping needs |n| >= 0.4 (4 std): those entries
+    # are unclipped (checked), and action - label is n (float32 rounding: ~1e-7).
+    rho, std = cfg.noise_correlation, cfg.action_noise
+    a, label = loaded["action"].astype(np.float64), loaded["label"].astype(np.float64)
+    n, inner = a - label, np.abs(label) <= 0.6
+    assert np.all(np.abs(a[inner]) < 1.0) and inner.sum() > 300
+    # RMS of n there: for an AR(1) of m entries, Var(mean n^2) <= (2 std^4 / m) (1 + rho^2) / (1 - rho^2), so
+    # the RMS has standard error <= std / sqrt(2 m_eff), m_eff = m (1 - rho^2) / (1 + rho^2) (~ 0.007 here).
+    # Tolerance: 4 standard errors (the selection is on the label, a function of the past only).
+    m_eff = inner.sum() * (1 - rho**2) / (1 + rho**2)
+    assert abs(np.sqrt(np.mean(n[inner] ** 2)) - std) < 4 * std / np.sqrt(2 * m_eff)
+    # The innovations n_t - rho n_{t-1} are i.i.d. N(0, (1 - rho^2) std^2), independent of the label at t and of
+    # n_{t-1}: their RMS over the m entries with |label_t| <= 0.6 and an unclipped step t - 1 has standard error
+    # sqrt(1 - rho^2) std / sqrt(2 m) (~ 0.002, 4 of them: 13 %). White noise of std 0.1 would give 0.128.
+    known = inner[:, 1:] & (np.abs(a[:, :-1]) < 1.0)
+    innovations = (n[:, 1:] - rho * n[:, :-1])[known]
+    sd = np.sqrt(1 - rho**2) * std
+    assert abs(np.sqrt(np.mean(innovations**2)) - sd) < 4 * sd / np.sqrt(2 * known.sum())
     # obs[0] is the reset observation of the condition's episode: the puck starts off the goal.
     start_distance = np.linalg.norm(loaded["obs"][:, 0, 2:4] - loaded["condition"], axis=-1)
     assert np.all(start_distance >= env.config.min_goal_distance - 1e-6)

@@ -36,14 +36,20 @@ def test_ab2_history_holds_native_velocity_only():
 def test_native_schedule():
     np.testing.assert_array_equal(solvers.native_schedule(16, 8), np.arange(16) % 2 == 0)
     np.testing.assert_array_equal(solvers.native_schedule(4, 4), [True] * 4)
-    assert int(solvers.native_schedule(10, 3).sum()) == 3
+    # 3 of 10: step k evaluates when floor(3 k / 10) starts a new block: k = 0, 4 (12 // 10 = 1), 7 (21 // 10 = 2).
+    T, F = True, False
+    np.testing.assert_array_equal(solvers.native_schedule(10, 3), [T, F, F, F, T, F, F, T, F, F])
     with pytest.raises(ValueError, match="num_native must lie in"):
         solvers.native_schedule(4, 5)
 
 
 def test_flow_times():
     np.testing.assert_allclose(solvers.flow_times(4), [0, 0.25, 0.5, 0.75, 1.0])
+    # shift 3: u / (3 - 2 u) at u = k / 8, i.e. k / (24 - 2 k): 0, 1/22, 1/10, 1/6, 1/4, 5/14, 1/2, 7/10, 1.
     t = solvers.flow_times(8, shift=3.0)
-    assert float(t[0]) == 0.0 and abs(float(t[-1]) - 1.0) < 1e-6 and bool(jnp.all(jnp.diff(t) > 0))
+    assert t.dtype == jnp.float32 and t.shape == (9,)
+    np.testing.assert_allclose(t, [k / (24 - 2 * k) for k in range(9)], rtol=1e-6, atol=0)
+    # Exact where every operation is (dyadic u): the endpoints and the midpoint 0.5 / 2.
+    assert float(t[0]) == 0.0 and float(t[4]) == 0.25 and float(t[8]) == 1.0
     with pytest.raises(ValueError, match="solver must be one of"):
         solvers.make_solver("rk4")
