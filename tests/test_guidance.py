@@ -65,6 +65,30 @@ def test_correction_equals_jacrev(field):
     np.testing.assert_allclose(aux.lam, guidance.guidance_weight(tau, 10.0), rtol=1e-6)
 
 
+def test_guided_field_is_the_equation_by_jacrev(field):
+    """eq. fbfm-guided-field end to end: v + lam J^T P W (Y - x1_hat), every term computed here, none read from
+    aux; the sign is that of a step toward Y (the endpoint moves toward the target along the correction)."""
+    x, y, w = _problem(seed=3)
+    p, beta = 0.7, 10.0
+
+    def endpoint(x_, tau):
+        return x_ + (1 - tau) * field(x_, tau)
+
+    def residual_after_step(v, tau, h=1e-3):
+        return float(jnp.sum(w * (y - endpoint(x + h * v, tau)) ** 2))
+
+    for tau in [0.2, 0.35, 0.8]:
+        v_guided, _ = guidance.guided_velocity(field, x, tau, y, w, precond=p, beta=beta)
+        r2 = (1 - tau) ** 2 / (tau**2 + (1 - tau) ** 2)
+        lam = min(beta, (1 - tau) / (tau * r2))
+        jac = jax.jacrev(endpoint)(x, tau)
+        expected = field(x, tau) + lam * jac.T @ (p * w * (y - endpoint(x, tau)))
+        np.testing.assert_allclose(v_guided, expected, rtol=1e-4, atol=1e-5)
+        # To first order a step h v changes |W (Y - x1_hat)|^2 by -2 h (W (Y - x1_hat))^T J v; the correction adds
+        # -2 h lam / p |J^T e|^2 <= 0 to it, so a small step along the guided field ends nearer Y than the native.
+        assert residual_after_step(v_guided, tau) < residual_after_step(field(x, tau), tau)
+
+
 def test_correction_equals_jacrev_on_joint_pytree():
     n, dz, h, da = 3, 2, 8, 2
     field = joint_field(jax.random.PRNGKey(4), n, dz, h, da)
