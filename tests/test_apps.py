@@ -142,6 +142,8 @@ def test_eval_with_fused_kernels_matches_xla(push_eval):
         (["sweep", "--param", "gamma"], "param must be one of"),
         (["sweep", "--bisect", "3", "--lo", "1", "--hi", "0.1"], "0 < lo < hi"),
         (["predict", "--coverage", "-2"], "coverage must list slot counts >= 0"),
+        (["eval", "--clock", "async"], "clock lockstep|uniform|block; got euler, async"),
+        (["predict", "--clock", "async"], "clock must be one of lockstep|uniform|block"),
         (["eval", "--p-z", "-1"], "p_z must be one of ('1', 'rms', 'l1') or a number > 0; got -1.0"),
         (["eval", "--disturb", "goal_radius=abc"], "disturb: the value of 'goal_radius' must be a number; got 'abc'"),
         (["eval", "--tasks", "ball_collision"], "the tasks with an agent (scenes without one, ball_collision, "
