@@ -99,6 +99,9 @@ class RolloutSpec:
     action_steps: int = 10  # stage-wise action-flow steps
     solver: str = "euler"
     clock: str = "lockstep"  # a name in fbfm_jax.clock.CLOCKS: "lockstep", "uniform" or "block"
+    # stage-wise: "both" spreads the clock over the K_Z + K_A evaluations; "state" releases every transition
+    # during the state flow, so the action flow starts with all of them (LingBot-VA's video stage, App. C)
+    clock_stages: str = "both"
     native_every: int = 1  # evaluate the model every n-th solver step, reuse in between
     window: int = 1  # observations per slot target
     encoder_stride: int = 0  # transitions between a target window's observations and refreshes (0: state_stride)
@@ -107,6 +110,7 @@ class RolloutSpec:
     def __post_init__(self):
         validation.check_choice("arch", self.arch, ("joint", "stagewise"))
         validation.check_choice("clock", self.clock, tuple(clocks.CLOCKS))
+        validation.check_choice("clock_stages", self.clock_stages, ("both", "state"))
         validation.check_choice("solver", self.solver, tuple(solvers.SOLVERS))
         for name in ("horizon", "state_stride", "n_hist", "hist_stride", "episode_length",
                      "min_execution", "num_steps", "action_steps", "native_every", "window"):
@@ -227,7 +231,11 @@ def _schedules(spec: RolloutSpec, delay):
         return samplers.make_schedule(solvers.flow_times(k), released, native)
     if spec.arch == "joint":
         return one(spec.num_steps, clock(spec.num_steps, delay))
-    rz, ra = samplers.split_clock(clock(spec.num_steps + spec.action_steps, delay), spec.num_steps)
+    if spec.clock_stages == "state":
+        rz = clock(spec.num_steps, delay)
+        ra = jnp.full((spec.action_steps + 1,), delay, jnp.int32)
+    else:
+        rz, ra = samplers.split_clock(clock(spec.num_steps + spec.action_steps, delay), spec.num_steps)
     return one(spec.num_steps, rz), one(spec.action_steps, ra)
 
 

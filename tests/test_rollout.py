@@ -316,3 +316,19 @@ def test_encoder_stride_refreshes_slots_at_aligned_offsets():
     np.testing.assert_array_equal(d2.active_z[0, 1], [0, 4, 4, 4, 4, 8, 8, 8])
     with pytest.raises(ValueError, match="encoder_stride must be 0 or a divisor of state_stride=4"):
         _spec(encoder_stride=3)
+
+
+def test_stagewise_clock_over_the_state_flow_only():
+    """clock_stages="state" (LingBot-VA): all 8 committed transitions are released during the 8 state
+    evaluations, so every action evaluation sees all of them; "both" spreads them over the 8 + 6."""
+    key = jax.random.PRNGKey(5)[None]
+    runs = {c: jax.jit(lambda p, k, c=c: rollout.evaluate(_stagewise_policy(), _env(), _spec("stagewise",
+            clock_stages=c), p, k))(_params([masks.Mode.FBFM]), key) for c in ("both", "state")}
+    np.testing.assert_array_equal(runs["state"].waves.diagnostics.released[0, 1], list(range(1, 9)) + [8] * 6)
+    both = clock.lockstep_clock(14, 8)[:14]
+    np.testing.assert_array_equal(runs["both"].waves.diagnostics.released[0, 1], both)
+    # Under "state" both slots are installed before the action flow: it reads the refreshed context of both.
+    assert int(runs["state"].waves.diagnostics.version[0, 1, 8]) == 2
+    assert int(runs["both"].waves.diagnostics.version[0, 1, 7]) < 2
+    with pytest.raises(ValueError, match="clock_stages"):
+        _spec("stagewise", clock_stages="action")
