@@ -23,22 +23,14 @@ USAGE = __doc__.split("\n\n")[2]
 
 def _commands():
     # Imported lazily so that `fbfm --help` and `import fbfm_jax` stay light.
-    from fbfm_jax.apps import compare
+    # Every command's dependencies are install requirements, so an ImportError here is a bug to see, not a
+    # command to drop silently.
+    from fbfm_jax.apps import compare, diagnostics_app, train_app
     from fbfm_jax.apps import eval as eval_app
 
     table = {"eval": (eval_app.EvalConfig, eval_app.main), "compare": (compare.CompareConfig, compare.main)}
-    try:
-        from fbfm_jax.apps import train_app
-
-        table.update(train_app.COMMANDS)
-    except ImportError:  # pragma: no cover
-        pass
-    try:
-        from fbfm_jax.apps import diagnostics_app
-
-        table.update(diagnostics_app.COMMANDS)
-    except ImportError:  # pragma: no cover
-        pass
+    table.update(train_app.COMMANDS)
+    table.update(diagnostics_app.COMMANDS)
     return table
 
 
