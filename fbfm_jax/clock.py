@@ -68,7 +68,8 @@ def block_clock(num_evals: int, delay) -> jax.Array:
     floor(j K / delay) - 1, so evaluation k sees released[k] = ceil((k + 1) delay / K)
     transitions. For LingBot-VA's 26 video evaluations over 16 transitions the
     first 15 transitions release 24 evaluations and the 16th the last two, so
-    the first complete target reaches the last numerical update (index 24). It
+    the 16th transition reaches evaluation 24, LingBot-VA's last numerical video
+    update (its 26th call only refreshes a cache). It
     equals `lockstep_clock` when K is a multiple of `delay`; otherwise each
     evaluation sees at least as many transitions as under the lockstep clock.
 

@@ -2,21 +2,24 @@
 
 During a wave, encoded observations arrive one transition at a time. They are
 kept in causal order in a rolling buffer whose entry 0 is the launch
-observation. A slot's target is a window of `window` buffer entries spaced by
-the encoder stride, ending at the newest transition; missing left history is
-padded with the launch observation, and an observation is never copied forward
-into a slot whose span has not begun. The target is installed, and refreshed,
-only at offsets aligned with the encoder stride inside the slot's span
-(offsets[i - 1], offsets[i]]: with DreamZero's three-action stride and a
-five-entry window, slot 0 gets [0, 0, 0, 0, 3] after action 3 and
-[0, 0, 0, 3, 6] after action 6 (App. C, "Rolling Causal State Target"). The
-default stride is the slot's own span: one install, when the slot's time is
-reached.
+observation. A slot's target is a window of `window` buffer entries ending at
+the newest transition; missing left history is padded with the launch
+observation, and an observation is never copied forward into a slot whose span
+(offsets[i - 1], offsets[i]] has not begun. Two rules, by the encoder stride e:
+
+- e = 0 (the default): the slot is installed once, when its time offsets[i] is
+  reached, from the `window` consecutive observations ending there;
+- e > 0, the rolling causal target of App. C: the window's entries are e
+  transitions apart, and the target is installed and then refreshed at every
+  transition of the slot's span that is a multiple of e. With DreamZero's
+  three-action stride and a five-entry window slot 0 gets [0, 0, 0, 0, 3] after
+  action 3 and [0, 0, 0, 3, 6] after action 6, and nothing at action 8.
 
 Installing a slot bumps the version; a duplicate, out-of-range or non-finite
 install is rejected and counted, never silently applied ("versioned chunk
-context"). The state is a pytree, so a solver evaluation always reads one
-consistent (target, mask, version) snapshot: the value of the carry.
+context"); a refresh (e > 0) is no duplicate: it replaces the slot's target.
+The state is a pytree, so a solver evaluation always reads one consistent
+(target, mask, version) snapshot: the value of the carry.
 """
 
 from __future__ import annotations
@@ -39,10 +42,10 @@ class FeedbackState:
     target: jax.Array  # [n_slots, d_z]: installed slot targets (zeros where unobserved)
     observed: jax.Array  # [n_slots] bool: slot installed in this wave
     version: jax.Array  # [] int32: number of accepted installs
-    rejected: jax.Array  # [] int32: duplicate / out-of-range / non-finite installs
+    rejected: jax.Array  # [] int32: refused installs and refreshes (duplicate / out of range / non-finite)
     stream: jax.Array  # [horizon + 1, d_obs_latent]: causal buffer, entry 0 = launch latent
     n_stream: jax.Array  # [] int32: transitions received (entries 1..n_stream are valid)
-    encoder_stride: jax.Array  # [] int32: transitions between a window's entries; 0: each slot's own span
+    encoder_stride: jax.Array  # [] int32: e of the rolling target (0: one install at the slot's time)
 
 
 def feedback_init(launch_latent: jax.Array, n_slots: int, slot_size: int, horizon: int,
@@ -54,9 +57,10 @@ def feedback_init(launch_latent: jax.Array, n_slots: int, slot_size: int, horizo
       n_slots: number of future state slots in the chunk.
       slot_size: size d_z of one slot's target (window * d for a windowed slot).
       horizon: H, maximum number of transitions in the wave.
-      encoder_stride: transitions between the observations of one target window,
-        and between the refreshes of a slot's target (traced ok, >= 0); 0 uses
-        each slot's span, so a slot is installed once, when its time is reached.
+      encoder_stride: e, transitions between the observations of one target window
+        and between the refreshes of a slot's target (traced ok, in [0, horizon]);
+        0: a slot is installed once, when its time is reached, from consecutive
+        observations.
     """
     validation.check_in_range("encoder_stride", encoder_stride, 0, horizon)
     d = launch_latent.shape[-1]
@@ -94,40 +98,44 @@ def install(state: FeedbackState, slot, value: jax.Array) -> FeedbackState:
 
 
 def observe(state: FeedbackState, latent: jax.Array, offsets: jax.Array, window: int = 1) -> FeedbackState:
-    """Appends one transition's latent and (re)installs every slot due at this transition.
+    """Appends one transition's latent and installs (or refreshes) every slot due at this transition.
 
-    Slot i spans transitions (offsets[i - 1], offsets[i]] (offsets[-1] = 0). With
-    encoder stride e (the slot's span when `state.encoder_stride` is 0) it is due
-    at the transitions j of its span with (j - offsets[i - 1]) % e == 0, and at
-    j = offsets[i]; its target is then stream[j - (window - 1) e], ...,
-    stream[j - e], stream[j], entries before the launch replaced by the launch
-    latent. A refresh replaces the slot's earlier target and bumps the version.
+    After transition j, slot i (span (offsets[i - 1], offsets[i]], offsets[-1] = 0)
+    is due at j = offsets[i] when `state.encoder_stride` e is 0, and at every j of
+    its span with j % e == 0 when e > 0. Its target is then stream[j - (window - 1) g],
+    ..., stream[j - g], stream[j] with g = max(e, 1), entries before the launch
+    replaced by the launch latent. With e = 0 a slot already installed is a
+    duplicate (rejected); with e > 0 a refresh replaces its target.
 
     Args:
       state: current feedback.
       latent: [d] encoded observation after the next transition.
-      offsets: [n_slots] int32 transition count realizing each slot (increasing).
+      offsets: [n_slots] int32 transition count realizing each slot (increasing,
+        at most the horizon).
       window: number of stream entries forming one slot target (static);
         the slot target is their concatenation, oldest first, size window * d.
     Returns:
       Feedback with the stream extended and the due slots installed; a due slot
-      whose window holds a non-finite entry keeps its target and is counted in
-      `rejected`.
+      whose window holds a non-finite entry (or, e = 0, that is already installed)
+      keeps its target and is counted once in `rejected`.
     """
     j = state.n_stream + 1
-    stream = state.stream.at[jnp.minimum(j, state.stream.shape[0] - 1)].set(latent)
+    horizon = state.stream.shape[0] - 1
+    stream = state.stream.at[jnp.minimum(j, horizon)].set(latent)
     state = dataclasses.replace(state, stream=stream, n_stream=j)
     offsets = jnp.asarray(offsets, jnp.int32)
     start = jnp.concatenate([jnp.zeros((1,), jnp.int32), offsets[:-1]])  # [n_slots]
-    stride = jnp.where(state.encoder_stride > 0, state.encoder_stride, jnp.maximum(offsets - start, 1))
-    due = (start < j) & (j <= offsets) & (((j - start) % stride == 0) | (j == offsets))  # [n_slots]
-    # Causal window ending at j, one entry per stride; indices below 0 fall back to the launch latent (entry 0).
-    idx = jnp.clip(j - stride[:, None] * (window - 1 - jnp.arange(window)), 0, None)  # [n_slots, window]
-    value = stream[idx].reshape(idx.shape[0], -1)  # [n_slots, window * d]
-    ok = due & jnp.all(jnp.isfinite(value), axis=-1)
+    e = state.encoder_stride
+    rolling = e > 0
+    aligned = jnp.where(rolling, j % jnp.maximum(e, 1) == 0, j == offsets)  # [n_slots]
+    due = (start < j) & (j <= offsets) & aligned & (j <= horizon)
+    # Causal window ending at j, one entry every g transitions; indices below 0 fall back to the launch latent.
+    idx = jnp.clip(j - jnp.maximum(e, 1) * (window - 1 - jnp.arange(window)), 0, None)  # [window]
+    value = stream[idx].reshape(-1)
+    ok = due & (rolling | ~state.observed) & jnp.all(jnp.isfinite(value))
     return dataclasses.replace(
         state,
-        target=jnp.where(ok[:, None], value, state.target),
+        target=jnp.where(ok[:, None], value[None, :], state.target),
         observed=state.observed | ok,
         version=state.version + jnp.sum(ok).astype(jnp.int32),
         rejected=state.rejected + jnp.sum(due & ~ok).astype(jnp.int32),

@@ -99,12 +99,11 @@ class RolloutSpec:
     action_steps: int = 10  # stage-wise action-flow steps
     solver: str = "euler"
     clock: str = "lockstep"  # a name in fbfm_jax.clock.CLOCKS: "lockstep", "uniform" or "block"
-    # stage-wise: "both" spreads the clock over the K_Z + K_A evaluations; "state" releases every transition
-    # during the state flow, so the action flow starts with all of them (LingBot-VA's video stage, App. C)
+    # stage-wise: "both" spreads the clock over the K_Z + K_A evaluations; "state" spans the state flow only,
+    # so the action flow starts with every transition released (LingBot-VA's video stage, App. C)
     clock_stages: str = "both"
     native_every: int = 1  # evaluate the model every n-th solver step, reuse in between
     window: int = 1  # observations per slot target
-    encoder_stride: int = 0  # transitions between a target window's observations and refreshes (0: state_stride)
     bid_samples: int = 0  # > 0: BID, best of N native samples by backward loss
 
     def __post_init__(self):
@@ -122,9 +121,8 @@ class RolloutSpec:
             raise ValueError(f"min_execution must lie in [1, horizon={self.horizon}]; got {self.min_execution}")
         if self.bid_samples < 0:
             raise ValueError(f"bid_samples must be >= 0; got {self.bid_samples}")
-        if self.encoder_stride < 0 or (self.encoder_stride and self.state_stride % self.encoder_stride):
-            raise ValueError(f"encoder_stride must be 0 or a divisor of state_stride={self.state_stride}; "
-                             f"got {self.encoder_stride}")
+        if self.clock_stages != "both" and self.arch != "stagewise":
+            raise ValueError(f"clock_stages={self.clock_stages!r} needs arch='stagewise' (one flow: 'both')")
 
     @property
     def n_slots(self) -> int:
@@ -148,17 +146,20 @@ class RolloutParams:
     delay: jax.Array  # [] int32: committed actions executed during each solve (0: synchronous)
     execution: jax.Array  # [] int32: execution horizon s, in [delay, H - delay]
     schedule: jax.Array  # [] int32: prefix schedule code (masks.PREFIX_SCHEDULES)
+    encoder_stride: jax.Array  # [] int32: rolling state target's stride (fbfm_jax.feedback; 0: one install per slot)
     guidance: samplers.GuidanceParams  # kp, p_z, p_a, beta, confidence (mode duplicated there)
 
 
 def rollout_params(horizon: int, *, mode=masks.Mode.FBFM, delay=8, execution=8, schedule="zeros",
-                   kp=1.0, p_z=1.0, p_a=1.0, beta=10.0, confidence=1.0) -> RolloutParams:
+                   kp=1.0, p_z=1.0, p_a=1.0, beta=10.0, confidence=1.0, encoder_stride=0) -> RolloutParams:
     """RolloutParams from Python values, validated (names and allowed ranges in errors)."""
     validation.check_delay_and_execution(delay, execution, horizon)
+    validation.check_in_range("encoder_stride", encoder_stride, 0, horizon)
     code = masks.schedule_code(schedule) if isinstance(schedule, str) else schedule
     g = samplers.guidance_params(mode=mode, kp=kp, p_z=p_z, p_a=p_a, beta=beta, confidence=confidence)
     i32 = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
-    return RolloutParams(mode=i32(mode), delay=i32(delay), execution=i32(execution), schedule=i32(code), guidance=g)
+    return RolloutParams(mode=i32(mode), delay=i32(delay), execution=i32(execution), schedule=i32(code),
+                         encoder_stride=i32(encoder_stride), guidance=g)
 
 
 @jax.tree_util.register_dataclass
@@ -330,7 +331,7 @@ def _wave(policy, env: EnvFns, spec: RolloutSpec, params: RolloutParams, carry: 
     d_z = carry.hist.z.shape[-1]
     constraints = samplers.Constraints(
         action_target=y_a, action_weight=w_a,
-        feedback=fb.feedback_init(log.z[t0], spec.n_slots, d_z * spec.window, spec.horizon, spec.encoder_stride),
+        feedback=fb.feedback_init(log.z[t0], spec.n_slots, d_z * spec.window, spec.horizon, params.encoder_stride),
         offsets=clocks.slot_offsets(spec.n_slots, spec.state_stride),
     )
     world = _world(env, policy.decode_action)

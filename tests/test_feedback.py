@@ -55,15 +55,15 @@ def test_observe_installs_slots_at_their_stride_only():
 
 
 def test_window_pads_missing_left_history_with_launch_observation():
-    # Slots every 2 transitions, 3 observations per target, spaced by the slot's span (the default stride):
-    # the first window reaches before the launch, so its older entries are the launch latent.
+    # Slots every 2 transitions, 3 consecutive observations per target (encoder stride 0): the first window
+    # reaches before the launch.
     offsets = clock.slot_offsets(2, 2)
     st = _fresh(window=3, n_slots=2)
     for j in range(1, 5):
         st = feedback.observe(st, jnp.array([j, 10 * j], jnp.float32), offsets, window=3)
     launch = [100.0, 101.0]
-    np.testing.assert_array_equal(st.target[0], launch + launch + [2, 20])
-    np.testing.assert_array_equal(st.target[1], launch + [2, 20, 4, 40])
+    np.testing.assert_array_equal(st.target[0], launch + [1, 10, 2, 20])
+    np.testing.assert_array_equal(st.target[1], [2, 20, 3, 30, 4, 40])
     assert int(st.version) == 2 and int(st.rejected) == 0
 
 
@@ -79,21 +79,23 @@ def _rolling(n, window, encoder_stride, offsets, latents=None):
 
 
 def test_rolling_target_is_dreamzeros():
-    # App. C: a latent slot reads an anchor and four images at a three-action stride; during an eight-action
-    # overlap the first slot is refreshed after action 3 with [0, 0, 0, 0, 3] and after action 6 with
-    # [0, 0, 0, 3, 6], and the second slot stays unmasked. Slots of 12 actions here (4 images x 3).
-    states = _rolling(8, window=5, encoder_stride=3, offsets=[12, 24])
+    # App. C: DreamZero's two slots over H = 16 actions, an anchor and four images at a three-action stride. During
+    # the eight-action overlap the first slot is refreshed after action 3 with [0, 0, 0, 0, 3] and after action 6
+    # with [0, 0, 0, 3, 6] ("only these two offsets"; 8 is off the stride), and the second slot stays unmasked.
+    states = _rolling(8, window=5, encoder_stride=3, offsets=[8, 16])
     assert [int(s.version) for s in states] == [0, 0, 1, 1, 1, 2, 2, 2]
     np.testing.assert_array_equal(states[2].target[0], [0, 0, 0, 0, 3])
     np.testing.assert_array_equal(states[5].target[0], [0, 0, 0, 3, 6])
     np.testing.assert_array_equal(states[7].target, [[0, 0, 0, 3, 6], [0, 0, 0, 0, 0]])
     assert [bool(s.observed[0]) for s in states] == [False, False] + [True] * 6
     assert not any(bool(s.observed[1]) for s in states) and int(states[-1].rejected) == 0
-    # Past the overlap: the full window at the slot's time, then the second slot's first refresh at 15.
-    late = _rolling(15, window=5, encoder_stride=3, offsets=[12, 24])
-    np.testing.assert_array_equal(late[11].target[0], [0, 3, 6, 9, 12])
-    np.testing.assert_array_equal(late[14].target, [[0, 3, 6, 9, 12], [3, 6, 9, 12, 15]])
-    assert int(late[-1].version) == 5
+    # Past the overlap the second slot (span 9..16) is refreshed at 9, 12 and 15, on the same stride grid.
+    late = _rolling(16, window=5, encoder_stride=3, offsets=[8, 16])
+    assert [int(s.version) for s in late[8:]] == [3, 3, 3, 4, 4, 4, 5, 5]
+    np.testing.assert_array_equal(late[8].target[1], [0, 0, 3, 6, 9])
+    np.testing.assert_array_equal(late[15].target, [[0, 0, 0, 3, 6], [3, 6, 9, 12, 15]])
+    # Slots of 12 actions (4 images x 3): the full window at the slot's time.
+    np.testing.assert_array_equal(_rolling(12, 5, 3, [12, 24])[-1].target[0], [0, 3, 6, 9, 12])
 
 
 def test_rolling_refresh_keeps_the_last_finite_target():
@@ -103,17 +105,27 @@ def test_rolling_refresh_keeps_the_last_finite_target():
     assert int(st.version) == 1 and int(st.rejected) == 1 and bool(st.observed[0])
 
 
-def test_encoder_stride_of_the_slot_span_is_the_default():
-    for window in (1, 3):
-        a = _rolling(16, window, 0, [4, 8, 12, 16])
-        b = _rolling(16, window, 4, [4, 8, 12, 16])
-        for x, y in zip(a, b, strict=True):
-            np.testing.assert_array_equal(x.target, y.target)
-            assert int(x.version) == int(y.version)
-    # With one observation per target, slot i is its state at transition 4 (i + 1), installed exactly then.
-    st = _rolling(16, 1, 0, [4, 8, 12, 16])
-    assert [int(s.version) for s in st] == [j // 4 for j in range(1, 17)]
-    np.testing.assert_array_equal(st[-1].target[:, 0], [4, 8, 12, 16])
+def test_encoder_stride_of_the_slot_span_installs_like_the_default():
+    # One observation per target: e = 4 (the slot span) installs slot i at transition 4 (i + 1), as e = 0 does.
+    a = _rolling(16, 1, 0, [4, 8, 12, 16])
+    b = _rolling(16, 1, 4, [4, 8, 12, 16])
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.target, y.target)
+        assert int(x.version) == int(y.version)
+    assert [int(s.version) for s in a] == [j // 4 for j in range(1, 17)]
+    np.testing.assert_array_equal(a[-1].target[:, 0], [4, 8, 12, 16])
+
+
+def test_install_then_observe():
+    # e = 0: reaching an installed slot's time is a duplicate (rejected, counted, the install stays);
+    # e = 1: the rolling target replaces it at each refresh (transitions 1, 2 for slot 0; 3, 4 for slot 1).
+    offsets = jnp.array([2, 4])
+    for e, target, version, rejected in [(0, [42.0, 4.0], 2, 1), (1, [2.0, 4.0], 5, 0)]:
+        st = feedback.install(feedback.feedback_init(jnp.zeros(1), 2, 1, 4, e), 0, jnp.array([42.0]))
+        for j in range(1, 5):
+            st = feedback.observe(st, jnp.array([float(j)]), offsets)
+        np.testing.assert_array_equal(st.target[:, 0], target)
+        assert (int(st.version), int(st.rejected)) == (version, rejected), e
 
 
 def test_encoder_stride_is_traced():

@@ -83,6 +83,8 @@ def test_guided_field_is_the_equation_by_jacrev(field):
         lam = min(beta, (1 - tau) / (tau * r2))
         jac = jax.jacrev(endpoint)(x, tau)
         expected = field(x, tau) + lam * jac.T @ (p * w * (y - endpoint(x, tau)))
+        # float32 VJP against a float32 jacrev-then-matmul: the same products summed in another order; the
+        # tolerance of test_correction_equals_jacrev (|lam g| ~ 10 here, so ~1e-6 relative rounding suffices).
         np.testing.assert_allclose(v_guided, expected, rtol=1e-4, atol=1e-5)
         # To first order a step h v changes |W (Y - x1_hat)|^2 by -2 h (W (Y - x1_hat))^T J v; the correction adds
         # -2 h lam / p |J^T e|^2 <= 0 to it, so a small step along the guided field ends nearer Y than the native.

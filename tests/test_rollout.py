@@ -301,21 +301,22 @@ def test_program_holds_one_environment_step_per_flow_and_one_for_the_hand_off(ar
 
 
 def test_encoder_stride_refreshes_slots_at_aligned_offsets():
-    """The rolling causal target in the closed loop: with an encoder stride of 2 (slots of 4 transitions) each
-    slot is refreshed twice while its span executes, and the state mask opens at the second transition."""
-    modes = [masks.Mode.FBFM]
-    key = jax.random.PRNGKey(7)[None]
-    runs = [jax.jit(lambda p, k, e=e: rollout.evaluate(_joint_policy(), _env(), _spec(encoder_stride=e), p, k))(
-        _params(modes), key) for e in (0, 2)]
+    """The rolling causal target in the closed loop, its stride a traced knob (one program for all three):
+    with stride 2 each 4-transition slot is refreshed twice while its span executes and the state mask opens
+    at the second transition; with stride 3, off the slots' grid, at transitions 3 (slot 0) and 6 (slot 1)."""
+    strides = (0, 2, 3)
+    ps = [rollout.rollout_params(H, mode=masks.Mode.FBFM, encoder_stride=e) for e in strides]
+    res = jax.jit(lambda p, k: rollout.evaluate(_joint_policy(), _env(), _spec(), p, k))(
+        jax.tree.map(lambda *x: jnp.stack(x), *ps), jnp.stack([jax.random.PRNGKey(7)] * 3))
     # Wave 1: 8 evaluations over the 8 committed transitions, lockstep: evaluation k sees k + 1 of them.
-    d0, d2 = (r.waves.diagnostics for r in runs)
-    np.testing.assert_array_equal(d0.released[0, 1], np.arange(1, 9))
-    np.testing.assert_array_equal(d0.version[0, 1], [0, 0, 0, 1, 1, 1, 1, 2])
-    np.testing.assert_array_equal(d2.version[0, 1], [0, 1, 1, 2, 2, 3, 3, 4])
-    np.testing.assert_array_equal(d0.active_z[0, 1], [0, 0, 0, 4, 4, 4, 4, 8])
-    np.testing.assert_array_equal(d2.active_z[0, 1], [0, 4, 4, 4, 4, 8, 8, 8])
-    with pytest.raises(ValueError, match="encoder_stride must be 0 or a divisor of state_stride=4"):
-        _spec(encoder_stride=3)
+    d = res.waves.diagnostics
+    np.testing.assert_array_equal(d.released[:, 1], np.broadcast_to(np.arange(1, 9), (3, 8)))
+    np.testing.assert_array_equal(d.version[:, 1], [[0, 0, 0, 1, 1, 1, 1, 2], [0, 1, 1, 2, 2, 3, 3, 4],
+                                                    [0, 0, 1, 1, 1, 2, 2, 2]])
+    np.testing.assert_array_equal(d.active_z[:, 1], [[0, 0, 0, 4, 4, 4, 4, 8], [0, 4, 4, 4, 4, 8, 8, 8],
+                                                     [0, 0, 4, 4, 4, 8, 8, 8]])
+    with pytest.raises(ValueError, match=r"encoder_stride must lie in \[0, 16\]"):
+        rollout.rollout_params(H, encoder_stride=17)
 
 
 def test_stagewise_clock_over_the_state_flow_only():
@@ -332,3 +333,5 @@ def test_stagewise_clock_over_the_state_flow_only():
     assert int(runs["both"].waves.diagnostics.version[0, 1, 7]) < 2
     with pytest.raises(ValueError, match="clock_stages"):
         _spec("stagewise", clock_stages="action")
+    with pytest.raises(ValueError, match="clock_stages='state' needs arch='stagewise'"):
+        _spec("joint", clock_stages="state")

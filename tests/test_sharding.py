@@ -122,7 +122,7 @@ def test_two_processes_run_one_evaluation_equal_to_one_process(tmp_path):
     again = _eval_processes(root, argv + ["--out", str(tmp_path / "two")], 2, 2, logs[2])
     rec = json.loads((tmp_path / "two" / "mh.json").read_text())
     # The store reports what it read back: nothing on the first run, every run of the 2 methods x 3 episodes on
-    # the rerun, which then computed (and compiled) nothing; process 1 still writes nothing.
+    # the rerun, which then ran no episode; process 1 still writes nothing.
     assert rec2["cells"]["push/joint"]["reused_episodes"] == 0 and rec1["cells"]["push/joint"]["reused_episodes"] == 0
     assert rec["cells"]["push/joint"]["reused_episodes"] == 2 * 3 and "wrote" not in again[1]
     assert "resumed: 6 of 6 episode runs" in again[0]
