@@ -13,7 +13,10 @@ observation, and an observation is never copied forward into a slot whose span
   transitions apart, and the target is installed and then refreshed at every
   transition of the slot's span that is a multiple of e. With DreamZero's
   three-action stride and a five-entry window slot 0 gets [0, 0, 0, 0, 3] after
-  action 3 and [0, 0, 0, 3, 6] after action 6, and nothing at action 8.
+  action 3 and [0, 0, 0, 3, 6] after action 6, and nothing at action 8. It
+  suits slot encoders that read a causal window (a video latent); a slot that
+  is one state at its time (window 1, the shipped models) wants e = 0, since a
+  refresh before that time installs an earlier state as its target.
 
 Installing a slot bumps the version; a duplicate, out-of-range or non-finite
 install is rejected and counted, never silently applied ("versioned chunk
