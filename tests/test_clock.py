@@ -41,9 +41,11 @@ def test_block_clock_leads_the_lockstep_clock():
     # otherwise no evaluation sees fewer transitions under the block clock.
     for k, d in [(8, 8), (16, 8), (24, 8), (9, 3)]:
         np.testing.assert_array_equal(clock.block_clock(k, d), clock.lockstep_clock(k, d))
+    # (ceil((k + 1) d / K) >= floor(k d / K) + 1 for d > 0, since (k + 1) d / K > k d / K >= floor(k d / K).)
+    block, lockstep = (jax.jit(f, static_argnums=0) for f in (clock.block_clock, clock.lockstep_clock))
     for k in range(1, 31):
-        for d in range(0, 17):
-            b, lock = np.asarray(clock.block_clock(k, d)), np.asarray(clock.lockstep_clock(k, d))
+        for d in range(17):
+            b, lock = np.asarray(block(k, d)), np.asarray(lockstep(k, d))
             assert np.all(b >= lock) and b[-1] == d and np.all(np.diff(b) >= 0), (k, d)
 
 

@@ -322,15 +322,17 @@ def test_encoder_stride_refreshes_slots_at_aligned_offsets():
 def test_stagewise_clock_over_the_state_flow_only():
     """clock_stages="state" (LingBot-VA): all 8 committed transitions are released during the 8 state
     evaluations, so every action evaluation sees all of them; "both" spreads them over the 8 + 6."""
-    key = jax.random.PRNGKey(5)[None]
-    runs = {c: jax.jit(lambda p, k, c=c: rollout.evaluate(_stagewise_policy(), _env(), _spec("stagewise",
-            clock_stages=c), p, k))(_params([masks.Mode.FBFM]), key) for c in ("both", "state")}
-    np.testing.assert_array_equal(runs["state"].waves.diagnostics.released[0, 1], list(range(1, 9)) + [8] * 6)
-    both = clock.lockstep_clock(14, 8)[:14]
-    np.testing.assert_array_equal(runs["both"].waves.diagnostics.released[0, 1], both)
-    # Under "state" both slots are installed before the action flow: it reads the refreshed context of both.
-    assert int(runs["state"].waves.diagnostics.version[0, 1, 8]) == 2
-    assert int(runs["both"].waves.diagnostics.version[0, 1, 7]) < 2
+    state = jax.jit(lambda p, k: rollout.evaluate(_stagewise_policy(), _env(), _spec("stagewise", clock_stages="state"),
+                                                  p, k))(_params([masks.Mode.FBFM]), jax.random.PRNGKey(5)[None])
+    np.testing.assert_array_equal(state.waves.diagnostics.released[0, 1], list(range(1, 9)) + [8] * 6)
+    # Both slots are installed before the action flow starts: it reads the refreshed context of both.
+    assert int(state.waves.diagnostics.version[0, 1, 8]) == 2
+    # "both", by its schedules (test_stagewise_modes_pair_and_bid... runs that rollout): one lockstep clock over
+    # the 14 evaluations, so the last state evaluation (7) has seen 5 transitions and slot 2 (8) comes later.
+    rz, ra = rollout._schedules(_spec("stagewise"), 8)
+    both = np.concatenate([rz.released[:-1], ra.released[:-1]])
+    np.testing.assert_array_equal(both, clock.lockstep_clock(14, 8)[:14])
+    assert int(rz.released[7]) == 5 and int(rz.released[8]) == int(ra.released[0])
     with pytest.raises(ValueError, match="clock_stages"):
         _spec("stagewise", clock_stages="action")
     with pytest.raises(ValueError, match="clock_stages='state' needs arch='stagewise'"):
