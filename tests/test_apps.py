@@ -130,7 +130,7 @@ def test_eval_with_fused_kernels_matches_xla(push_eval):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["eval", "--delay", "-1"], "delay and execution must be >= 0"),
+        (["eval", "--delay", "-1"], "delay, execution and encoder_stride must be >= 0; got -1, 0, 0"),
         (["eval", "--tasks", "juggle"], "tasks must be a non-empty subset"),
         (["eval", "--methods", "magic"], "methods must be a non-empty subset"),
         (["eval", "--disturb", "sometimes"], "disturb must be"),
@@ -144,6 +144,11 @@ def test_eval_with_fused_kernels_matches_xla(push_eval):
         (["predict", "--coverage", "-2"], "coverage must list slot counts >= 0"),
         (["eval", "--clock", "async"], "clock lockstep|uniform|block; got euler, async"),
         (["predict", "--clock", "async"], "clock must be one of lockstep|uniform|block"),
+        (["eval", "--clock-stages", "action"], "clock_stages must be both|state; got 'action'"),
+        (["eval", "--clock-stages", "state"], "clock_stages 'state' applies to stage-wise cells; archs ('joint',)"),
+        (["sweep", "--clock-stages", "state"], "clock_stages 'state' applies to a stage-wise cell; got arch 'joint'"),
+        (["eval", "--encoder-stride", "-1"], "delay, execution and encoder_stride must be >= 0"),
+        (["sweep", "--param", "encoder_stride", "--values", "1.5"], "values of encoder_stride must be non-negative"),
         (["eval", "--p-z", "-1"], "p_z must be one of ('1', 'rms', 'l1') or a number > 0; got -1.0"),
         (["eval", "--disturb", "goal_radius=abc"], "disturb: the value of 'goal_radius' must be a number; got 'abc'"),
         (["eval", "--tasks", "ball_collision"], "the tasks with an agent (scenes without one, ball_collision, "
@@ -173,6 +178,9 @@ def test_flags_the_checkpoint_rejects_are_named_and_leave_no_store(ckpts, tmp_pa
         (["eval", "--archs", "stagewise", "--delay", "0", "--execution", "17"], "= [1, 16] for the 16-action chunks "
                                                                                 "of push/stagewise with delay 0"),
         (["sweep", "--param", "delay", "--values", "4", "9"], "delay must lie in [0, 8]"),
+        (["eval", "--encoder-stride", "17"], "encoder_stride must lie in [0, 16] for the 16-action chunks of "
+                                             "push/joint; got 17"),
+        (["sweep", "--param", "encoder_stride", "--values", "0", "20"], "encoder_stride must lie in [0, 16]"),
     ]
     for argv, message in cases:
         assert cli.main(argv + common) == 2
@@ -212,6 +220,35 @@ def test_sweep_equals_separate_evaluations_and_compiles_once(ckpts, tmp_path):
         (row,) = single["rows"]
         for field in ("successes", "max_action_norm", "correction_z", "correction_a", "state_error"):
             np.testing.assert_allclose(by_value[kp][field], row[field], rtol=1e-4, atol=1e-6)
+
+
+def test_encoder_stride_sweep_and_flag(ckpts, tmp_path):
+    """`--param encoder_stride` sweeps the rolling target's e in one compile (a traced field): e = 4, the
+    tiny models' slot span, installs each one-state slot exactly when e = 0 does (bitwise the same episodes),
+    e = 2 refreshes slots half-way through their span (other corrections), and `fbfm eval --encoder-stride 2`
+    runs that same program."""
+    cfg = sweep.SweepConfig(task="push", arch="joint", param="encoder_stride", values=("0", "2", "4"), episodes=3,
+                            num_steps=4, checkpoints=str(ckpts), out=str(tmp_path), progress=False)
+    record = sweep.run(cfg)
+    assert record["compiles"] == 1
+    rows = {r["label"]: r for r in record["rows"]}
+    fields = ("successes", "max_action_norm", "correction_z", "correction_a", "state_error", "mean_length")
+    assert [rows["4"][f] for f in fields] == [rows["0"][f] for f in fields]
+    assert rows["2"]["correction_z"] != rows["0"]["correction_z"]
+    (row,) = ev.run(_cfg(ckpts, tmp_path / "e2", methods=("fbfm",), encoder_stride=2))["rows"]
+    for field in fields:
+        np.testing.assert_allclose(rows["2"][field], row[field], rtol=1e-4, atol=1e-6)
+
+
+def test_clock_stages_flag_reaches_stagewise_cells_and_keys_only_when_set(ckpts):
+    cfg = _cfg(ckpts, "unused", archs=("joint", "stagewise"), clock_stages="state")
+    assert ev.load_eval_cell(cfg, "push", "stagewise").spec.clock_stages == "state"
+    assert ev.load_eval_cell(cfg, "push", "joint").spec.clock_stages == "both"  # one flow takes the clock
+    # The flags added after stores were made key a store only away from their defaults (older stores resume).
+    default = ev.resume_key(_cfg(ckpts, "unused"))
+    assert not {"clock_stages", "encoder_stride"} & set(default)
+    assert ev.resume_key(cfg)["clock_stages"] == "state"
+    assert ev.resume_key(_cfg(ckpts, "unused", encoder_stride=3))["encoder_stride"] == 3
 
 
 def test_bisection_follows_the_papers_order():

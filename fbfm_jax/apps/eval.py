@@ -43,6 +43,12 @@ class RunFlags:
     action_steps: int = 10  # stage-wise action-flow steps
     solver: str = "euler"  # euler | ab2
     clock: str = "lockstep"  # lockstep | uniform | block (fbfm_jax.clock.CLOCKS)
+    # stage-wise cells: "both" spreads the clock over the state and action flows, "state" over the state flow
+    # only (the action flow starts with every transition released, LingBot-VA's video stage); joint: one flow
+    clock_stages: str = "both"
+    # rolling state target (App. C): e transitions between a window's observations and between a slot's
+    # refreshes; 0 installs each slot once at its time (right for the shipped one-state slots)
+    encoder_stride: int = 0
     native_every: int = 1  # evaluate the model every n-th solver step (Jacobian reuse in between)
     dtype: str = "float32"  # model compute: float32 | bfloat16 (guidance scalars stay float32)
     # transformer blocks: xla (attention heads-first on a GPU, else tokens) | xla_tokens | xla_heads | xla_reduce
@@ -58,8 +64,11 @@ class RunFlags:
         for name in ("num_steps", "action_steps", "native_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
-        if self.delay < 0 or self.execution < 0:
-            raise ValueError(f"delay and execution must be >= 0; got {self.delay}, {self.execution}")
+        if self.delay < 0 or self.execution < 0 or self.encoder_stride < 0:
+            raise ValueError(f"delay, execution and encoder_stride must be >= 0; got {self.delay}, "
+                             f"{self.execution}, {self.encoder_stride}")
+        if self.clock_stages not in ("both", "state"):
+            raise ValueError(f"clock_stages must be both|state; got {self.clock_stages!r}")
         for name in ("kp", "p_a", "beta"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0; got {getattr(self, name)}")
@@ -130,6 +139,9 @@ class EvalConfig(RunFlags):
         check_tasks(self.tasks)
         if not self.archs or any(a not in ("joint", "stagewise") for a in self.archs):
             raise ValueError(f"archs must be a non-empty subset of ('joint', 'stagewise'); got {self.archs}")
+        if self.clock_stages != "both" and "stagewise" not in self.archs:
+            raise ValueError(f"clock_stages {self.clock_stages!r} applies to stage-wise cells; archs {self.archs} "
+                             f"has none")
         if self.episodes < 1 or self.bid_samples < 1 or self.batch < 0:
             raise ValueError(f"episodes and bid_samples must be >= 1 and batch >= 0; got "
                              f"{self.episodes}, {self.bid_samples}, {self.batch}")
@@ -219,11 +231,22 @@ class Runner:
 
 
 def load_eval_cell(cfg, task: str, arch: str) -> wiring.Cell:
-    """The cell of `task`/`arch` with the solver and clock flags of an eval-like config."""
+    """The cell of `task`/`arch` with the solver and clock flags of an eval-like config (`clock_stages` on
+    stage-wise cells; a joint cell's one flow takes the whole clock)."""
     return wiring.load_cell(task, arch, checkpoints=cfg.checkpoints, env_overrides=env_overrides(cfg.disturb),
                             num_steps=cfg.num_steps, action_steps=cfg.action_steps, solver=cfg.solver,
-                            clock=cfg.clock, native_every=cfg.native_every, min_execution=cfg.s, dtype=cfg.dtype,
+                            clock=cfg.clock, clock_stages=cfg.clock_stages if arch == "stagewise" else "both",
+                            native_every=cfg.native_every, min_execution=cfg.s, dtype=cfg.dtype,
                             kernels=cfg.kernels)
+
+
+def check_encoder_stride(cell: wiring.Cell, encoder_stride: int) -> None:
+    """The rolling target's stride e (`--encoder-stride`, or a swept value) lies in [0, H] of the cell's
+    checkpoint: a window step past the chunk would never see a transition. Checked before anything is stored."""
+    horizon = cell.ckpt.config.horizon
+    if not 0 <= encoder_stride <= horizon:
+        raise ValueError(f"encoder_stride must lie in [0, {horizon}] for the {horizon}-action chunks of "
+                         f"{cell.task}/{cell.arch}; got {encoder_stride}")
 
 
 def load_checked_cell(cfg, task: str, arch: str, protocols, min_execution: int) -> wiring.Cell:
@@ -231,6 +254,7 @@ def load_checked_cell(cfg, task: str, arch: str, protocols, min_execution: int) 
     (`check_protocol`) before the spec takes `min_execution`, whose own check would not name the flags."""
     cell = load_eval_cell(dataclasses.replace(cfg, delay=0, execution=0), task, arch)  # min_execution 1 until then
     check_protocol(cell, protocols)
+    check_encoder_stride(cell, cfg.encoder_stride)
     return wiring.with_spec(cell, min_execution=min_execution)
 
 
@@ -246,7 +270,8 @@ def run_cell(cfg: EvalConfig, cell: wiring.Cell, cell_dir: pathlib.Path, bar=Non
     [episodes]}}, timings."""
     task, arch, ck = cell.task, cell.arch, cell.ckpt.config
     p_z = M.resolve_p_z(cfg.p_z, cfg.delay, ck.horizon, ck.state_stride, ck.d_z, ck.d_a)
-    kw = dict(delay=cfg.delay, execution=cfg.s, kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta)
+    kw = dict(delay=cfg.delay, execution=cfg.s, kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta,
+              encoder_stride=cfg.encoder_stride)
     keys_all = episode_keys(cfg.seed, task, cfg.episodes)
     per_method: dict[str, dict[str, list]] = {m: {} for m in cfg.methods}
     timing = {"compile_s": 0.0, "run_s": 0.0}
@@ -356,6 +381,9 @@ def resume_key(cfg) -> dict:
     location (the store's own place), with the checkpoints named by content (so a clone elsewhere
     resumes, and a retrained model never does)."""
     key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("progress", "out")}
+    for flag, before in (("clock_stages", "both"), ("encoder_stride", 0)):  # flags added later: at their
+        if key[flag] == before:  # defaults the program is the one before them, so older stores resume
+            del key[flag]
     from models.policy import attention_of
 
     layout = attention_of(key["kernels"])  # None for the fused blocks, which keep their flag in the key

@@ -68,8 +68,9 @@ def resolve_p_z(p_z: str, delay: int, horizon: int, stride: int, d_z: int, d_a: 
 
 
 def method_params(name: str, horizon: int, *, delay: int, execution: int, kp: float, p_z: float,
-                  p_a: float, beta: float) -> rollout.RolloutParams:
-    """RolloutParams of one method."""
+                  p_a: float, beta: float, encoder_stride: int = 0) -> rollout.RolloutParams:
+    """RolloutParams of one method (`encoder_stride`: the rolling state target's e, fbfm_jax.feedback)."""
     mode, schedule, synchronous, _ = METHODS[name]
     return rollout.rollout_params(horizon, mode=mode, delay=0 if synchronous else delay, execution=execution,
-                                  schedule=schedule, kp=kp, p_z=p_z, p_a=p_a, beta=beta)
+                                  schedule=schedule, kp=kp, p_z=p_z, p_a=p_a, beta=beta,
+                                  encoder_stride=encoder_stride)

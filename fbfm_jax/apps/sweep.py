@@ -1,4 +1,4 @@
-"""`fbfm sweep`: a gain or delay as a traced axis, every value in one compiled call.
+"""`fbfm sweep`: a gain, delay or encoder stride as a traced axis, every value in one compiled call.
 
 A grid sweep stacks (values x episodes) rollout parameters into one batch, so
 the whole sweep is one `vmap`ped program: no Python loop over values, one
@@ -24,7 +24,8 @@ from fbfm_jax.apps import eval as ev
 from fbfm_jax.apps import methods as M
 from fbfm_jax.apps import provenance, reporting, sharding
 
-PARAMS = ("kp", "p_z", "beta", "delay")
+PARAMS = ("kp", "p_z", "beta", "delay", "encoder_stride")
+INT_AXES = ("delay", "encoder_stride")
 LOG_AXES = ("kp", "p_z", "beta")
 
 
@@ -35,7 +36,7 @@ class SweepConfig(ev.RunFlags):
     task: str = "push"
     arch: str = "joint"
     method: str = "fbfm"
-    param: str = "kp"  # kp | p_z | beta | delay
+    param: str = "kp"  # kp | p_z | beta | delay | encoder_stride
     values: tuple[str, ...] = ("0.01", "0.1", "1", "10")  # grid (p_z also takes 1 / rms / l1)
     bisect: int = 0  # > 0: the paper's log bisection of `param` over [lo, hi] with this many rounds
     lo: float = 1e-3
@@ -49,6 +50,9 @@ class SweepConfig(ev.RunFlags):
         M.check_methods((self.method,))
         if self.param not in PARAMS:
             raise ValueError(f"param must be one of {PARAMS}; got {self.param!r}")
+        if self.clock_stages != "both" and self.arch != "stagewise":
+            raise ValueError(f"clock_stages {self.clock_stages!r} applies to a stage-wise cell; got arch "
+                             f"{self.arch!r}")
         if self.episodes < 1 or self.bisect < 0:
             raise ValueError(f"episodes must be >= 1 and bisect >= 0; got {self.episodes}, {self.bisect}")
         if self.bisect:
@@ -76,8 +80,8 @@ def parse_values(param: str, values) -> list[tuple[str, float | str]]:
                              + f"; got {v!r}") from None
         if param in LOG_AXES and not x > 0:
             raise ValueError(f"values of {param} lie on a log axis and must be > 0; got {v!r}")
-        if param == "delay" and (x != int(x) or x < 0):
-            raise ValueError(f"values of delay must be non-negative integers; got {v!r}")
+        if param in INT_AXES and (x != int(x) or x < 0):
+            raise ValueError(f"values of {param} must be non-negative integers; got {v!r}")
         out.append((v, x))
     return out
 
@@ -100,7 +104,8 @@ def _row_params(cfg: SweepConfig, cell, value) -> tuple:
     p_z = value if cfg.param == "p_z" else cfg.p_z
     p_z = M.resolve_p_z(str(p_z) if not isinstance(p_z, float) else repr(p_z), delay, ck.horizon,
                         ck.state_stride, ck.d_z, ck.d_a)
-    kw = dict(delay=delay, execution=_execution(cfg, delay), kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta)
+    kw = dict(delay=delay, execution=_execution(cfg, delay), kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta,
+              encoder_stride=int(value) if cfg.param == "encoder_stride" else cfg.encoder_stride)
     if cfg.param in ("kp", "beta"):
         kw[cfg.param] = float(value)
     return M.method_params(cfg.method, ck.horizon, **kw), kw
@@ -114,6 +119,9 @@ def run(cfg: SweepConfig) -> dict:
     # The cell and the swept delays are checked before the store exists: a bad value leaves nothing
     # behind that would refuse the corrected rerun of the same --name.
     cell = ev.load_checked_cell(cfg, cfg.task, cfg.arch, protocols(cfg, grid), min_s)
+    if cfg.param == "encoder_stride":
+        for _, v in grid:
+            ev.check_encoder_stride(cell, int(v))
     store.mkdir(parents=True, exist_ok=True)
     ev._check_resume(store, cfg)
     runner = ev.Runner(cell)
