@@ -240,21 +240,18 @@ def load_eval_cell(cfg, task: str, arch: str) -> wiring.Cell:
                             kernels=cfg.kernels)
 
 
-def check_encoder_stride(cell: wiring.Cell, encoder_stride: int) -> None:
-    """The rolling target's stride e (`--encoder-stride`, or a swept value) lies in [0, H] of the cell's
-    checkpoint: a window step past the chunk would never see a transition. Checked before anything is stored."""
-    horizon = cell.ckpt.config.horizon
-    if not 0 <= encoder_stride <= horizon:
-        raise ValueError(f"encoder_stride must lie in [0, {horizon}] for the {horizon}-action chunks of "
-                         f"{cell.task}/{cell.arch}; got {encoder_stride}")
-
-
-def load_checked_cell(cfg, task: str, arch: str, protocols, min_execution: int) -> wiring.Cell:
+def load_checked_cell(cfg, task: str, arch: str, protocols, min_execution: int, encoder_strides) -> wiring.Cell:
     """The cell of `task`/`arch`, its checkpoint's chunk length checked against the (delay, execution) pairs
-    (`check_protocol`) before the spec takes `min_execution`, whose own check would not name the flags."""
+    (`check_protocol`) and the rolling target's strides e (`--encoder-stride` or the swept values, in [0, H]: a
+    window step past the chunk would never see a transition) before the spec takes `min_execution`, whose own
+    check would not name the flags."""
     cell = load_eval_cell(dataclasses.replace(cfg, delay=0, execution=0), task, arch)  # min_execution 1 until then
     check_protocol(cell, protocols)
-    check_encoder_stride(cell, cfg.encoder_stride)
+    horizon = cell.ckpt.config.horizon
+    for e in encoder_strides:
+        if not 0 <= e <= horizon:
+            raise ValueError(f"encoder_stride must lie in [0, {horizon}] for the {horizon}-action chunks of "
+                             f"{task}/{arch}; got {e}")
     return wiring.with_spec(cell, min_execution=min_execution)
 
 
@@ -262,7 +259,8 @@ def load_checked_cells(cfg: EvalConfig) -> dict[tuple[str, str], wiring.Cell]:
     """Every (task, arch) cell of `cfg`, loaded and checked against the flags before anything is stored: a
     bad flag then leaves no store behind that would refuse the corrected rerun of the same --name."""
     protocol = [(cfg.delay, cfg.execution)]
-    return {(t, a): load_checked_cell(cfg, t, a, protocol, cfg.s) for t in cfg.tasks for a in cfg.archs}
+    return {(t, a): load_checked_cell(cfg, t, a, protocol, cfg.s, [cfg.encoder_stride])
+            for t in cfg.tasks for a in cfg.archs}
 
 
 def run_cell(cfg: EvalConfig, cell: wiring.Cell, cell_dir: pathlib.Path, bar=None, mesh=None) -> dict:

@@ -116,12 +116,10 @@ def run(cfg: SweepConfig) -> dict:
     store = out / cfg.name
     grid = parse_values(cfg.param, cfg.values) if not cfg.bisect else []
     min_s = min([_execution(cfg, int(v)) for _, v in grid] if cfg.param == "delay" else [cfg.s])
-    # The cell and the swept delays are checked before the store exists: a bad value leaves nothing
+    # The cell and the swept delays and strides are checked before the store exists: a bad value leaves nothing
     # behind that would refuse the corrected rerun of the same --name.
-    cell = ev.load_checked_cell(cfg, cfg.task, cfg.arch, protocols(cfg, grid), min_s)
-    if cfg.param == "encoder_stride":
-        for _, v in grid:
-            ev.check_encoder_stride(cell, int(v))
+    strides = [int(v) for _, v in grid] if cfg.param == "encoder_stride" else [cfg.encoder_stride]
+    cell = ev.load_checked_cell(cfg, cfg.task, cfg.arch, protocols(cfg, grid), min_s, strides)
     store.mkdir(parents=True, exist_ok=True)
     ev._check_resume(store, cfg)
     runner = ev.Runner(cell)
