@@ -7,6 +7,10 @@ import dataclasses
 from models import condition_map
 
 ARCHS = ("joint", "stagewise", "world")
+# "step": one token per action and per state slot. "slot": one token per state slot holding the slot's state
+# and the `state_stride` actions that lead to it (fewer, wider tokens: 10 instead of 34 for H = 24, which is
+# what makes training on a 2-core CPU practical, and a state sits in the same token as its causes).
+TOKEN_LAYOUTS = ("step", "slot")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,6 +37,7 @@ class WAMConfig:
     action_depth: int = 3  # stage-wise action network depth (the state network uses `depth`)
     dtype: str = "float32"  # compute dtype ("bfloat16" for the precision benchmark); params stay float32
     condition_map: str = "identity"  # how the task condition is read (models.condition_map)
+    token_layout: str = "step"  # step | slot (TOKEN_LAYOUTS)
 
     def __post_init__(self):
         if self.arch not in ARCHS:
@@ -52,6 +57,8 @@ class WAMConfig:
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dtype must be 'float32' or 'bfloat16'; got {self.dtype!r}")
         condition_map.check(self.condition_map, self.d_z, self.d_c)
+        if self.token_layout not in TOKEN_LAYOUTS:
+            raise ValueError(f"token_layout must be one of {TOKEN_LAYOUTS}; got {self.token_layout!r}")
 
     @property
     def n_slots(self) -> int:

@@ -2,9 +2,17 @@
 
 A window at time t of an episode holds the history latents z_{t - j hs}
 (left-padded with z_0, as the rollout pads), the task condition, the future
-state slots z_{t + (i + 1) stride} and the expert's action labels a_t ..
-a_{t + H - 1}. All episodes stay on the device in normalised units and a batch
-is a gather inside the jitted training step: no host round trip per step.
+state slots z_{t + (i + 1) stride} and the chunk's actions a_t .. a_{t + H - 1}.
+
+With forked chunks (the self-consistent recipe of ``sim.data``), the window
+at fork f takes its history and condition from the episode's (noisy) main
+trajectory up to t = fork_every * f and its future states and actions from
+the fork launched there: one trajectory, the states the consequences of the
+chunk's own actions. Without forks, the future comes from the main trajectory
+and the actions are the expert's labels at its states.
+
+All episodes stay on the device in normalised units and a batch is a gather
+inside the jitted training step: no host round trip per step.
 """
 
 from __future__ import annotations
@@ -26,7 +34,18 @@ class Demos(NamedTuple):
     z: jax.Array  # [E, T + 1, d_z]
     a: jax.Array  # [E, T, d_a]
     c: jax.Array  # [E, T + 1, d_c] the condition the model sees at each step (models.condition_map)
-    index: jax.Array  # [N, 2] int32: (episode, start) of every usable window
+    index: jax.Array  # [N, 2] int32: (episode, start) of every usable window; with forks (episode, fork)
+    fork_z: jax.Array | None = None  # [E, F, H_f + 1, d_z] forked chunks' latents (fork_z[:, f, 0] = z_t)
+    fork_a: jax.Array | None = None  # [E, F, H_f, d_a] the actions executed in the forks
+    fork_every: int = 0  # control steps between forks (static)
+
+
+class Forked(NamedTuple):
+    """Self-consistent chunks in environment units, as ``sim.data`` records them (latents, not observations)."""
+
+    z: np.ndarray  # [E, F, H_f + 1, d_z]
+    a: np.ndarray  # [E, F, H_f, d_a]
+    every: int  # control steps between forks
 
 
 class Batch(NamedTuple):
@@ -58,30 +77,51 @@ def window_index(n_episodes: int, n_steps: int, horizon: int, disturb_time: np.n
 
 
 def to_demos(z: np.ndarray, a: np.ndarray, c: np.ndarray, norm: Normalizer, horizon: int,
-             disturb_time: np.ndarray | None = None, condition_map: str = "identity") -> Demos:
+             disturb_time: np.ndarray | None = None, condition_map: str = "identity",
+             forks: Forked | None = None) -> Demos:
     """Normalises raw latents z [E, T+1, d_z], labels a [E, T, d_a], conditions c [E, d_c].
 
     The condition of a window at time t is `condition_map` applied to c and
     z_t in environment units, exactly as the policy applies it to the
-    rollout's condition and current latent (models.policy).
+    rollout's condition and current latent (models.policy). With `forks`,
+    every fork is a window (kicks included: a fork's states are its own
+    consequences, so a kick inside it is seen by the states it explains) and
+    `disturb_time` is not used.
     """
     if z.ndim != 3 or a.ndim != 3 or c.ndim != 2 or z.shape[1] != a.shape[1] + 1 or len({len(z), len(a), len(c)}) != 1:
         raise ValueError(
             f"demonstrations must be z [E, T+1, d_z], a [E, T, d_a], c [E, d_c]; got {z.shape}, {a.shape}, {c.shape}"
         )
-    index = window_index(z.shape[0], z.shape[1] - 1, horizon, disturb_time)
+    if forks is None:
+        index = window_index(z.shape[0], z.shape[1] - 1, horizon, disturb_time)
+    else:
+        n_forks, fork_horizon = forks.a.shape[1:3]
+        if forks.z.shape[:3] != (len(z), n_forks, fork_horizon + 1) or fork_horizon < horizon:
+            raise ValueError(f"forks must be z [E, F, H_f + 1, d_z], a [E, F, H_f, d_a] with E = {len(z)} and "
+                             f"H_f >= the model horizon {horizon}; got {forks.z.shape}, {forks.a.shape}")
+        e, f = np.meshgrid(np.arange(len(z)), np.arange(n_forks), indexing="ij")
+        index = np.stack([e.ravel(), f.ravel()], axis=-1).astype(np.int32)
     z, c = jnp.asarray(z, jnp.float32), jnp.asarray(c, jnp.float32)
     c_t = cmap.apply(condition_map, jnp.broadcast_to(c[:, None], (*z.shape[:2], c.shape[-1])), z)
-    return Demos(norm.z(z), norm.a(jnp.asarray(a, jnp.float32)), norm.c(c_t), jnp.asarray(index))
+    demos = Demos(norm.z(z), norm.a(jnp.asarray(a, jnp.float32)), norm.c(c_t), jnp.asarray(index))
+    if forks is None:
+        return demos
+    return demos._replace(fork_z=norm.z(jnp.asarray(forks.z, jnp.float32)),
+                          fork_a=norm.a(jnp.asarray(forks.a, jnp.float32)), fork_every=int(forks.every))
 
 
 def window(demos: Demos, cfg: WAMConfig, e, t) -> Batch:
-    """The (unbatched) window of episode e at time t."""
-    hist_t = jnp.maximum(t - cfg.hist_stride * (cfg.n_hist - 1 - jnp.arange(cfg.n_hist)), 0)
-    slot_t = t + cfg.state_stride * (1 + jnp.arange(cfg.n_slots))
+    """The (unbatched) window of episode e at time t (with forks: at fork t, time fork_every * t)."""
+    offsets = cfg.state_stride * (1 + jnp.arange(cfg.n_slots))
     ze = demos.z[e]
-    a = jax.lax.dynamic_slice_in_dim(demos.a[e], t, cfg.horizon, axis=0) if cfg.d_a else demos.a[e, : cfg.horizon]
-    return Batch(history=ze[hist_t], task=demos.c[e, t], z=ze[slot_t], a=a)
+    if demos.fork_z is not None:
+        f, t = t, t * demos.fork_every
+        future, a = demos.fork_z[e, f, offsets], demos.fork_a[e, f, : cfg.horizon]
+    else:
+        future = ze[t + offsets]
+        a = jax.lax.dynamic_slice_in_dim(demos.a[e], t, cfg.horizon, axis=0) if cfg.d_a else demos.a[e, : cfg.horizon]
+    hist_t = jnp.maximum(t - cfg.hist_stride * (cfg.n_hist - 1 - jnp.arange(cfg.n_hist)), 0)
+    return Batch(history=ze[hist_t], task=demos.c[e, t], z=future, a=a)
 
 
 def sample(demos: Demos, cfg: WAMConfig, key: jax.Array, batch_size: int) -> Batch:
@@ -103,11 +143,12 @@ LATENTS_FORMAT = "fbfm-jax-latent-demos-v1"
 
 
 def save_latents(path, z: np.ndarray, label: np.ndarray, condition: np.ndarray, meta: dict,
-                 disturb_time: np.ndarray | None = None) -> None:
+                 disturb_time: np.ndarray | None = None, forks: Forked | None = None) -> None:
     """Demonstrations already encoded (z = task encoder of the observations), one .npz file.
 
     Training from this file needs neither the simulator nor its encoder, so it
     runs on machines without mujoco (and would take a learned encoder's latents).
+    With `forks` (the self-consistent recipe) the forked chunks travel with it.
     """
     import json
     import os
@@ -117,21 +158,24 @@ def save_latents(path, z: np.ndarray, label: np.ndarray, condition: np.ndarray, 
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npz")
     kick = np.full(len(z), -1, np.int32) if disturb_time is None else np.asarray(disturb_time, np.int32)
+    extra = {} if forks is None else {"fork_z": np.asarray(forks.z, np.float32),
+                                      "fork_a": np.asarray(forks.a, np.float32), "fork_every": int(forks.every)}
     np.savez_compressed(tmp, z=np.asarray(z, np.float32), label=np.asarray(label, np.float32),
                         condition=np.asarray(condition, np.float32), disturb_time=kick, format=LATENTS_FORMAT,
-                        meta=json.dumps(meta, default=str))
+                        meta=json.dumps(meta, default=str), **extra)
     os.replace(tmp, path)
 
 
 def load_latents(path) -> dict:
-    """Reads `save_latents` output: z, label, condition arrays and meta."""
+    """Reads `save_latents` output: z, label, condition arrays, meta and `forks` (a Forked, or None)."""
     import json
 
     with np.load(path, allow_pickle=False) as f:
         if str(f["format"]) != LATENTS_FORMAT:
             raise ValueError(f"{path} is not a latent-demonstration file ({LATENTS_FORMAT})")
+        forks = Forked(f["fork_z"], f["fork_a"], int(f["fork_every"])) if "fork_z" in f.files else None
         return {"z": f["z"], "label": f["label"], "condition": f["condition"], "disturb_time": f["disturb_time"],
-                "meta": json.loads(str(f["meta"]))}
+                "meta": json.loads(str(f["meta"])), "forks": forks}
 
 
 def export_latents(task: str, data_dir: str, out: str) -> dict:
@@ -145,9 +189,13 @@ def export_latents(task: str, data_dir: str, out: str) -> dict:
     demo = sim_data.load(data_dir)
     if demo["meta"].get("task") != task:
         raise ValueError(f"{data_dir} holds task {demo['meta'].get('task')!r}, not {task!r}")
-    z = np.asarray(jax.jit(env.encode)(demo["obs"]))
+    encode = jax.jit(env.encode)
+    z = np.asarray(encode(demo["obs"]))
+    forks = None
+    if "fork_obs" in demo:
+        forks = Forked(np.asarray(encode(demo["fork_obs"])), demo["fork_action"], demo["fork_every"])
     save_latents(out, z, demo["label"], demo["condition"], {"task": task, "source": str(data_dir), **demo["meta"]},
-                 disturb_time=demo["disturb_time"])
+                 disturb_time=demo["disturb_time"], forks=forks)
     return {"task": task, "episodes": int(z.shape[0]), "steps": int(z.shape[1] - 1), "out": out}
 
 
@@ -164,8 +212,12 @@ def truncate_latents(src: str, out: str, max_steps: int) -> dict:
     if not 1 <= max_steps <= steps:
         raise ValueError(f"max_steps must be in [1, {steps}] (the file's steps per episode), got {max_steps}")
     meta = {**lat["meta"], "truncated": {"from": src, "steps_kept": int(max_steps), "steps_before": int(steps)}}
+    forks = lat["forks"]
+    if forks is not None:  # the forks launched within the kept steps
+        kept = -(-max_steps // forks.every)
+        forks = Forked(forks.z[:, :kept], forks.a[:, :kept], forks.every)
     save_latents(out, lat["z"][:, : max_steps + 1], lat["label"][:, :max_steps], lat["condition"], meta,
-                 disturb_time=lat["disturb_time"])
+                 disturb_time=lat["disturb_time"], forks=forks)
     return {"episodes": int(len(lat["z"])), "steps": int(max_steps), "out": out}
 
 

@@ -60,6 +60,7 @@ class TrainConfig:
     horizon: int = 0  # 0: the architecture's default (24 actions; world model 120)
     width: int = 0  # 0: the scale's default
     depth: int = 0
+    token_layout: str = "slot"  # slot (one token per state slot and its actions) | step (models.config)
     condition_map: str = ""  # "" = the init checkpoint's (identity from scratch) | identity | goal_queue
     progress: bool = True
 
@@ -96,7 +97,7 @@ def model_config(cfg: TrainConfig, d_z: int, d_a: int, d_c: int) -> WAMConfig:
         size["depth"] = cfg.depth
     horizon = cfg.horizon or (120 if cfg.arch == "world" else 24)
     return WAMConfig(arch=cfg.arch, d_z=d_z, d_a=0 if cfg.arch == "world" else d_a, d_c=d_c, horizon=horizon,
-                     condition_map=cfg.condition_map or "identity", **size)
+                     condition_map=cfg.condition_map or "identity", token_layout=cfg.token_layout, **size)
 
 
 def optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
@@ -195,12 +196,13 @@ def make_step_fn(cfg: TrainConfig, mcfg: WAMConfig, graphdef, tx, demos: dataset
 
 
 def _load_demos(cfg: TrainConfig):
-    """Latents z [E, T+1, d_z], labels [E, T, d_a], conditions [E, d_c], kick times [E] and the data's meta.
+    """Latents z [E, T+1, d_z], labels [E, T, d_a], conditions [E, d_c], kick times [E], forks and the data's meta.
 
     `cfg.data` is a `sim.data` directory (encoded here with the task's encoder;
     generated on first use), a latent-demonstration `.npz` (no simulator
     needed), or several of either separated by commas, concatenated in order
-    (e.g. noisy and clean demonstrations of the same task).
+    (e.g. noisy and clean demonstrations of the same task). `forks` is a
+    `dataset.Forked` when every source holds self-consistent chunks, else None.
     """
     sources = [s for s in cfg.data.split(",") if s] if cfg.data else [""]
     if len(sources) == 1:
@@ -209,9 +211,19 @@ def _load_demos(cfg: TrainConfig):
     shapes = {(p[0].shape[1:], p[1].shape[1:], p[2].shape[1:]) for p in parts}
     if len(shapes) != 1:
         raise ValueError(f"data sources {sources} differ in episode length or sizes: {sorted(shapes)}")
+    forked = [p[4] is not None for p in parts]
+    if any(forked) and not all(forked):
+        raise ValueError(f"data sources {sources} mix self-consistent chunks (recipe 'chunks') with plain "
+                         f"trajectories (recipe 'trajectory'): {forked}; train on one recipe at a time")
     arrays = [np.concatenate([np.asarray(p[i]) for p in parts]) for i in range(4)]
-    return (*arrays, {"task": cfg.task, "sources": [{"source": s, "episodes": int(len(p[0])), "meta": p[4]}
-                                                    for s, p in zip(sources, parts, strict=True)]})
+    forks = None
+    if all(forked):
+        if len({(p[4].z.shape[1:], p[4].every) for p in parts}) != 1:
+            raise ValueError(f"data sources {sources} differ in their forks' count, horizon or spacing")
+        forks = dataset.Forked(np.concatenate([p[4].z for p in parts]), np.concatenate([p[4].a for p in parts]),
+                               parts[0][4].every)
+    return (*arrays, forks, {"task": cfg.task, "sources": [{"source": s, "episodes": int(len(p[0])), "meta": p[5]}
+                                                           for s, p in zip(sources, parts, strict=True)]})
 
 
 def _load_source(cfg: TrainConfig, source: str):
@@ -219,7 +231,7 @@ def _load_source(cfg: TrainConfig, source: str):
         lat = dataset.load_latents(source)
         if lat["meta"].get("task") != cfg.task:
             raise ValueError(f"{source} holds task {lat['meta'].get('task')!r}, not {cfg.task!r}")
-        return lat["z"], lat["label"], lat["condition"], lat["disturb_time"], lat["meta"]
+        return lat["z"], lat["label"], lat["condition"], lat["disturb_time"], lat["forks"], lat["meta"]
     from sim import data as sim_data
     from sim import registry
 
@@ -229,15 +241,21 @@ def _load_source(cfg: TrainConfig, source: str):
         sim_data.generate(sim_data.DataConfig(task=cfg.task, episodes=cfg.episodes, out=str(root), seed=cfg.seed),
                           progress=cfg.progress)
     demo = sim_data.load(str(root))
-    z = np.asarray(jax.jit(env.encode)(jnp.asarray(demo["obs"])))
-    return z, np.asarray(demo["label"]), np.asarray(demo["condition"]), np.asarray(demo["disturb_time"]), demo["meta"]
+    encode = jax.jit(env.encode)
+    z = np.asarray(encode(jnp.asarray(demo["obs"])))
+    forks = None
+    if "fork_obs" in demo:
+        forks = dataset.Forked(np.asarray(encode(jnp.asarray(demo["fork_obs"]))), demo["fork_action"],
+                               demo["fork_every"])
+    return (z, np.asarray(demo["label"]), np.asarray(demo["condition"]), np.asarray(demo["disturb_time"]), forks,
+            demo["meta"])
 
 
 def train(cfg: TrainConfig) -> dict:
     """Runs (or resumes) a training run; returns its record (also in out/train.json)."""
     out = pathlib.Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    z, a, c, kick, data_meta = _load_demos(cfg)
+    z, a, c, kick, forks, data_meta = _load_demos(cfg)
     train_idx, val_idx = dataset.split_episodes(len(z), cfg.val_fraction, cfg.seed)
     mcfg = model_config(cfg, z.shape[-1], a.shape[-1], c.shape[-1])
     start = None
@@ -252,11 +270,13 @@ def train(cfg: TrainConfig) -> dict:
     if start is not None:
         params, norm = start.params, start.normalizer
     else:
-        norm = fit(z[train_idx], a[train_idx], c[train_idx])
+        # With forks, the chunks' actions are the forks' (stale prefixes included), not the labels.
+        norm = fit(z[train_idx], a[train_idx] if forks is None else forks.a[train_idx], c[train_idx])
     kick = kick if cfg.exclude_kick_futures else np.full(len(z), -1)
 
     def demos_of(idx):
-        return dataset.to_demos(z[idx], a[idx], c[idx], norm, mcfg.horizon, kick[idx], mcfg.condition_map)
+        part = None if forks is None else dataset.Forked(forks.z[idx], forks.a[idx], forks.every)
+        return dataset.to_demos(z[idx], a[idx], c[idx], norm, mcfg.horizon, kick[idx], mcfg.condition_map, part)
 
     demos, val = demos_of(train_idx), demos_of(val_idx)
     tx = optimizer(cfg)
@@ -304,7 +324,9 @@ def train(cfg: TrainConfig) -> dict:
         "model_config": mcfg.to_dict(), "params": wam.param_count(nnx.merge(graphdef, state[1])),
         "episodes_train": int(len(train_idx)), "episodes_val": int(len(val_idx)),
         "data": {"source": str(cfg.data or f"data/{cfg.task}"), "episodes": int(len(z)),
-                 "steps_per_episode": int(z.shape[1] - 1), "meta": data_meta},
+                 "steps_per_episode": int(z.shape[1] - 1), "meta": data_meta,
+                 "windows": "self-consistent forks" if forks is not None else "main trajectory",
+                 "windows_train": int(demos.index.shape[0])},
         "final_train_loss": history[-1]["train_loss"] if history else None,
         "final_val_loss": history[-1]["val_loss"] if history else None,
         "wall_s_this_session": wall, "compile_and_first_call_s": (t_warm or t_start) - t_start,

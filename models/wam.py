@@ -14,6 +14,10 @@ steps apart; flow time conditions every block by adaLN-Zero.
   state-context-refresh).
 * `StateWorldModel`: the state flow alone, over a longer horizon.
 
+With `token_layout="slot"` the chunk part is one token per state slot i,
+holding z_i (or its context Phi_Z) and the `state_stride` actions that lead
+to it, a_{i s} .. a_{(i + 1) s - 1}: fewer, wider tokens for the same chunk.
+
 All models work in normalised coordinates and accept any leading batch shape.
 """
 
@@ -56,24 +60,45 @@ def _broadcast(tokens: list[jax.Array]) -> jax.Array:
     return jnp.concatenate([jnp.broadcast_to(t, lead + t.shape[-2:]) for t in tokens], axis=-2)
 
 
+def _patch(z, a, stride: int):
+    """z [..., n, d_z], a [..., n * stride, d_a] -> slot tokens' inputs [..., n, d_z + stride * d_a]."""
+    lead = jnp.broadcast_shapes(z.shape[:-2], a.shape[:-2])
+    a = a.reshape(*a.shape[:-2], z.shape[-2], stride * a.shape[-1])
+    return jnp.concatenate([jnp.broadcast_to(z, lead + z.shape[-2:]), jnp.broadcast_to(a, lead + a.shape[-2:])], -1)
+
+
+def _unpatch(y, d_z: int, d_a: int):
+    """The inverse of `_patch` on outputs: [..., n, d_z + stride d_a] -> ([..., n, d_z], [..., n stride, d_a])."""
+    return y[..., :d_z], y[..., d_z:].reshape(*y.shape[:-2], -1, d_a)
+
+
 class JointWAM(nnx.Module):
     """One velocity field over the joint chunk [Z; A] (DreamZero-like)."""
 
     def __init__(self, cfg: WAMConfig, *, rngs: nnx.Rngs):
         self.cfg = cfg
         self.prefix = _Prefix(cfg, rngs=rngs)
-        self.z_in = nnx.Linear(cfg.d_z, cfg.width, rngs=rngs)
-        self.a_in = nnx.Linear(cfg.d_a, cfg.width, rngs=rngs)
-        n = self.prefix.n_tokens + cfg.n_slots + cfg.horizon
+        if cfg.token_layout == "slot":
+            wide = cfg.d_z + cfg.state_stride * cfg.d_a
+            self.slot_in, self.slot_out = nnx.Linear(wide, cfg.width, rngs=rngs), _head(cfg.width, wide, rngs)
+            n = self.prefix.n_tokens + cfg.n_slots
+        else:
+            self.z_in = nnx.Linear(cfg.d_z, cfg.width, rngs=rngs)
+            self.a_in = nnx.Linear(cfg.d_a, cfg.width, rngs=rngs)
+            self.z_out = _head(cfg.width, cfg.d_z, rngs)
+            self.a_out = _head(cfg.width, cfg.d_a, rngs)
+            n = self.prefix.n_tokens + cfg.n_slots + cfg.horizon
         self.backbone = Backbone(cfg.width, cfg.depth, cfg.heads, cfg.mlp_ratio, n, rngs=rngs, dtype=_dtype(cfg))
-        self.z_out = _head(cfg.width, cfg.d_z, rngs)
-        self.a_out = _head(cfg.width, cfg.d_a, rngs)
 
     def __call__(self, z, a, tau, history, task):
         """z [..., n_slots, d_z], a [..., H, d_a], tau [...] -> (v_z, v_a)."""
-        p = self.prefix.n_tokens
+        p, cfg = self.prefix.n_tokens, self.cfg
+        if cfg.token_layout == "slot":
+            h = self.backbone(_broadcast(self.prefix(history, task) + [self.slot_in(_patch(z, a, cfg.state_stride))]),
+                              tau)
+            return _unpatch(self.slot_out(h[..., p:, :]), cfg.d_z, cfg.d_a)
         h = self.backbone(_broadcast(self.prefix(history, task) + [self.z_in(z), self.a_in(a)]), tau)
-        s = self.cfg.n_slots
+        s = cfg.n_slots
         return self.z_out(h[..., p : p + s, :]), self.a_out(h[..., p + s :, :])
 
 
@@ -100,18 +125,29 @@ class ActionFlow(nnx.Module):
     def __init__(self, cfg: WAMConfig, *, rngs: nnx.Rngs):
         self.cfg = cfg
         self.prefix = _Prefix(cfg, rngs=rngs)
-        self.ctx_in = nnx.Linear(cfg.d_z, cfg.width, rngs=rngs)  # Phi_Z: clean states -> context tokens
-        self.a_in = nnx.Linear(cfg.d_a, cfg.width, rngs=rngs)
-        n = self.prefix.n_tokens + cfg.n_slots + cfg.horizon
+        if cfg.token_layout == "slot":  # Phi_Z and the actions leading to each slot in one token
+            self.slot_in = nnx.Linear(cfg.d_z + cfg.state_stride * cfg.d_a, cfg.width, rngs=rngs)
+            self.a_out = _head(cfg.width, cfg.state_stride * cfg.d_a, rngs)
+            n = self.prefix.n_tokens + cfg.n_slots
+        else:
+            self.ctx_in = nnx.Linear(cfg.d_z, cfg.width, rngs=rngs)  # Phi_Z: clean states -> context tokens
+            self.a_in = nnx.Linear(cfg.d_a, cfg.width, rngs=rngs)
+            self.a_out = _head(cfg.width, cfg.d_a, rngs)
+            n = self.prefix.n_tokens + cfg.n_slots + cfg.horizon
         self.backbone = Backbone(cfg.width, cfg.action_depth, cfg.heads, cfg.mlp_ratio, n, rngs=rngs,
                                  dtype=_dtype(cfg))
-        self.a_out = _head(cfg.width, cfg.d_a, rngs)
 
     def __call__(self, a, tau, history, task, context):
         """a [..., H, d_a], context [..., n_slots, d_z] -> v_a."""
+        cfg = self.cfg
+        if cfg.token_layout == "slot":
+            h = self.backbone(_broadcast(self.prefix(history, task) +
+                                         [self.slot_in(_patch(context, a, cfg.state_stride))]), tau)
+            v = self.a_out(h[..., self.prefix.n_tokens :, :])
+            return v.reshape(*v.shape[:-2], cfg.horizon, cfg.d_a)
         tokens = self.prefix(history, task) + [self.ctx_in(context), self.a_in(a)]
         h = self.backbone(_broadcast(tokens), tau)
-        return self.a_out(h[..., self.prefix.n_tokens + self.cfg.n_slots :, :])
+        return self.a_out(h[..., self.prefix.n_tokens + cfg.n_slots :, :])
 
 
 class StageWiseWAM(nnx.Module):

@@ -6,11 +6,32 @@ while the clean action at the visited state is stored as the ``label``, so
 learned policies see (and are taught) recoveries. Disturbances are on by
 default with the task's default settings.
 
+Two recipes cut the training chunks (``DataConfig.recipe``):
+
+* ``"chunks"`` (default): self-consistent chunks. Every ``fork_every`` steps
+  the simulator is forked at the visited (noisy) state and run ``fork_horizon``
+  steps further, so a chunk's states are the consequences of the chunk's own
+  actions. The fork inherits the episode's disturbance schedule (a kick due
+  inside the fork fires there, at the task's rate), so the expert's reaction
+  to a kick and the states that reveal it sit in the same chunk: the coupling
+  that FBFM's state feedback needs the model to have learned (eq.
+  joint-generation-model). A fraction ``stale_fraction`` of the forks begins
+  with a committed prefix of d ~ U{1..stale_max} actions taken from the
+  previous fork's plan at the same env steps (what RTC commits, App. C) plus
+  Gaussian noise, then the expert's correction: the model sees what a stale
+  prefix implies. Noise injection stays in the history (the main trajectory).
+* ``"trajectory"``: windows of the noisy main trajectory, labelled with the
+  clean expert actions at its states (the states of a window are then not the
+  consequences of its labels); kept for the A/B.
+
 Layout of ``out/``:
     shard_00000.npz ...  obs [E, T+1, d_obs] float32 (obs[0] = reset, obs[t+1] after action[t]),
                          action [E, T, d_a] float32 (executed), label [E, T, d_a] float32,
                          condition [E, d_c] float32, success bool [E], disturb_time int32 [E],
-                         noise_std float32 [E], shard_index, key_data (the shard's PRNG key)
+                         noise_std float32 [E], shard_index, key_data (the shard's PRNG key);
+                         recipe "chunks" adds fork_obs [E, F, H+1, d_obs] (fork_obs[:, f, 0] =
+                         obs[:, fork_every * f]), fork_action [E, F, H, d_a] (executed in the fork),
+                         fork_prefix int32 [E, F] (stale prefix length, 0 for none)
     meta.json            task, task config, data config, per-shard counts and keys,
                          format version, total episodes, success rate
 
@@ -37,10 +58,12 @@ from tqdm import tqdm
 
 from sim import registry, validation
 from sim.env import MjxTask
-from sim.rollout import ActionNoise, rollout
+from sim.rollout import ActionNoise, Forks, rollout
 
 FORMAT_VERSION = 1
 ARRAY_KEYS = ("obs", "action", "label", "condition", "success", "disturb_time", "noise_std")
+FORK_KEYS = ("fork_obs", "fork_action", "fork_prefix")
+RECIPES = ("chunks", "trajectory")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,6 +80,12 @@ class DataConfig:
     noisy_fraction: float = 1.0  # fraction of episodes with noise (the rest are clean)
     disturb: bool = True  # False sets the task's disturb_prob to 0
     task_overrides: dict = dataclasses.field(default_factory=dict)
+    recipe: str = "chunks"  # chunks (self-consistent forks) | trajectory (the main trajectory's windows)
+    fork_every: int = 4  # control steps between forks (recipe "chunks")
+    fork_horizon: int = 24  # steps simulated per fork: at least the model's chunk length H
+    stale_fraction: float = 0.3  # forks that begin with a stale committed prefix
+    stale_max: int = 8  # longest stale prefix d (at most fork_horizon - fork_every)
+    stale_noise: float = 0.1  # std of the Gaussian perturbation added to the stale prefix
 
     def __post_init__(self):
         if self.task not in registry.ALL:
@@ -66,6 +95,17 @@ class DataConfig:
         validation.check_nonnegative("action_noise", self.action_noise)
         validation.check_range("noise_correlation", self.noise_correlation, 0.0, 0.999)
         validation.check_range("noisy_fraction", self.noisy_fraction, 0.0, 1.0)
+        if self.recipe not in RECIPES:
+            raise ValueError(f"recipe must be one of {RECIPES}; got {self.recipe!r}")
+        validation.check_int("fork_every", self.fork_every, 1)
+        validation.check_int("fork_horizon", self.fork_horizon, 1)
+        validation.check_range("stale_fraction", self.stale_fraction, 0.0, 1.0)
+        validation.check_int("stale_max", self.stale_max, 1)
+        if self.stale_max > self.fork_horizon - self.fork_every:
+            raise ValueError(f"stale_max must lie in [1, fork_horizon - fork_every] = "
+                             f"[1, {self.fork_horizon - self.fork_every}] (the previous fork's plan covers "
+                             f"that much of this one); got {self.stale_max}")
+        validation.check_nonnegative("stale_noise", self.stale_noise)
 
 
 def make_env(cfg: DataConfig) -> MjxTask:
@@ -115,20 +155,52 @@ def _identity(cfg: DataConfig, env: MjxTask) -> dict[str, Any]:
     )
 
 
+def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
+    """The self-consistent chunk forks of recipe "chunks" (see the module docstring).
+
+    The carry is the previous fork's executed actions [H, d_a] (its plan); the
+    record holds the fork's observations [H+1, d_obs], executed actions
+    [H, d_a] and stale prefix length [].
+    """
+    horizon, every = cfg.fork_horizon, cfg.fork_every
+
+    def run(state, plan, key):
+        stale_key, length_key, noise_key = jax.random.split(key, 3)
+        # The first fork has no earlier plan to be stale against.
+        stale = jax.random.bernoulli(stale_key, cfg.stale_fraction) & (state.info["step"] > 0)
+        prefix_length = jnp.where(stale, jax.random.randint(length_key, (), 1, cfg.stale_max + 1), 0)
+        # The earlier plan's actions at this fork's env steps: the previous fork began `every` steps ago.
+        earlier = jnp.roll(plan, -every, axis=0)
+        prefix = earlier + cfg.stale_noise * jax.random.normal(noise_key, plan.shape)
+
+        def step(current, k):
+            action = jnp.clip(jnp.where(k < prefix_length, prefix[k], expert(current)), -1.0, 1.0)
+            following = env.step(current, action)
+            return following, (following.obs, action)
+
+        _, (obs, actions) = jax.lax.scan(step, state, jnp.arange(horizon))
+        record = {"fork_obs": jnp.concatenate([state.obs[None], obs]), "fork_action": actions,
+                  "fork_prefix": prefix_length.astype(jnp.int32)}
+        return actions, record
+
+    return Forks(every=every, run=run, init=jnp.zeros((horizon, env.action_size), jnp.float32))
+
+
 def make_shard_fn(env: MjxTask, cfg: DataConfig):
     """Jitted ``shard key -> dict of [shard_size, ...] arrays``: scan over time, vmap over episodes.
 
     One compiled program per (task, config), reused for every shard.
     """
     expert = registry.get_expert(env)
+    forks = make_forks(env, expert, cfg) if cfg.recipe == "chunks" else None
 
     def episode(key):
         reset_key, noise_key, choose_key = jax.random.split(key, 3)
         state = env.reset(reset_key)
         noise_std = cfg.action_noise * jax.random.bernoulli(choose_key, cfg.noisy_fraction)
         noise = ActionNoise(std=noise_std, correlation=cfg.noise_correlation)
-        records = rollout(env, expert, state, noise_key, noise)
-        return {
+        records = rollout(env, expert, state, noise_key, noise, forks=forks)
+        return records.get("fork", {}) | {
             "obs": records["obs"],
             "action": records["action"],
             "label": records["label"],
@@ -167,7 +239,12 @@ def _write_json(path: pathlib.Path, content: dict) -> None:
     _write_atomic(path, lambda f: f.write(json.dumps(content, indent=2).encode()))
 
 
-def _shard_is_complete(path: pathlib.Path, index: int, episodes: int, env: MjxTask) -> bool:
+def _fork_count(cfg: DataConfig, env: MjxTask) -> int:
+    """Forks per episode: one every ``fork_every`` steps from t = 0 (``ceil(T / fork_every)``)."""
+    return -(-env.episode_length // cfg.fork_every)
+
+
+def _shard_is_complete(path: pathlib.Path, index: int, episodes: int, env: MjxTask, cfg: DataConfig) -> bool:
     """A shard counts as done if it loads and has every array with the expected shape."""
     if not path.exists():
         return False
@@ -182,6 +259,13 @@ def _shard_is_complete(path: pathlib.Path, index: int, episodes: int, env: MjxTa
                 "disturb_time": (episodes,),
                 "noise_std": (episodes,),
             }
+            if cfg.recipe == "chunks":
+                forks, horizon = _fork_count(cfg, env), cfg.fork_horizon
+                expected |= {
+                    "fork_obs": (episodes, forks, horizon + 1, env.observation_size),
+                    "fork_action": (episodes, forks, horizon, env.action_size),
+                    "fork_prefix": (episodes, forks),
+                }
             shapes_ok = all(shard[k].shape == shape for k, shape in expected.items())
             return shapes_ok and int(shard["shard_index"]) == index
     except Exception:  # noqa: BLE001 - any unreadable file is simply regenerated
@@ -225,7 +309,7 @@ def generate(cfg: DataConfig, progress: bool = True) -> dict[str, Any]:
     _write_json(out / "meta.json", {**identity, "complete": False})
     counts = shard_counts(cfg)
     todo = [
-        i for i, n in enumerate(counts) if not _shard_is_complete(shard_path(out, i), i, n, env)
+        i for i, n in enumerate(counts) if not _shard_is_complete(shard_path(out, i), i, n, env, cfg)
     ]
     started = time.time()
     if todo:
@@ -284,7 +368,9 @@ def load(out: str | os.PathLike) -> dict[str, Any]:
     Returns:
       dict with ``obs`` [N, T+1, d_obs], ``action`` [N, T, d_a], ``label``,
       ``condition`` [N, d_c], ``success`` [N], ``disturb_time`` [N],
-      ``noise_std`` [N] and ``meta`` (the parsed meta.json).
+      ``noise_std`` [N] and ``meta`` (the parsed meta.json); recipe "chunks"
+      adds ``fork_obs`` [N, F, H+1, d_obs], ``fork_action`` [N, F, H, d_a],
+      ``fork_prefix`` [N, F] and ``fork_every``.
     """
     out = pathlib.Path(out)
     meta_path = out / "meta.json"
@@ -293,12 +379,16 @@ def load(out: str | os.PathLike) -> dict[str, Any]:
     meta = json.loads(meta_path.read_text())
     if not meta.get("complete"):
         raise ValueError(f"dataset in {out} is incomplete; rerun generate with the same config")
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ARRAY_KEYS}
+    chunks = meta["data_config"].get("recipe", "trajectory") == "chunks"
+    keys = ARRAY_KEYS + (FORK_KEYS if chunks else ())
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     for shard in meta["shards"]:
         with np.load(shard_path(out, shard["index"])) as arrays:
-            for k in ARRAY_KEYS:
+            for k in keys:
                 parts[k].append(arrays[k])
     loaded: dict[str, Any] = {k: np.concatenate(v, axis=0) for k, v in parts.items()}
+    if chunks:
+        loaded["fork_every"] = int(meta["data_config"]["fork_every"])
     loaded["meta"] = meta
     return loaded
 
@@ -315,6 +405,7 @@ def main() -> None:
     parser.add_argument("--shard-size", type=int, default=256)
     parser.add_argument("--action-noise", type=float, default=DataConfig.action_noise)
     parser.add_argument("--no-disturb", action="store_true")
+    parser.add_argument("--recipe", choices=RECIPES, default=DataConfig.recipe)
     args = parser.parse_args()
     cfg = DataConfig(
         task=args.task,
@@ -324,6 +415,7 @@ def main() -> None:
         shard_size=args.shard_size,
         action_noise=args.action_noise,
         disturb=not args.no_disturb,
+        recipe=args.recipe,
     )
     print(json.dumps(generate(cfg), indent=2))
 

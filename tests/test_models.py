@@ -226,7 +226,8 @@ def test_several_data_sources_concatenate_in_order(tmp_path):
     p1, p2, p3 = tmp_path / "noisy.npz", tmp_path / "clean.npz", tmp_path / "short.npz"
     dataset.save_latents(p1, z1, a1, c1, {"task": "push"}, disturb_time=np.array([4, -1, 7]))
     dataset.save_latents(p2, z2, a2, c2, {"task": "push"})
-    z, a, c, kick, meta = train._load_demos(train.TrainConfig(data=f"{p1},{p2}", progress=False))
+    z, a, c, kick, forks, meta = train._load_demos(train.TrainConfig(data=f"{p1},{p2}", progress=False))
+    assert forks is None  # plain trajectories: windows of the main trajectory
     np.testing.assert_array_equal(z, np.concatenate([z1, z2]))
     np.testing.assert_array_equal(a, np.concatenate([a1, a2]))
     np.testing.assert_array_equal(c, np.concatenate([c1, c2]))
@@ -386,3 +387,77 @@ def test_default_attention_is_the_backends_fastest_layout(monkeypatch, arch="sta
     # and the two backends' programs do differ (the layouts round differently), so the check can fail
     assert any(not jnp.array_equal(p, q) for p, q in zip(jax.tree.leaves(outputs["auto", "cpu"]),
                                                        jax.tree.leaves(outputs["auto", "gpu"]), strict=True))
+
+
+def _forked(n_ep: int, n_forks: int, horizon: int, every: int, seed: int):
+    rng = np.random.default_rng(seed)
+    return dataset.Forked(rng.normal(size=(n_ep, n_forks, horizon + 1, 4)).astype(np.float32),
+                          rng.uniform(-1, 1, size=(n_ep, n_forks, horizon, 2)).astype(np.float32), every)
+
+
+def test_forked_windows_take_the_future_from_the_fork_and_the_history_from_the_episode():
+    z, a, c = _synthetic(n_ep=3, steps=40, seed=5)
+    forks = _forked(3, 10, 24, 4, seed=6)
+    cfg = WAMConfig(arch="joint", d_z=4, d_a=2, d_c=2, horizon=24, width=32, depth=1, heads=2)
+    norm = normalize.fit(z, forks.a, c)
+    demos = dataset.to_demos(z, a, c, norm, cfg.horizon, np.array([5, -1, 30]), forks=forks)
+    # Every fork is a window, kicks included (a fork's states are its own consequences).
+    assert demos.index.shape == (30, 2)
+    for e, f in ((0, 0), (1, 3), (2, 9)):
+        w = dataset.window(demos, cfg, e, f)
+        t = 4 * f
+        hist_t = np.maximum(t - 4 * np.array([2, 1, 0]), 0)
+        np.testing.assert_allclose(w.history, norm.z(z[e, hist_t]), atol=1e-6)
+        np.testing.assert_allclose(w.z, norm.z(forks.z[e, f, [4, 8, 12, 16, 20, 24]]), atol=1e-6)
+        np.testing.assert_allclose(w.a, norm.a(forks.a[e, f]), atol=1e-6)
+        np.testing.assert_allclose(w.task, norm.c(c[e]), atol=1e-6)
+    with pytest.raises(ValueError, match="H_f >= the model horizon 24"):
+        dataset.to_demos(z, a, c, norm, 24, forks=_forked(3, 10, 16, 4, seed=7))
+
+
+def test_forks_travel_with_latent_files_and_truncate_with_them(tmp_path):
+    z, a, c = _synthetic(n_ep=2, steps=40, seed=8)
+    forks = _forked(2, 10, 24, 4, seed=9)
+    src, out = tmp_path / "f.npz", tmp_path / "short.npz"
+    dataset.save_latents(src, z, a, c, {"task": "push"}, forks=forks)
+    back = dataset.load_latents(src)["forks"]
+    np.testing.assert_array_equal(back.z, forks.z)
+    np.testing.assert_array_equal(back.a, forks.a)
+    assert back.every == 4
+    dataset.truncate_latents(str(src), str(out), 13)  # forks at t = 0, 4, 8, 12 start within 13 steps
+    short = dataset.load_latents(out)["forks"]
+    np.testing.assert_array_equal(short.z, forks.z[:, :4])
+    plain = tmp_path / "plain.npz"
+    dataset.save_latents(plain, z, a, c, {"task": "push"})
+    with pytest.raises(ValueError, match="mix self-consistent chunks"):
+        train._load_demos(train.TrainConfig(data=f"{src},{plain}", progress=False))
+
+
+@pytest.mark.parametrize("arch", ["joint", "stagewise"])
+def test_slot_tokens_hold_a_slot_and_the_actions_that_lead_to_it(arch):
+    """With token_layout='slot', a state slot and its stride actions share one token: the field of a chunk
+    whose slot i and actions [i s, (i + 1) s) are permuted together to slot j is the permuted field (learned
+    positions aside, which the test zeroes), and the chunk has n_prefix + n_slots tokens."""
+    cfg = WAMConfig(arch=arch, d_z=8, d_a=2, d_c=2, horizon=8, state_stride=4, width=32, depth=1, heads=2,
+                    action_depth=1, token_layout="slot")
+    model = wam.build(cfg, seed=0)
+    backbone = wam.backbones(model)[-1]
+    assert backbone.pos[...].shape[-2] == 3 + 1 + 2  # history, task, two slot tokens
+    rng = np.random.default_rng(0)
+    z, a = rng.normal(size=(2, 8)).astype(np.float32), rng.normal(size=(8, 2)).astype(np.float32)
+    hist, task, tau = rng.normal(size=(3, 8)).astype(np.float32), rng.normal(size=(2,)).astype(np.float32), 0.3
+    for b in wam.backbones(model):
+        b.pos[...] = jnp.zeros_like(b.pos[...])
+    heads = [m for m in ("slot_out", "a_out") if hasattr(model if arch == "joint" else model.action, m)]
+    for name in heads:
+        head = getattr(model if arch == "joint" else model.action, name)
+        head.kernel[...] = jnp.asarray(rng.normal(size=head.kernel[...].shape) * 0.1, jnp.float32)
+    swap_z, swap_a = z[::-1], np.concatenate([a[4:], a[:4]])
+    if arch == "joint":
+        v_z, v_a = model(z, a, tau, hist, task)
+        w_z, w_a = model(swap_z, swap_a, tau, hist, task)
+        np.testing.assert_allclose(w_z, np.asarray(v_z)[::-1], atol=1e-5)
+    else:
+        v_a, w_a = model.action(a, tau, hist, task, z), model.action(swap_a, tau, hist, task, swap_z)
+    np.testing.assert_allclose(w_a, np.concatenate([np.asarray(v_a)[4:], np.asarray(v_a)[:4]]), atol=1e-5)
+    assert v_a.shape == (8, 2)

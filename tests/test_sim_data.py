@@ -124,3 +124,49 @@ def test_agent_free_task_records_empty_actions(tmp_path):
     assert loaded["obs"].shape == (3, 31, 8) and loaded["condition"].shape == (3, 0)
     assert summary["generated_shards"] == 1
     assert registry.load("ball_collision").action_size == 0
+
+
+@pytest.mark.slow
+def test_forked_chunks_are_one_trajectory_and_leave_the_main_one_unchanged(push_dataset, tmp_path):
+    """Recipe "chunks": each fork starts at the visited state, its states are the simulator's consequences of
+    its own recorded actions (re-simulated here from reset, kicks included), a fork without a stale prefix
+    executes the clean expert, and the main trajectory is bitwise the "trajectory" recipe's."""
+    import jax
+    import jax.numpy as jnp
+
+    cfg, _ = push_dataset
+    assert cfg.recipe == "chunks"
+    loaded = data.load(cfg.out)
+    plain_cfg = data.DataConfig(task="push", episodes=10, out=str(tmp_path), shard_size=4, seed=3,
+                                task_overrides=SHORT, recipe="trajectory")
+    data.generate(plain_cfg, progress=False)
+    plain = data.load(tmp_path)
+    assert "fork_obs" not in plain
+    for key in data.ARRAY_KEYS:
+        np.testing.assert_array_equal(loaded[key], plain[key])
+    every, horizon = cfg.fork_every, cfg.fork_horizon
+    assert loaded["fork_obs"].shape == (10, 10, horizon + 1, 8) and loaded["fork_action"].shape == (10, 10, horizon, 2)
+    np.testing.assert_array_equal(loaded["fork_obs"][:, :, 0], loaded["obs"][:, :-1:every])
+    prefix = loaded["fork_prefix"]
+    assert np.all(prefix[:, 0] == 0) and np.all((prefix >= 0) & (prefix <= cfg.stale_max))
+    assert 0.1 < np.mean(prefix[:, 1:] > 0) < 0.5  # stale_fraction 0.3 of 90 forks
+    clean = prefix == 0
+    np.testing.assert_allclose(loaded["fork_action"][:, :, 0][clean],
+                               np.clip(loaded["label"][:, ::every], -1, 1)[clean], atol=1e-6)
+    # Re-simulate episode 0 of shard 0 from its reset: the executed actions up to t, then fork f's actions.
+    env = data.make_env(cfg)
+    key = jax.random.split(data.shard_key(cfg.seed, 0), cfg.shard_size)[0]
+    state = env.reset(jax.random.split(key, 3)[0])
+
+    def run(state, actions):
+        return jax.lax.scan(lambda s, a: (env.step(s, a), env.step(s, a).obs), state, actions)
+
+    kicked = int(loaded["disturb_time"][0])
+    for f in (0, 3, 9) if kicked < 0 else (max(0, kicked // every - 1), kicked // every):
+        at_t, _ = run(state, jnp.asarray(loaded["action"][0, : every * f]))
+        _, fork_obs = run(at_t, jnp.asarray(loaded["fork_action"][0, f]))
+        np.testing.assert_allclose(fork_obs, loaded["fork_obs"][0, f, 1:], atol=1e-5)
+    with pytest.raises(ValueError, match=r"stale_max must lie in \[1, fork_horizon - fork_every\] = \[1, 20\]"):
+        data.DataConfig(task="push", episodes=1, out=cfg.out, stale_max=21)
+    with pytest.raises(ValueError, match="recipe must be one of"):
+        data.DataConfig(task="push", episodes=1, out=cfg.out, recipe="windows")

@@ -1,0 +1,141 @@
+"""Retrain the shipped agent checkpoints on self-consistent chunks: data, latents, one training process per model.
+
+    python -m benchmarks.retrain --out runs/retrain --tasks push ball_stop --archs joint stagewise
+
+For each task it generates demonstrations with `sim.data`'s "chunks" recipe
+(forks of the noisy rollout, stale-prefix forks; `--recipe trajectory` gives
+the old windows for the A/B), encodes them into a latent file, then trains
+every (task, arch) as its own process, concurrently (one GPU, or the CPU's
+cores), each a `models.train` run with the same schedule wherever it runs.
+Every stage resumes: complete datasets, latent files and finished runs are
+kept. `OUT/retrain.json` records the commands, data sizes and wall times;
+`--install` copies the checkpoints into checkpoints/ and their records into
+checkpoints/manifest.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+import time
+
+from benchmarks.common import ROOT
+
+TRAIN_FLAGS = ("steps", "batch_size", "lr", "warmup", "width", "depth", "token_layout", "time_budget_s", "seed")
+
+
+def make_data(task: str, out: pathlib.Path, episodes: int, seed: int, recipe: str, shard_size: int) -> dict:
+    """The task's demonstrations (resumed if present) and their latent file; returns a record."""
+    from models import dataset
+    from sim import data as sim_data
+
+    root = out / "data" / f"{task}_{recipe}"
+    t0 = time.time()
+    summary = sim_data.generate(sim_data.DataConfig(task=task, episodes=episodes, out=str(root), seed=seed,
+                                                    recipe=recipe, shard_size=shard_size), progress=False)
+    latents = out / f"{task}_{recipe}.latents.npz"
+    if not latents.is_file():
+        dataset.export_latents(task, str(root), str(latents))
+    return {"task": task, "recipe": recipe, "episodes": episodes, "seed": seed, "data": str(root),
+            "latents": str(latents), "latents_bytes": latents.stat().st_size, "data_s": time.time() - t0,
+            "expert_success": summary["success_rate"],
+            "command": f"fbfm data --task {task} --episodes {episodes} --seed {seed} --recipe {recipe} --out {root}"}
+
+
+def train_command(task: str, arch: str, latents: str, run: pathlib.Path, args) -> list[str]:
+    """One `models.train` process (the same run as `fbfm train` with these flags)."""
+    flags = {name: getattr(args, name) for name in TRAIN_FLAGS}
+    code = ("import sys, json; from models import train; "
+            "cfg = train.TrainConfig(**json.loads(sys.argv[1])); train.train(cfg)")
+    cfg = dict(task=task, arch=arch, data=latents, out=str(run), steps_per_call=args.steps_per_call,
+               val_every=args.val_every, progress=False, **flags)
+    if args.init:  # warm start: the checkpoint's own normalisation and config are kept (models.train)
+        cfg["init"] = str(pathlib.Path(args.init) / f"{task}_{arch}.ckpt")
+    return [sys.executable, "-c", code, json.dumps(cfg)]
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="runs/retrain")
+    p.add_argument("--tasks", nargs="+", default=["push", "ball_stop"])
+    p.add_argument("--archs", nargs="+", default=["joint", "stagewise"], choices=["joint", "stagewise"])
+    p.add_argument("--episodes", type=int, default=2000)
+    p.add_argument("--recipe", default="chunks", choices=["chunks", "trajectory"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--shard-size", type=int, default=256, help="episodes simulated per compiled call")
+    p.add_argument("--steps", type=int, default=10000)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--warmup", type=int, default=500)
+    p.add_argument("--width", type=int, default=0)
+    p.add_argument("--depth", type=int, default=0)
+    p.add_argument("--token-layout", default="slot", choices=["slot", "step"])
+    p.add_argument("--time-budget-s", type=float, default=0.0)
+    p.add_argument("--init", default="", help="warm start from DIR/<task>_<arch>.ckpt (same architecture)")
+    p.add_argument("--steps-per-call", type=int, default=100)
+    p.add_argument("--val-every", type=int, default=1000)
+    p.add_argument("--install", action="store_true", help="copy the checkpoints into checkpoints/ and the manifest")
+    args = p.parse_args(argv)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    import jax
+
+    record = {"command": "python -m benchmarks.retrain " + " ".join(argv if argv is not None else sys.argv[1:]),
+              "device": jax.devices()[0].device_kind, "jax": jax.__version__, "data": [], "runs": []}
+    for task in args.tasks:
+        record["data"].append(make_data(task, out, args.episodes, args.seed, args.recipe, args.shard_size))
+        print(json.dumps(record["data"][-1]), flush=True)
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
+    procs = []
+    for task, made in zip(args.tasks, record["data"], strict=True):
+        for arch in args.archs:
+            run = out / f"{task}_{arch}"
+            run.mkdir(parents=True, exist_ok=True)
+            if (run / "model.ckpt").is_file():
+                continue
+            log = open(run / "log.txt", "w")  # noqa: SIM115 - closed after the process ends
+            procs.append((task, arch, run, log, time.time(),
+                          subprocess.Popen(train_command(task, arch, made["latents"], run, args), cwd=ROOT,
+                                           stdout=log, stderr=subprocess.STDOUT, env=env)))
+    for task, arch, _run, log, t0, proc in procs:
+        rc = proc.wait()
+        log.close()
+        print(f"{task}/{arch}: exit {rc} after {time.time() - t0:.0f} s", flush=True)
+    for task in args.tasks:
+        for arch in args.archs:
+            run = out / f"{task}_{arch}"
+            if not (run / "train.json").is_file():
+                raise SystemExit(f"training {task}/{arch} failed: see {run / 'log.txt'}")
+            train = json.loads((run / "train.json").read_text())
+            record["runs"].append({k: train[k] for k in ("task", "arch", "steps", "params", "final_train_loss",
+                                                         "final_val_loss", "wall_s_this_session", "steps_per_s",
+                                                         "device", "jax")} | {"run": str(run)})
+    (out / "retrain.json").write_text(json.dumps(record, indent=2))
+    if args.install:
+        install(out, args.tasks, args.archs)
+
+
+def install(out: pathlib.Path, tasks, archs) -> None:
+    """Copies each run's checkpoint to checkpoints/<task>_<arch>.ckpt and its record into the manifest."""
+    manifest_path = ROOT / "checkpoints" / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    for task in tasks:
+        for arch in archs:
+            run = out / f"{task}_{arch}"
+            name = f"{task}_{arch}.ckpt"
+            shutil.copyfile(run / "model.ckpt", ROOT / "checkpoints" / (name + ".tmp"))
+            os.replace(ROOT / "checkpoints" / (name + ".tmp"), ROOT / "checkpoints" / name)
+            train = json.loads((run / "train.json").read_text())
+            manifest["checkpoints"][name] = train
+    tmp = manifest_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, manifest_path)
+
+
+if __name__ == "__main__":
+    main()

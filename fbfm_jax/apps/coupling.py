@@ -1,0 +1,323 @@
+"""`fbfm coupling`: does a checkpoint's fresh actions read the states and the prefix inside their own chunk?
+
+FBFM corrects a chunk through the model's endpoint Jacobian (eq.
+fbfm-guided-field): a state residual on the observed slots moves the fresh
+actions only as far as d A_hat^1[fresh] / d Z[observed] lets it. A model whose
+fresh actions ignore their chunk's states cannot be helped by state feedback,
+whatever the gain. Two cheap screens, run before any closed-loop success:
+
+* (a) Endpoint-Jacobian block norms. Along the native flow of a launch, at
+  flow times tau, the spectral norm of the blocks of d X_hat^1 / d X^tau:
+  fresh actions (indices d .. d + s - 1) <- observed state slots (those
+  realized within the delay, (i + 1) stride <= d), fresh <- committed prefix
+  (indices 0 .. d - 1), and prefix <- prefix for scale. For a stage-wise model
+  the action flow's endpoint is differentiated with respect to its state
+  context C^Z and its own prefix.
+* (b) The delay-free-oracle distance. Over launch states of delayed, disturbed
+  rollouts (the expert with the demonstrations' action noise drives the
+  episode, as in `sim.data`), a launch at t0 commits the model's own previous
+  plan (sampled at t0 - s, aligned as RTC commits it, App. C) for d steps,
+  which the simulator executes; NONE, RTC and FBFM then generate the chunk
+  from t0 with the same noise, FBFM guided by the latents that those d steps
+  realise. Each method's fresh actions, which execute from t0 + d, are
+  compared (RMS, environment units) with the synchronous replan from the true
+  state at t0 + d, the oracle a delay-free policy would execute. The same
+  replan from a second noise draw gives the seed spread, the floor.
+
+All in model coordinates except (b)'s distances, which are in action units.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fbfm_jax import clock, feedback, masks, rollout, samplers, solvers
+from fbfm_jax.apps import provenance, reporting, wiring
+from fbfm_jax.masks import JointChunk
+
+METHODS = ("none", "rtc", "fbfm")
+_MODES = {"none": masks.Mode.NONE, "rtc": masks.Mode.RTC, "fbfm": masks.Mode.FBFM}
+
+
+@dataclasses.dataclass(frozen=True)
+class CouplingConfig:
+    """Flags of `fbfm coupling`."""
+
+    tasks: tuple[str, ...] = ("push", "ball_stop")  # tasks with an agent
+    archs: tuple[str, ...] = ("joint", "stagewise")  # joint | stagewise
+    episodes: int = 32  # rollouts per cell; each gives one launch per chunk length H
+    delay: int = 8  # committed actions executed while the chunk is generated (d)
+    execution: int = 0  # execution horizon s (0: s = delay)
+    kp: float = 1.0  # FBFM's proportional state gain (> 0)
+    beta: float = 10.0  # guidance clamp (> 0)
+    num_steps: int = 10  # solver steps (stage-wise: state flow)
+    action_steps: int = 10  # stage-wise action-flow steps
+    action_noise: float = 0.1  # std of the driving expert's AR(1) action noise (sim.data's default)
+    seed: int = 0
+    name: str = "coupling"  # output: OUT/NAME/coupling.json and coupling.png
+    out: str = "results"
+    checkpoints: str = str(wiring.DEFAULT_CHECKPOINTS)
+
+    def __post_init__(self):
+        from sim import registry
+
+        bad = [t for t in self.tasks if t not in registry.AGENT_TASKS]
+        if bad or not self.tasks:
+            raise ValueError(f"tasks must be a non-empty subset of {registry.AGENT_TASKS}; got {self.tasks}")
+        if not self.archs or any(a not in ("joint", "stagewise") for a in self.archs):
+            raise ValueError(f"archs must be a non-empty subset of ('joint', 'stagewise'); got {self.archs}")
+        for name in ("episodes", "delay", "num_steps", "action_steps"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
+        if self.execution < 0:
+            raise ValueError(f"execution must be 0 (s = delay) or >= delay; got {self.execution}")
+        for name in ("kp", "beta"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be finite and > 0; got {getattr(self, name)}")
+        if not (np.isfinite(self.action_noise) and self.action_noise >= 0):
+            raise ValueError(f"action_noise must be finite and >= 0; got {self.action_noise}")
+
+    @property
+    def s(self) -> int:
+        return self.execution or self.delay
+
+
+def _history(zbuf, t, mc):
+    """The n_hist latents ending at z_t, hist_stride apart, left-padded with z_0 (as the rollout pads)."""
+    idx = jnp.maximum(t - mc.hist_stride * (mc.n_hist - 1 - jnp.arange(mc.n_hist)), 0)
+    return zbuf[idx]
+
+
+class _Model:
+    """One checkpoint's samplers in a fixed protocol (d, s, solver steps)."""
+
+    def __init__(self, cfg: CouplingConfig, ckpt):
+        from models.policy import policy as make_policy
+
+        self.cfg, self.mc, self.norm = cfg, ckpt.config, ckpt.normalizer
+        self.pol = make_policy(ckpt.graphdef, ckpt.params, ckpt.normalizer)
+        d, h = cfg.delay, self.mc.horizon
+        self.offsets = clock.slot_offsets(self.mc.n_slots, self.mc.state_stride)
+        self.weight = masks.action_weights(d, cfg.s, h, "zeros")
+        if self.mc.arch == "joint":
+            self.schedule = samplers.make_schedule(solvers.flow_times(cfg.num_steps),
+                                                   clock.lockstep_clock(cfg.num_steps, d))
+        else:
+            rz, ra = samplers.split_clock(clock.lockstep_clock(cfg.num_steps + cfg.action_steps, d), cfg.num_steps)
+            self.schedule = (samplers.make_schedule(solvers.flow_times(cfg.num_steps), rz),
+                             samplers.make_schedule(solvers.flow_times(cfg.action_steps), ra))
+
+    def noise(self, key):
+        kz, ka = jax.random.split(key)
+        return (jax.random.normal(kz, (self.mc.n_slots, self.mc.d_z)),
+                jax.random.normal(ka, (self.mc.horizon, self.mc.d_a)))
+
+    def sample(self, method: str, cond, noise, target, launch, future):
+        """The chunk of `method` from `noise`: committed `target` [H, d_a], realised `future` [d, d_z]."""
+        gp = samplers.guidance_params(mode=_MODES[method], kp=self.cfg.kp, beta=self.cfg.beta)
+        mc = self.mc
+        cons = samplers.Constraints(target, self.weight, feedback.feedback_init(launch, mc.n_slots, mc.d_z,
+                                                                                mc.horizon), self.offsets)
+        world = dict(world=samplers.replay_world(), world_state=(future, jnp.zeros((), jnp.int32)),
+                     overlap_actions=target)
+        if mc.arch == "joint":
+            field = lambda x, t: self.pol.field(x, t, cond)  # noqa: E731
+            return samplers.sample_joint(field, JointChunk(*noise), cons, gp, self.schedule, **world)
+        return samplers.sample_stagewise(
+            lambda z, t: self.pol.state_field(z, t, cond), lambda a, t, ctx: self.pol.action_field(a, t, cond, ctx),
+            noise[0], noise[1], cons, gp, *self.schedule, **world)
+
+    def native(self, cond, key):
+        """A synchronous (unconstrained) chunk."""
+        mc = self.mc
+        zeros = jnp.zeros((mc.horizon, mc.d_a))
+        return self.sample("none", cond, self.noise(key), zeros, jnp.zeros(mc.d_z),
+                           jnp.zeros((self.cfg.delay, mc.d_z))).x
+
+    def jacobian_norms(self, cond, x1: JointChunk, context, noise, taus) -> dict:
+        """Spectral norms of the endpoint-Jacobian blocks along the straight path noise -> x1, per tau."""
+        mc, d, s = self.mc, self.cfg.delay, self.cfg.s
+        observed = np.flatnonzero(np.asarray(self.offsets) <= d)
+        fresh = slice(d, d + s)
+
+        def blocks(tau):
+            tau = jnp.asarray(tau, jnp.float32)
+            if mc.arch == "joint":
+                x = JointChunk((1 - tau) * noise[0] + tau * x1.z, (1 - tau) * noise[1] + tau * x1.a)
+
+                def endpoint(z, a):
+                    v = self.pol.field(JointChunk(z, a), tau, cond)
+                    return a + (1 - tau) * v.a  # the action part of X_hat^1 (eq. fbfm-endpoint)
+
+                j_z, j_a = jax.jacrev(endpoint, argnums=(0, 1))(x.z, x.a)
+            else:
+                a = (1 - tau) * noise[1] + tau * x1.a
+
+                def endpoint(ctx, a):
+                    return a + (1 - tau) * self.pol.action_field(a, tau, cond, ctx)
+
+                j_z, j_a = jax.jacrev(endpoint, argnums=(0, 1))(context, a)
+            # j_z [H, d_a, n_slots, d_z], j_a [H, d_a, H, d_a] -> matrices of rows (fresh) x columns.
+            rows = lambda j: j[fresh].reshape(s * mc.d_a, -1)  # noqa: E731
+            top = lambda m: jnp.linalg.svd(m, compute_uv=False)[0]  # noqa: E731
+            slots = rows(j_z[:, :, observed]) if observed.size else jnp.zeros((s * mc.d_a, 1))
+            prefix_rows = j_a[:d, :, :d].reshape(d * mc.d_a, d * mc.d_a)
+            return {"fresh_from_observed_slots": top(slots), "fresh_from_prefix": top(rows(j_a[:, :, :d])),
+                    "prefix_from_prefix": top(prefix_rows)}
+
+        return jax.vmap(blocks)(jnp.asarray(taus))
+
+
+def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
+    """Both screens for one (task, arch) checkpoint; per-launch means and their spread."""
+    from models import checkpoint
+    from sim import registry
+
+    ckpt = checkpoint.load(wiring.checkpoint_path(cfg.checkpoints, task, arch), task=task, arch=arch)
+    env = registry.load(task)
+    expert = registry.get_expert(env)
+    model = _Model(cfg, ckpt)
+    mc, d, s = ckpt.config, cfg.delay, cfg.s
+    if not (1 <= d <= mc.horizon // 2 and d <= s <= mc.horizon - d):
+        raise ValueError(f"delay must lie in [1, {mc.horizon // 2}] and execution in [delay, H - delay] for the "
+                         f"{mc.horizon}-action chunks of {task}/{arch}; got delay {d}, s {s}")
+    first, gap = max(s, mc.hist_stride * (mc.n_hist - 1)), mc.horizon
+    launches = (env.episode_length - d - s - first) // gap + 1
+    if launches < 1:
+        raise ValueError(f"episodes of {env.episode_length} steps are too short for one launch of d + s = {d + s}")
+    taus = np.round(np.arange(0.0, 1.0, 0.1), 2)
+    latent = lambda obs: ckpt.normalizer.z(env.encode(obs))  # noqa: E731
+    rho = 0.8  # the demonstrations' AR(1) noise correlation (sim.data)
+
+    def drive(carry, key):
+        state, noise, zbuf, t = carry
+        noise = rho * noise + np.sqrt(1 - rho**2) * cfg.action_noise * jax.random.normal(key, noise.shape)
+        state = env.step(state, jnp.clip(expert(state) + noise, -1.0, 1.0))
+        return (state, noise, zbuf.at[t + 1].set(latent(state.obs)), t + 1), None
+
+    def launch(state, zbuf, t0, key):
+        k_prev, k_noise, k_o1, k_o2 = jax.random.split(key, 4)
+        task_c = env.condition(state)
+        prev = model.native(rollout.Condition(_history(zbuf, t0 - s, mc), task_c), k_prev)
+        # RTC's aligned target: the previous chunk's actions from s on (App. C); its first d are committed.
+        target = jnp.concatenate([prev.a[s:], jnp.zeros((s, mc.d_a))])
+        executed = jnp.clip(ckpt.normalizer.a_inv(target[:d]), -1.0, 1.0)
+
+        def commit(current, action):
+            following = env.step(current, action)
+            return following, latent(following.obs)
+
+        _, realised = jax.lax.scan(commit, state, executed)  # [d, d_z]: what FBFM observes during the delay
+        cond = rollout.Condition(_history(zbuf, t0, mc), task_c)
+        noise = model.noise(k_noise)
+        out = {m: model.sample(m, cond, noise, target, zbuf[t0], realised) for m in METHODS}
+        true_buf = jax.lax.dynamic_update_slice_in_dim(zbuf, realised, t0 + 1, axis=0)
+        cond_d = rollout.Condition(_history(true_buf, t0 + d, mc), task_c)
+        oracle, oracle2 = model.native(cond_d, k_o1), model.native(cond_d, k_o2)
+        act = lambda a: ckpt.normalizer.a_inv(a)  # noqa: E731
+        rms = lambda a, b: jnp.sqrt(jnp.mean(jnp.square(act(a) - act(b))))  # noqa: E731
+        fresh = {m: r.x.a[d : d + s] for m, r in out.items()}
+        fbfm_fresh = act(fresh["fbfm"])
+        context = None if arch == "joint" else out["none"].context
+        return {
+            "distance": {m: rms(fresh[m], oracle.a[:s]) for m in METHODS},
+            "spread": rms(oracle2.a[:s], oracle.a[:s]),
+            "fbfm_max_abs_action": jnp.max(jnp.abs(fbfm_fresh)),
+            "fbfm_out_of_range": jnp.mean(jnp.abs(fbfm_fresh) > 1.0),
+            "jacobian": model.jacobian_norms(cond, out["none"].x, context, noise, taus),
+        }
+
+    def episode(key):
+        reset_key, drive_key, launch_key = jax.random.split(key, 3)
+        state = env.reset(reset_key)
+        zbuf = jnp.zeros((env.episode_length + 1, mc.d_z)).at[0].set(latent(state.obs))
+        carry = (state, jnp.zeros(env.action_size), zbuf, jnp.zeros((), jnp.int32))
+        carry, _ = jax.lax.scan(drive, carry, jax.random.split(jax.random.fold_in(drive_key, 0), first))
+
+        def segment(carry, k):
+            state, _, zbuf, t = carry
+            record = launch(state, zbuf, t, jax.random.fold_in(launch_key, k))
+            carry, _ = jax.lax.scan(drive, carry, jax.random.split(jax.random.fold_in(drive_key, k + 1), gap))
+            return carry, record
+
+        return jax.lax.scan(segment, carry, jnp.arange(launches))[1]
+
+    t0 = time.time()
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.episodes)
+    out = jax.device_get(jax.jit(jax.vmap(episode))(keys))
+    flat = jax.tree.map(lambda x: np.asarray(x).reshape(-1, *np.shape(x)[2:]), out)
+    n = flat["spread"].shape[0]
+    mean_se = lambda x: (float(np.mean(x)), float(np.std(x, ddof=1) / np.sqrt(len(x))))  # noqa: E731
+    dist = {m: mean_se(flat["distance"][m]) for m in METHODS}
+    jac = {k: np.mean(v, axis=0) for k, v in flat["jacobian"].items()}
+    at_half = int(np.argmin(np.abs(taus - 0.5)))
+    return {
+        "task": task, "arch": arch, "checkpoint": str(wiring.checkpoint_path(cfg.checkpoints, task, arch)),
+        "launches": int(n), "delay": d, "execution": s, "kp": cfg.kp,
+        "oracle_distance": {m: dist[m][0] for m in METHODS},
+        "oracle_distance_se": {m: dist[m][1] for m in METHODS},
+        "oracle_seed_spread": mean_se(flat["spread"])[0],
+        "fbfm_over_rtc": dist["fbfm"][0] / dist["rtc"][0] if dist["rtc"][0] > 0 else float("inf"),
+        "fbfm_max_abs_action": float(np.max(flat["fbfm_max_abs_action"])),
+        "fbfm_out_of_range_fraction": float(np.mean(flat["fbfm_out_of_range"])),
+        "jacobian": {"tau": taus.tolist(), **{k: v.tolist() for k, v in jac.items()}},
+        "fresh_from_observed_slots_at_tau_0.5": float(jac["fresh_from_observed_slots"][at_half]),
+        "fresh_from_prefix_at_tau_0.5": float(jac["fresh_from_prefix"][at_half]),
+        "wall_s": time.time() - t0,
+    }
+
+
+def run(cfg: CouplingConfig) -> dict:
+    """Every cell of the config; writes OUT/NAME/coupling.json and the Jacobian plot beside it."""
+    out = pathlib.Path(cfg.out) / cfg.name
+    cells = []
+    for task in cfg.tasks:
+        for arch in cfg.archs:
+            print(f"coupling {task}/{arch} ...", flush=True)
+            cells.append(analyse_cell(cfg, task, arch))
+    record = {"config": dataclasses.asdict(cfg), "provenance": provenance.record(), "cells": cells}
+    out.mkdir(parents=True, exist_ok=True)
+    reporting.write_json(out / "coupling.json", record)
+    plot(out / "coupling.png", record)
+    return record
+
+
+def plot(path, record) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    for cell in record["cells"]:
+        j = cell["jacobian"]
+        label = f"{cell['task']}/{cell['arch']}"
+        line = ax.plot(j["tau"], j["fresh_from_observed_slots"], marker=".", label=f"{label}: <- observed slots")
+        ax.plot(j["tau"], j["fresh_from_prefix"], ls="--", color=line[0].get_color(), label=f"{label}: <- prefix")
+    ax.set_xlabel("flow time tau")
+    ax.set_ylabel("spectral norm of d A_hat[fresh] / d (.)")
+    ax.set_yscale("log")
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(cfg: CouplingConfig) -> int:
+    record = run(cfg)
+    print(f"{'cell':24s} {'none':>7s} {'rtc':>7s} {'fbfm':>7s} {'spread':>7s} {'J slots':>8s} {'J prefix':>8s}")
+    for c in record["cells"]:
+        o = c["oracle_distance"]
+        print(f"{c['task'] + '/' + c['arch']:24s} {o['none']:7.3f} {o['rtc']:7.3f} {o['fbfm']:7.3f} "
+              f"{c['oracle_seed_spread']:7.3f} {c['fresh_from_observed_slots_at_tau_0.5']:8.3f} "
+              f"{c['fresh_from_prefix_at_tau_0.5']:8.3f}")
+    print("oracle distance: RMS of each method's fresh actions from the delay-free replan (action units); "
+          "spread: the replan's own seed-to-seed RMS; J: endpoint-Jacobian spectral norms at tau = 0.5")
+    print(f"wrote {pathlib.Path(cfg.out) / cfg.name / 'coupling.json'} and coupling.png")
+    return 0
