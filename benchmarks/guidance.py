@@ -31,6 +31,7 @@ from flax import nnx
 from benchmarks.common import compile_timed, default_model, peak_memory, saver, timeit, write
 from fbfm_jax import clock, feedback, guidance, masks, rollout, samplers, solvers
 from fbfm_jax.masks import JointChunk
+from fbfm_jax.world import replay_world
 from models import wam
 from models.policy import KERNELS, use_kernels
 
@@ -225,7 +226,7 @@ def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: 
         cons = samplers.Constraints(jnp.zeros((cfg.horizon, cfg.d_a)), masks.action_weights(8, 8, cfg.horizon), fb0,
                                     offsets)
         gp = samplers.guidance_params(mode=masks.Mode.FBFM)
-        common = dict(world=samplers.replay_world(), world_state=(stream, jnp.zeros((), jnp.int32)),
+        common = dict(world=replay_world(), world_state=(stream, jnp.zeros((), jnp.int32)),
                       overlap_actions=cons.action_target) if with_world else {}
         native = solvers.native_schedule(K, math.ceil(K / native_every))
         common["reuse"] = native_every > 1

@@ -5,96 +5,51 @@ world-action model in the states it observes while it generates the next
 chunk. Models and environments enter as plain callables and pytrees; this
 package imports neither flax nor mujoco (the `fbfm_jax.apps` command line is
 the one place that wires the `models` and `sim` packages in).
+
+The top level holds what a notebook calls: the guided field and its weight
+(eq. fbfm-guided-field, App. B), the mask constructors, a solver, the
+samplers and the closed-loop `evaluate`, and two statistics. Everything else
+lives in its module: `fbfm_jax.clock` (release clocks), `fbfm_jax.feedback`
+(the versioned feedback state), `fbfm_jax.world` (the environment inside the
+solver scan), `fbfm_jax.precondition`, `fbfm_jax.history`, and the rest of
+each module named here.
 """
 
-from fbfm_jax import clock, feedback, guidance, history, masks, precondition, rollout, samplers, solvers, stats
-from fbfm_jax.clock import (
-    CLOCKS,
-    block_clock,
-    custom_clock,
-    lockstep_clock,
-    slot_offsets,
-    slot_release_steps,
-    uniform_clock,
+from fbfm_jax import (
+    clock,
+    feedback,
+    guidance,
+    history,
+    masks,
+    precondition,
+    rollout,
+    samplers,
+    solvers,
+    stats,
+    validation,
+    world,
 )
-from fbfm_jax.feedback import FeedbackState, feedback_init, install, observe, slot_weights
-from fbfm_jax.guidance import (
-    GuidanceAux,
-    constant_weight,
-    guidance_weight,
-    guide_from_linearization,
-    guided_velocity,
-    guided_velocity_sigma,
-    linearize_endpoint,
-    masked_residual,
-)
-from fbfm_jax.masks import (
-    MODES,
-    PREFIX_SCHEDULES,
-    JointChunk,
-    Mode,
-    action_weights,
-    joint_weights,
-    mode_gates,
-    prefix_weights,
-    schedule_code,
-    state_weights,
-)
-from fbfm_jax.precondition import P_Z_RULES, p_z_balance, preconditioner
-from fbfm_jax.rollout import (
-    Condition,
-    EnvFns,
-    EpisodeResult,
-    JointPolicy,
-    RolloutParams,
-    RolloutSpec,
-    StagewisePolicy,
-    evaluate,
-    rollout_params,
-)
-from fbfm_jax.samplers import (
-    Constraints,
-    GuidanceParams,
-    SampleResult,
-    Schedule,
-    StepDiagnostics,
-    World,
-    guidance_params,
-    make_schedule,
-    refreshed_context,
-    replay_world,
-    sample_joint,
-    sample_stagewise,
-    sample_states,
-    sample_unguided,
-    split_clock,
-)
-from fbfm_jax.solvers import AdamsBashforth2, Euler, flow_times, make_solver, native_schedule
-from fbfm_jax.stats import mcnemar_exact, paired_summary, rate_summary, wilson_interval
+from fbfm_jax.guidance import guidance_weight, guided_velocity
+from fbfm_jax.masks import JointChunk, Mode, action_weights, joint_weights, prefix_weights, state_weights
+from fbfm_jax.rollout import RolloutSpec, evaluate, rollout_params
+from fbfm_jax.samplers import Constraints, guidance_params, make_schedule, sample_joint, sample_stagewise
+from fbfm_jax.solvers import Euler, flow_times
+from fbfm_jax.stats import paired_summary, wilson_interval
 
 __version__ = "0.1.0"
 
 __all__ = [
-    # modules
+    # modules: the rest of the API
     "clock", "feedback", "guidance", "history", "masks", "precondition", "rollout", "samplers", "solvers",
-    "stats",
-    # guided field (eq. fbfm-guided-field)
-    "guided_velocity", "guided_velocity_sigma", "guidance_weight", "constant_weight", "linearize_endpoint",
-    "guide_from_linearization", "masked_residual", "GuidanceAux",
-    # masks and preconditioner
-    "Mode", "MODES", "PREFIX_SCHEDULES", "JointChunk", "prefix_weights", "action_weights", "state_weights",
-    "joint_weights", "mode_gates", "schedule_code", "P_Z_RULES", "p_z_balance", "preconditioner",
-    # feedback and clock
-    "FeedbackState", "feedback_init", "install", "observe", "slot_weights", "CLOCKS", "lockstep_clock",
-    "uniform_clock", "block_clock", "custom_clock", "slot_offsets", "slot_release_steps",
-    # solvers and samplers
-    "Euler", "AdamsBashforth2", "make_solver", "flow_times", "native_schedule", "Schedule", "make_schedule",
-    "Constraints", "GuidanceParams", "guidance_params", "World", "replay_world", "StepDiagnostics",
-    "SampleResult", "sample_joint", "sample_stagewise", "sample_states", "sample_unguided", "split_clock",
-    "refreshed_context",
-    # closed loop
-    "Condition", "EnvFns", "JointPolicy", "StagewisePolicy", "RolloutSpec", "RolloutParams", "rollout_params",
-    "EpisodeResult", "evaluate",
+    "stats", "validation", "world",
+    # the guided field and its weight lam(tau) (eq. fbfm-guided-field, App. B)
+    "guided_velocity", "guidance_weight",
+    # the joint chunk, modes and masks (eq. joint-feedback-target)
+    "JointChunk", "Mode", "prefix_weights", "action_weights", "state_weights", "joint_weights",
+    # solver and samplers (Sections 3.3, 3.4)
+    "Euler", "flow_times", "Constraints", "guidance_params", "make_schedule", "sample_joint", "sample_stagewise",
+    # the closed loop (Section 4.2)
+    "RolloutSpec", "rollout_params", "evaluate",
     # statistics
-    "wilson_interval", "mcnemar_exact", "rate_summary", "paired_summary",
+    "wilson_interval", "paired_summary",
 ]

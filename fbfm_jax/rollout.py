@@ -30,6 +30,7 @@ from fbfm_jax import clock as clocks
 from fbfm_jax import feedback as fb
 from fbfm_jax import history as hs
 from fbfm_jax import masks, samplers, solvers, validation
+from fbfm_jax import world as wd
 from fbfm_jax.masks import JointChunk
 
 __all__ = [
@@ -198,7 +199,7 @@ class EpisodeResult(NamedTuple):
     promotion_mismatches: jax.Array  # [] int32
 
 
-def _world(env: EnvFns, decode: Callable) -> samplers.World:
+def _world(env: EnvFns, decode: Callable) -> wd.World:
     """Steps the environment with a model action and logs it; state = (env_state, log)."""
 
     def step(state, a_model):
@@ -213,7 +214,7 @@ def _world(env: EnvFns, decode: Callable) -> samplers.World:
         )
         return (env_state, log), z
 
-    return samplers.World(step=step)
+    return wd.World(step=step)
 
 
 class _Carry(NamedTuple):
@@ -275,7 +276,7 @@ def _sample_bid(policy, spec: RolloutSpec, gparams, cond, constraints, delay, ke
     w = constraints.action_weight[:, None]
     loss = jax.vmap(lambda a: jnp.sum(w * jnp.square(a - constraints.action_target)))(cands.x.a)
     best = jax.tree.map(lambda c: c[jnp.argmin(loss)], (cands.x, cands.diagnostics))
-    ex = samplers.ExecState(world_state, constraints.feedback, jnp.zeros((), jnp.int32))
+    ex = wd.ExecState(world_state, constraints.feedback, jnp.zeros((), jnp.int32))
     return samplers.SampleResult(x=best[0], exec=ex, diagnostics=best[1], context=None)
 
 
@@ -286,7 +287,7 @@ def _committed(chunk_a: jax.Array, execution) -> jax.Array:
     return jnp.where((idx < horizon)[:, None], chunk_a[jnp.minimum(idx, horizon - 1)], 0.0)
 
 
-def _hand_off(world: samplers.World, ex: samplers.ExecState, hist: hs.History, y_a, chunk_a, offsets, window: int,
+def _hand_off(world: wd.World, ex: wd.ExecState, hist: hs.History, y_a, chunk_a, offsets, window: int,
               delay, s, t0):
     """The rest of a wave after its solve, in one loop over transitions `ex.done .. max(delay, s) - 1`.
 
@@ -308,7 +309,7 @@ def _hand_off(world: samplers.World, ex: samplers.ExecState, hist: hs.History, y
         e, zs, ts = carry
         j = e.done
         i, overlap = jnp.minimum(j, last), j < delay
-        nxt, z = samplers.transition(world, e, jnp.where(overlap, y_a[i], chunk_a[i]), offsets, window)
+        nxt, z = wd.transition(world, e, jnp.where(overlap, y_a[i], chunk_a[i]), offsets, window)
         # only the committed overlap is feedback; the new chunk's own actions go straight to the history
         feedback = jax.tree.map(lambda new, old: jnp.where(overlap, new, old), nxt.feedback, e.feedback)
         return nxt._replace(feedback=feedback), zs.at[i].set(z), ts.at[i].set(nxt.world[1].t)

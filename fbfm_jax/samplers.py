@@ -6,10 +6,10 @@ action and state masks (App. C), so one compiled sampler runs all three and
 
 The environment can run inside the scan (the pseudo-asynchronous clock,
 Section 4.2): before evaluation k the committed overlap actions are executed
-until `released[k]` transitions have happened; each transition's encoded
-latent enters the rolling feedback stream and installs the slots it realizes.
-A precomputed latent sequence (prediction-only use) enters the same way
-through `replay_world`.
+until `released[k]` transitions have happened (`fbfm_jax.world`); each
+transition's encoded latent enters the rolling feedback stream and installs
+the slots it realizes. A precomputed latent sequence (prediction-only use)
+enters the same way through `fbfm_jax.world.replay_world`.
 
 Samplers work on one sample; `vmap` them over a batch. Static arguments
 (number of steps, solver, window) are Python values; everything else is traced.
@@ -28,6 +28,7 @@ from fbfm_jax import feedback as fb
 from fbfm_jax import guidance, masks, validation
 from fbfm_jax.masks import JointChunk
 from fbfm_jax.solvers import Euler
+from fbfm_jax.world import ExecState, Run, World
 
 __all__ = [
     "GuidanceParams",
@@ -35,8 +36,6 @@ __all__ = [
     "Schedule",
     "make_schedule",
     "Constraints",
-    "World",
-    "replay_world",
     "StepDiagnostics",
     "SampleResult",
     "sample_joint",
@@ -44,8 +43,6 @@ __all__ = [
     "sample_unguided",
     "split_clock",
     "sample_states",
-    "execute",
-    "ExecState",
     "refreshed_context",
 ]
 
@@ -111,23 +108,6 @@ class Constraints:
     offsets: jax.Array  # [n_slots] int32: transitions realizing each slot
 
 
-class World(NamedTuple):
-    """The environment as a sampler sees it: `step(state, action) -> (state, latent)`."""
-
-    step: Callable[[PyTree, jax.Array], tuple[PyTree, jax.Array]]
-
-
-def replay_world() -> World:
-    """A world that replays precomputed latents: its state is `(latents [D, d], index)`."""
-
-    def step(state, action):
-        del action
-        latents, j = state
-        return (latents, j + 1), latents[jnp.minimum(j, latents.shape[0] - 1)]
-
-    return World(step=step)
-
-
 class StepDiagnostics(NamedTuple):
     """Per-evaluation records, stacked by the scan (App. C, "Diagnostics")."""
 
@@ -143,14 +123,6 @@ class StepDiagnostics(NamedTuple):
     released: jax.Array  # [] int32: transitions executed before the evaluation
     refreshed: jax.Array  # [] bool: native velocity and Jacobian freshly evaluated
     rejected: jax.Array  # [] bool: non-finite guided update replaced by the native one
-
-
-class ExecState(NamedTuple):
-    """Environment side of the scan carry."""
-
-    world: PyTree  # the world's own state
-    feedback: fb.FeedbackState  # feedback received so far in this wave
-    done: jax.Array  # [] int32: transitions executed
 
 
 class SampleResult(NamedTuple):
@@ -178,31 +150,6 @@ class _Carry(NamedTuple):
     exec: ExecState
 
 
-def transition(world: World, ex: ExecState, action, offsets, window: int) -> tuple[ExecState, jax.Array]:
-    """One environment step from `ex` with `action`, its latent observed as feedback; also returns the latent."""
-    state, latent = world.step(ex.world, action)
-    return ExecState(state, fb.observe(ex.feedback, latent, offsets, window), ex.done + 1), latent
-
-
-def execute(world: World | None, ex: ExecState, actions, offsets, window: int, upto) -> ExecState:
-    """Executes committed actions until `upto` transitions have happened, observing each.
-
-    Args:
-      world: the environment (None: nothing happens).
-      ex: world state, feedback and the count of transitions done.
-      actions: [H, d_a] committed actions in the world's units.
-      offsets: [n_slots] slot realization counts; window: slot window (static).
-      upto: target count of transitions (traced).
-    """
-    if world is None:
-        return ex
-
-    def body(e: ExecState) -> ExecState:
-        return transition(world, e, actions[jnp.minimum(e.done, actions.shape[0] - 1)], offsets, window)[0]
-
-    return jax.lax.while_loop(lambda e: e.done < upto, body, ex)
-
-
 def _norm(tree) -> jax.Array:
     if tree is None:
         return jnp.zeros((), jnp.float32)
@@ -221,7 +168,7 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(l)) for l in jax.tree.leaves(tree)]))
 
 
-def _guided_scan(stage: _Stage, solver, x0, schedule: Schedule, beta, reuse: bool, run: _Run, ex0: ExecState):
+def _guided_scan(stage: _Stage, solver, x0, schedule: Schedule, beta, reuse: bool, run: Run, ex0: ExecState):
     """Runs one flow: release transitions, snapshot, (re)linearize, guide, reject, update."""
     treedef_box: list = []
 
@@ -294,22 +241,10 @@ def _diagnostics(stage, aux, tau, target, weight, snap, done, refreshed, rejecte
     )
 
 
-class _Run(NamedTuple):
-    """The execution side bound for one solve (static callables, traced arrays)."""
-
-    world: World | None
-    actions: jax.Array | None  # [H, d_a] committed overlap actions, in the world's units
-    offsets: jax.Array  # [n_slots] int32
-    window: int  # static
-
-    def release(self, ex: ExecState, upto) -> ExecState:
-        return execute(self.world, ex, self.actions, self.offsets, self.window, upto)
-
-
-def _start(constraints: Constraints, world, world_state, overlap_actions, window) -> tuple[_Run, ExecState]:
+def _start(constraints: Constraints, world, world_state, overlap_actions, window) -> tuple[Run, ExecState]:
     if world is not None and overlap_actions is None:
         raise ValueError("overlap_actions ([H, d_a] committed actions to execute) is required with a world")
-    run = _Run(world, overlap_actions, constraints.offsets, window)
+    run = Run(world, overlap_actions, constraints.offsets, window)
     return run, ExecState(world_state, constraints.feedback, jnp.zeros((), jnp.int32))
 
 
@@ -472,7 +407,7 @@ def sample_states(
 ) -> SampleResult:
     """State-only FBFM (a world model, no actions): the state flow with dynamic feedback.
 
-    With `replay_world()` and a precomputed latent sequence this is the
+    With `fbfm_jax.world.replay_world()` and a precomputed latent sequence this is the
     prediction-only use: measurements are released by `schedule.released` and
     constrain the slots they realize (Section 5.4, App. F). FBFM mode enables the
     state mask; NONE and RTC leave the prediction open loop.
@@ -488,7 +423,7 @@ def sample_states(
     validation.check_same_shape("offsets", offsets.shape, z0.shape[:1], "[n_slots]")
     stage = _state_stage(state_field, params, masks.mode_gates(params.mode).state)
     # No actions: the world ignores the (empty) action it is handed.
-    run = _Run(world, jnp.zeros((1, 0), z0.dtype), offsets, window)
+    run = Run(world, jnp.zeros((1, 0), z0.dtype), offsets, window)
     ex0 = ExecState(world_state, feedback, jnp.zeros((), jnp.int32))
     z, ex, diags = _guided_scan(stage, solver, z0, schedule, params.beta, reuse, run, ex0)
     ex = run.release(ex, schedule.released[-1])

@@ -58,7 +58,7 @@ plt.legend()
 # %%
 plt.figure()
 H = 24
-for name in fj.PREFIX_SCHEDULES:
+for name in fj.masks.PREFIX_SCHEDULES:
     plt.step(range(H), fj.prefix_weights(8, 16, H, name), where="mid", label=name)
 plt.xlabel("chunk position")
 plt.ylabel("W^A")
@@ -72,7 +72,7 @@ plt.legend()
 
 # %%
 K, delay, n_slots = 10, 8, 6
-release = fj.slot_release_steps(fj.lockstep_clock(K, delay), fj.slot_offsets(n_slots, 4))
+release = fj.clock.slot_release_steps(fj.clock.lockstep_clock(K, delay), fj.clock.slot_offsets(n_slots, 4))
 plt.figure()
 mask = np.stack([np.asarray(fj.state_weights(release, k)) for k in range(K)])
 plt.imshow(mask.T, aspect="auto", cmap="Greens", origin="lower")
@@ -113,7 +113,7 @@ from models.policy import policy  # noqa: E402
 ck = checkpoint.load(checkpoint_path(wiring.DEFAULT_CHECKPOINTS, "push", "joint"))
 pol = policy(ck.graphdef, ck.params, ck.normalizer)
 cfg = ck.config
-cond = fj.Condition(history=jnp.zeros((cfg.n_hist, cfg.d_z)), task=jnp.zeros(cfg.d_c))
+cond = fj.rollout.Condition(history=jnp.zeros((cfg.n_hist, cfg.d_z)), task=jnp.zeros(cfg.d_c))
 x = fj.JointChunk(jax.random.normal(jax.random.PRNGKey(0), (cfg.n_slots, cfg.d_z)),
                   jax.random.normal(jax.random.PRNGKey(1), (cfg.horizon, cfg.d_a)))
 target = fj.JointChunk(jnp.ones((cfg.n_slots, cfg.d_z)) * 0.3, jnp.zeros((cfg.horizon, cfg.d_a)))

@@ -92,17 +92,18 @@ observed = jnp.asarray(np.repeat(true[:2], 2)[:, None])  # latents of transition
 constraints = fj.Constraints(
     action_target=committed,
     action_weight=fj.action_weights(delay, delay, horizon, "zeros"),
-    feedback=fj.feedback_init(jnp.zeros(1), n_slots, 1, horizon),
-    offsets=fj.slot_offsets(n_slots, 2),
+    feedback=fj.feedback.feedback_init(jnp.zeros(1), n_slots, 1, horizon),
+    offsets=fj.clock.slot_offsets(n_slots, 2),
 )
-schedule = fj.make_schedule(fj.flow_times(K), fj.lockstep_clock(K, delay))
+schedule = fj.make_schedule(fj.flow_times(K), fj.clock.lockstep_clock(K, delay))
 x0 = fj.JointChunk(jax.random.normal(key, (n_slots, 1)), jax.random.normal(jax.random.fold_in(key, 2), (horizon, 1)))
 
 
 @jax.jit
 def chunk(mode):
     res = fj.sample_joint(field, x0, constraints, fj.guidance_params(mode=mode), schedule,
-                          world=fj.replay_world(), world_state=(observed, jnp.int32(0)), overlap_actions=committed)
+                          world=fj.world.replay_world(), world_state=(observed, jnp.int32(0)),
+                          overlap_actions=committed)
     return res.x, res.diagnostics
 
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fbfm_jax import clock, feedback, guidance, masks, samplers, solvers
+from fbfm_jax import clock, feedback, guidance, masks, samplers, solvers, world
 from fbfm_jax.masks import JointChunk
 from tests.helpers import count_traces, joint_field, mlp_field, tree_equal
 
@@ -39,7 +39,7 @@ def _run(field, x0, committed, latents, mode, delay=8, kp=1.0, beta=10.0, reuse=
     sched = samplers.make_schedule(solvers.flow_times(K), clock.lockstep_clock(K, delay), native)
     params = samplers.guidance_params(mode=mode, kp=kp, beta=beta)
     return samplers.sample_joint(
-        field, x0, cons, params, sched, world=samplers.replay_world(), world_state=(latents, 0),
+        field, x0, cons, params, sched, world=world.replay_world(), world_state=(latents, 0),
         overlap_actions=committed, reuse=reuse, solver=solver or solvers.Euler(),
     )
 
@@ -154,7 +154,7 @@ def test_changing_traced_values_does_not_recompile(problem):
 
     @jax.jit
     def run(params, cons, sched):
-        return samplers.sample_joint(field, x0, cons, params, sched, world=samplers.replay_world(),
+        return samplers.sample_joint(field, x0, cons, params, sched, world=world.replay_world(),
                                      world_state=(latents, 0), overlap_actions=committed).x
 
     settings = [
@@ -243,7 +243,7 @@ def test_stagewise_feedback_after_state_flow_refreshes_only_the_action_context(p
     def run(mode):
         return samplers.sample_stagewise(
             state_field, action_field, x0.z, x0.a, _constraints(committed), samplers.guidance_params(mode=mode),
-            sz, sa, world=samplers.replay_world(), world_state=(latents, 0), overlap_actions=committed)
+            sz, sa, world=world.replay_world(), world_state=(latents, 0), overlap_actions=committed)
 
     rtc, fbfm = run(masks.Mode.RTC), run(masks.Mode.FBFM)
     # The state flow was not restarted: identical state endpoints.
@@ -265,7 +265,7 @@ def test_release_all_false_leaves_the_last_transitions_to_the_caller(problem):
     delay, kz, ka = 8, 4, 6
     released = clock.uniform_clock(K, delay)  # [0, 0, 1, ..., 7, 8]: the 8th arrives after the last evaluation
     rz, ra = samplers.split_clock(released, kz)
-    common = dict(world=samplers.replay_world(), world_state=(latents, 0), overlap_actions=committed)
+    common = dict(world=world.replay_world(), world_state=(latents, 0), overlap_actions=committed)
     params = samplers.guidance_params(mode=masks.Mode.FBFM)
     runs = {
         "joint": lambda release_all: samplers.sample_joint(
@@ -281,7 +281,7 @@ def test_release_all_false_leaves_the_last_transitions_to_the_caller(problem):
         assert int(full.exec.done) == delay and int(part.exec.done) == int(released[-2]) == delay - 1, name
         assert int(part.exec.feedback.n_stream) == delay - 1 and bool(full.exec.feedback.observed[1]), name
         assert not bool(part.exec.feedback.observed[1]), name  # slot 2 (offset 8) awaits the 8th transition
-        rest = samplers.execute(samplers.replay_world(), part.exec, committed, OFFSETS, 1, delay)
+        rest = world.execute(world.replay_world(), part.exec, committed, OFFSETS, 1, delay)
         assert tree_equal(rest, full.exec) and tree_equal(part.x, full.x), name
         assert tree_equal(part.diagnostics, full.diagnostics), name
 
@@ -293,7 +293,7 @@ def test_stagewise_state_flow_is_guided_by_feedback(problem):
     sz, sa = samplers.make_schedule(solvers.flow_times(K), rz), samplers.make_schedule(solvers.flow_times(K), ra)
     res = {m: samplers.sample_stagewise(
         state_field, action_field, x0.z, x0.a, _constraints(committed), samplers.guidance_params(mode=m),
-        sz, sa, world=samplers.replay_world(), world_state=(latents, 0), overlap_actions=committed) for m in masks.Mode}
+        sz, sa, world=world.replay_world(), world_state=(latents, 0), overlap_actions=committed) for m in masks.Mode}
     none_err = float(jnp.abs(res[masks.Mode.NONE].x.z[0] - latents[3]).max())
     assert float(jnp.abs(res[masks.Mode.FBFM].x.z[0] - latents[3]).max()) < 0.2 * none_err
     assert tree_equal(res[masks.Mode.NONE].x.z, res[masks.Mode.RTC].x.z)

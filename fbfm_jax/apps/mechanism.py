@@ -30,6 +30,7 @@ import numpy as np
 from fbfm_jax import clock, feedback, guidance, masks, rollout, samplers, solvers
 from fbfm_jax.apps import provenance, reporting, wiring
 from fbfm_jax.masks import JointChunk
+from fbfm_jax.world import replay_world
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,7 +110,7 @@ def stagewise_analysis(cfg: MechanismConfig, ckpt, w) -> dict:
         def full(gp):
             return samplers.sample_stagewise(
                 lambda z, t: pol.state_field(z, t, cond), lambda a, t, ctx: pol.action_field(a, t, cond, ctx),
-                z0, a0, cons, gp, sz, sa, world=samplers.replay_world(),
+                z0, a0, cons, gp, sz, sa, world=replay_world(),
                 world_state=(wi["future"], jnp.zeros((), jnp.int32)), overlap_actions=wi["actions"])
 
         r_rtc, r_fbfm = full(rtc), full(fbfm)
@@ -169,7 +170,7 @@ def joint_analysis(cfg: MechanismConfig, ckpt, w) -> dict:
         field = lambda x, t: pol.field(x, t, cond)  # noqa: E731
 
         def run(gp):
-            return samplers.sample_joint(field, x0, cons, gp, sched, world=samplers.replay_world(),
+            return samplers.sample_joint(field, x0, cons, gp, sched, world=replay_world(),
                                          world_state=(wi["future"], jnp.zeros((), jnp.int32)),
                                          overlap_actions=wi["actions"])
 

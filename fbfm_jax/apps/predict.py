@@ -21,6 +21,7 @@ import numpy as np
 
 from fbfm_jax import clock, feedback, masks, rollout, samplers, solvers
 from fbfm_jax.apps import provenance, reporting, wiring
+from fbfm_jax.world import replay_world
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,7 +90,7 @@ def predict_fn(ckpt, cfg: PredictConfig):
             lambda z, tau: field(z, tau, cond), jax.random.normal(key, (mc.n_slots, mc.d_z)),
             feedback.feedback_init(latents[t0], mc.n_slots, mc.d_z, mc.horizon), offsets,
             samplers.guidance_params(mode=mode, kp=cfg.kp, beta=cfg.beta), sched,
-            world=samplers.replay_world(), world_state=(future, jnp.zeros((), jnp.int32)))
+            world=replay_world(), world_state=(future, jnp.zeros((), jnp.int32)))
         return res.x
 
     return run
