@@ -6,6 +6,10 @@ $FBFM_JAX_CACHE), so that repeated CI runs and the notebook kernels reuse XLA
 programs compiled by earlier tests, which keeps the suite within its CPU budget.
 No numerics checks are switched on: NaN and Inf propagate as JAX does by
 default, and tests that care about them assert on them explicitly.
+
+Tiers: `pytest -m "not slow"` is the fast loop; the `slow` marker sits on the
+end-to-end, sharding, expert and notebook tests (the notebooks, collected by
+nbmake, are marked here).
 """
 
 import os
@@ -17,6 +21,8 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 os.environ.setdefault("FBFM_NOTEBOOK_SIZE", "small")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
+from hypothesis import settings  # noqa: E402
 
 _CACHE = pathlib.Path(os.environ.get("FBFM_JAX_CACHE", pathlib.Path(__file__).parents[1] / ".jax_cache"))
 _CACHE.mkdir(parents=True, exist_ok=True)
@@ -30,3 +36,18 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 # non-finite value is caught only by the assertions that look for it. Implicit
 # rank promotion is allowed, as by default; stated here so that it is explicit.
 jax.config.update("jax_numpy_rank_promotion", "allow")
+
+# Property tests: few examples (each may compile a small program), no deadline (a first call
+# compiles), derandomized so that CI sees the same examples on every run, no example database
+# written into the repository.
+settings.register_profile("fbfm", max_examples=25, deadline=None, derandomize=True, database=None)
+settings.load_profile("fbfm")
+
+_NOTEBOOKS = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
+
+
+def pytest_collection_modifyitems(config, items):
+    """Marks every notebook item (nbmake runs each notebook end to end) as slow."""
+    for item in items:
+        if _NOTEBOOKS in pathlib.Path(str(item.path)).resolve().parents:
+            item.add_marker(pytest.mark.slow)

@@ -1,13 +1,16 @@
 """Tests of the guided field and the guidance weight (eq. fbfm-guided-field, App. B)."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from fbfm_jax import guidance
 from fbfm_jax.masks import JointChunk
-from tests.helpers import flat, joint_field, mlp_field, tree_equal
+from tests.helpers import flat, joint_field, mlp_field
 
 
 @pytest.fixture(scope="module")
@@ -47,10 +50,10 @@ def test_zero_weight_is_bitwise_unguided(field):
     x, y, _ = _problem()
     for tau in [0.0, 0.3, 0.9]:
         v_guided, aux = guidance.guided_velocity(field, x, tau, y, jnp.zeros_like(x))
-        assert tree_equal(v_guided, field(x, tau))
+        chex.assert_trees_all_equal(v_guided, field(x, tau))
         assert float(jnp.abs(aux.g).max()) == 0.0
         jitted = jax.jit(lambda x_, t_: guidance.guided_velocity(field, x_, t_, y, 0.0)[0])
-        assert tree_equal(jitted(x, tau), jax.jit(field)(x, tau))
+        chex.assert_trees_all_equal(jitted(x, tau), jax.jit(field)(x, tau))
 
 
 def test_correction_equals_jacrev(field):
@@ -127,7 +130,7 @@ def test_nan_in_unobserved_target_is_ignored(field):
     y_nan = jnp.where(w > 0, y, jnp.nan)
     v1, _ = guidance.guided_velocity(field, x, 0.4, y, w)
     v2, _ = guidance.guided_velocity(field, x, 0.4, y_nan, w)
-    assert tree_equal(v1, v2)
+    chex.assert_trees_all_equal(v1, v2)
 
 
 def test_nan_in_observed_target_is_visible(field):
@@ -171,3 +174,59 @@ def test_the_core_library_imports_neither_flax_nor_mujoco():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
     assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout + out.stderr
+
+
+# The lambda schedule of App. B over its whole domain (hypothesis), against a float64 NumPy reference.
+def _lam_reference(tau: float, beta: float) -> float:
+    if tau in (0.0, 1.0):
+        return beta  # the unclipped weight diverges at both ends
+    r2 = (1 - tau) ** 2 / (tau**2 + (1 - tau) ** 2)
+    return min(beta, (1 - tau) / (tau * r2))
+
+
+@given(st.floats(0.0, 1.0), st.floats(1e-3, 1e3))
+def test_guidance_weight_bounds(tau, beta):
+    lam = float(guidance.guidance_weight(np.float32(tau), np.float32(beta)))
+    beta32 = float(np.float32(beta))
+    assert 0.0 < lam <= beta32
+    # The unclipped weight (tau^2 + (1 - tau)^2) / (tau (1 - tau)) is at least 2 (at tau = 1/2): lam >= min(beta, 2).
+    assert lam >= min(beta32, 2.0) * (1 - 1e-6)
+    np.testing.assert_allclose(lam, _lam_reference(float(np.float32(tau)), beta32), rtol=1e-5)
+    # Symmetric in tau <-> 1 - tau (r2 and the prefactor swap roles).
+    np.testing.assert_allclose(float(guidance.guidance_weight(np.float32(1 - tau), np.float32(beta))), lam, rtol=1e-5)
+
+
+class GuidedFieldVariantsTest(chex.TestCase):
+    """The guided field and its weight give the same values traced and eager (chex variants)."""
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_guidance_weight(self):
+        taus = jnp.linspace(0.0, 1.0, 11)
+        lam = self.variant(guidance.guidance_weight)(taus, 4.0)
+        chex.assert_shape(lam, (11,))
+        np.testing.assert_allclose(lam, [_lam_reference(float(t), 4.0) for t in np.asarray(taus)], rtol=1e-5)
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_guided_velocity_is_the_equation(self):
+        field = mlp_field(jax.random.PRNGKey(0), 12)
+        x, y, w = _problem(seed=5)
+        tau, p = 0.35, 0.7
+        v, aux = self.variant(lambda x_, t_: guidance.guided_velocity(field, x_, t_, y, w, precond=p))(x, tau)
+        endpoint = lambda x_: x_ + (1 - tau) * field(x_, tau)  # noqa: E731
+        lam = _lam_reference(tau, 10.0)
+        expected = field(x, tau) + lam * jax.jacrev(endpoint)(x).T @ (p * w * (y - endpoint(x)))
+        chex.assert_trees_all_close(v, expected, rtol=1e-4, atol=1e-5)
+        chex.assert_trees_all_close(aux.x1_hat, endpoint(x), rtol=1e-6, atol=1e-6)
+
+    @chex.variants(with_jit=True, without_jit=True)
+    def test_guided_velocity_on_a_joint_chunk(self):
+        n, dz, h, da = 3, 2, 8, 2
+        field = joint_field(jax.random.PRNGKey(4), n, dz, h, da)
+        x = JointChunk(jnp.full((n, dz), 0.3), jnp.linspace(-1.0, 1.0, h * da).reshape(h, da))
+        y = JointChunk(jnp.ones((n, dz)), -jnp.ones((h, da)))
+        w = JointChunk(jnp.array([1.0, 0.5, 0.0])[:, None], (jnp.arange(h) < 4).astype(jnp.float32)[:, None])
+        v, aux = self.variant(lambda x_: guidance.guided_velocity(field, x_, 0.6, y, w))(x)
+        chex.assert_trees_all_equal_shapes(v, x)
+        # the weight-zero coordinates carry no residual, exactly
+        np.testing.assert_array_equal(aux.e.z[2], 0.0)
+        np.testing.assert_array_equal(aux.e.a[4:], 0.0)

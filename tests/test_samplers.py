@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -48,14 +49,14 @@ def test_none_mode_is_bitwise_the_unguided_sampler(problem):
     field, x0, committed, latents = problem
     ref = samplers.sample_unguided(field, x0, solvers.flow_times(K))
     res = _run(field, x0, committed, latents, masks.Mode.NONE)
-    assert tree_equal(res.x, ref)
+    chex.assert_trees_all_equal(res.x, ref)
     # Feedback arrived (versions grew), yet it never changed the chunk.
     assert int(res.diagnostics.version[-1]) == 2
     other = _run(field, x0, committed, -latents, masks.Mode.NONE)
-    assert tree_equal(other.x, res.x)
+    chex.assert_trees_all_equal(other.x, res.x)
     jit_ref = jax.jit(lambda x: samplers.sample_unguided(field, x, solvers.flow_times(K)))(x0)
     jit_res = jax.jit(lambda x: _run(field, x, committed, latents, masks.Mode.NONE).x)(x0)
-    assert tree_equal(jit_res, jit_ref)
+    chex.assert_trees_all_equal(jit_res, jit_ref)
 
 
 def test_modes_constrain_what_they_should(problem):
@@ -134,8 +135,7 @@ def test_jit_equals_eager(problem):
     field, x0, committed, latents = problem
     eager = _run(field, x0, committed, latents, masks.Mode.FBFM)
     jitted = jax.jit(lambda x: _run(field, x, committed, latents, masks.Mode.FBFM))(x0)
-    for a, b in zip(jax.tree.leaves(eager.x), jax.tree.leaves(jitted.x), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    chex.assert_trees_all_close(eager.x, jitted.x, rtol=1e-5, atol=1e-5)
 
 
 def test_vmap_over_modes_and_gains_equals_loop(problem):
@@ -145,8 +145,7 @@ def test_vmap_over_modes_and_gains_equals_loop(problem):
     batched = jax.jit(jax.vmap(lambda m, kp: _run(field, x0, committed, latents, m, kp=kp).x))(modes, kps)
     for i in range(5):
         single = _run(field, x0, committed, latents, int(modes[i]), kp=float(kps[i])).x
-        for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(batched), strict=True):
-            np.testing.assert_allclose(a, b[i], rtol=1e-5, atol=1e-5)
+        chex.assert_trees_all_close(single, jax.tree.map(lambda b, i=i: b[i], batched), rtol=1e-5, atol=1e-5)
 
 
 def test_changing_traced_values_does_not_recompile(problem):
@@ -219,7 +218,7 @@ def test_non_finite_guided_update_is_rejected_and_counted(problem):
     res = _run(field, x0, bad, latents, masks.Mode.RTC)
     assert bool(res.diagnostics.rejected.all())
     assert bool(jnp.all(jnp.isfinite(res.x.a)))
-    assert tree_equal(res.x, samplers.sample_unguided(field, x0, solvers.flow_times(K)))
+    chex.assert_trees_all_equal(res.x, samplers.sample_unguided(field, x0, solvers.flow_times(K)))
 
 
 def _stagewise_fields():
@@ -247,11 +246,11 @@ def test_stagewise_feedback_after_state_flow_refreshes_only_the_action_context(p
 
     rtc, fbfm = run(masks.Mode.RTC), run(masks.Mode.FBFM)
     # The state flow was not restarted: identical state endpoints.
-    assert tree_equal(rtc.x.z, fbfm.x.z)
+    chex.assert_trees_all_equal(rtc.x.z, fbfm.x.z)
     # The refreshed context holds the observations for observed slots, the prediction elsewhere.
     np.testing.assert_array_equal(fbfm.context[:2], jnp.stack([latents[3], latents[7]]))
     np.testing.assert_array_equal(fbfm.context[2:], fbfm.x.z[2:])
-    assert tree_equal(rtc.context, rtc.x.z)
+    chex.assert_trees_all_equal(rtc.context, rtc.x.z)
     # ... and it changed the actions generated after it arrived.
     assert float(jnp.abs(rtc.x.a[8:] - fbfm.x.a[8:]).max()) > 1e-3
     assert rtc.diagnostics.tau.shape == (kz + ka,)
@@ -282,8 +281,9 @@ def test_release_all_false_leaves_the_last_transitions_to_the_caller(problem):
         assert int(part.exec.feedback.n_stream) == delay - 1 and bool(full.exec.feedback.observed[1]), name
         assert not bool(part.exec.feedback.observed[1]), name  # slot 2 (offset 8) awaits the 8th transition
         rest = world.execute(world.replay_world(), part.exec, committed, OFFSETS, 1, delay)
-        assert tree_equal(rest, full.exec) and tree_equal(part.x, full.x), name
-        assert tree_equal(part.diagnostics, full.diagnostics), name
+        chex.assert_trees_all_equal(rest, full.exec, custom_message=name)
+        chex.assert_trees_all_equal(part.x, full.x, custom_message=name)
+        chex.assert_trees_all_equal(part.diagnostics, full.diagnostics, custom_message=name)
 
 
 def test_stagewise_state_flow_is_guided_by_feedback(problem):
@@ -296,7 +296,7 @@ def test_stagewise_state_flow_is_guided_by_feedback(problem):
         sz, sa, world=world.replay_world(), world_state=(latents, 0), overlap_actions=committed) for m in masks.Mode}
     none_err = float(jnp.abs(res[masks.Mode.NONE].x.z[0] - latents[3]).max())
     assert float(jnp.abs(res[masks.Mode.FBFM].x.z[0] - latents[3]).max()) < 0.2 * none_err
-    assert tree_equal(res[masks.Mode.NONE].x.z, res[masks.Mode.RTC].x.z)
+    chex.assert_trees_all_equal(res[masks.Mode.NONE].x.z, res[masks.Mode.RTC].x.z)
     assert float(jnp.abs(res[masks.Mode.RTC].x.a[:8] - committed[:8]).max()) < 0.05
 
 
