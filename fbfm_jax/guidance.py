@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -130,6 +131,8 @@ def linearize_endpoint(field: Field, x: PyTree, tau: jax.Array):
 
     def endpoint(x_):
         v = field(x_, tau)
+        # A velocity that merely broadcasts against x would give a silently wrong endpoint.
+        chex.assert_trees_all_equal_shapes(v, x_, custom_message="field(x, tau) must return a velocity shaped like x")
         x1 = jax.tree.map(lambda xi, vi: xi + (1.0 - tau) * vi, x_, v)
         return x1, v
 

@@ -23,6 +23,7 @@ import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -302,6 +303,7 @@ def _hand_off(world: wd.World, ex: wd.ExecState, hist: hs.History, y_a, chunk_a,
     Returns:
       (ExecState after the wave's transitions, history for the next launch).
     """
+    chex.assert_equal_shape([y_a, chunk_a])  # [H, d_a]: the committed overlap and the new chunk, aligned
     horizon = chunk_a.shape[0]
     last = horizon - 1
 
@@ -343,6 +345,8 @@ def _wave(policy, env: EnvFns, spec: RolloutSpec, params: RolloutParams, carry: 
     else:
         x0 = _noise(spec, key, constraints.feedback.target.shape, y_a.shape[-1])
         res = _sample(policy, spec, gparams, cond, constraints, delay, x0, world, carry.world, y_a)
+    # The sampler's chunk becomes the next wave's carry: the same [n_slots, d_z] and [H, d_a] as it was launched with.
+    chex.assert_shape([res.x.z, res.x.a], [constraints.feedback.target.shape, y_a.shape])
     # Hand-off: observed transitions become history only now, before the next launch.
     ex, hist = _hand_off(world, res.exec, carry.hist, y_a, res.x.a, constraints.offsets, spec.window, delay, s, t0)
     state = ex.world

@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -70,6 +71,7 @@ def execute(world: World | None, ex: ExecState, actions, offsets, window: int, u
     """
     if world is None:
         return ex
+    chex.assert_rank(actions, 2)  # [H, d_a]: one committed action per transition
 
     def body(e: ExecState) -> ExecState:
         return transition(world, e, actions[jnp.minimum(e.done, actions.shape[0] - 1)], offsets, window)[0]

@@ -159,6 +159,13 @@ def test_bad_input_raises(field, kwargs, match):
         guidance.guided_velocity(field, x, 0.5, args["target"], args["weight"], beta=args["beta"])
 
 
+def test_a_velocity_that_only_broadcasts_against_x_is_refused():
+    x, y, w = _problem()
+    # [1] broadcasts against x [12]: without the check the endpoint x + (1 - tau) v would be silently wrong.
+    with pytest.raises(AssertionError, match="velocity shaped like x"):
+        guidance.guided_velocity(lambda x_, tau: jnp.sum(x_, keepdims=True), x, 0.5, y, w)
+
+
 def test_the_core_library_imports_neither_flax_nor_mujoco():
     # fbfm_jax's algorithm (everything outside fbfm_jax.apps, which wires in models and sim) is pure JAX:
     # a fresh interpreter that imports every core module has loaded no flax, optax or mujoco.

@@ -213,6 +213,7 @@ def _bid_candidates(policy, spec, key, res, w):
     return jax.vmap(one)(keys)
 
 
+@pytest.mark.slow
 def test_stagewise_modes_pair_and_bid_picks_the_most_coherent_candidate():
     keys = jnp.stack([jax.random.PRNGKey(5)] * 3)
     modes = [masks.Mode.NONE, masks.Mode.RTC, masks.Mode.FBFM]

@@ -7,6 +7,8 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 SCRIPT = textwrap.dedent(
     """
     import json, sys, tempfile
@@ -39,6 +41,7 @@ SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_sharded_equals_unsharded_and_splits_the_batch():
     root = pathlib.Path(__file__).resolve().parents[1]
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
@@ -89,6 +92,7 @@ def _eval_processes(root, argv, n, devices_each, logs, timeout=600):
     return texts
 
 
+@pytest.mark.slow
 def test_two_processes_run_one_evaluation_equal_to_one_process(tmp_path):
     """Two processes of 2 devices each (the multi-host path on one machine): one program over the 4
     devices, one result store written by process 0, equal to a single-process run over 4 devices (which
@@ -130,8 +134,6 @@ def test_two_processes_run_one_evaluation_equal_to_one_process(tmp_path):
 
 
 def test_multi_process_environment_is_validated_before_joining():
-    import pytest
-
     from fbfm_jax.apps import sharding
 
     assert sharding.initialize_from_env({}) is False  # one process: nothing to join

@@ -2,7 +2,10 @@
 
 Each task compiles three programs once (module-scoped fixtures): the batched
 reset, a 500-step open-loop scan of the batched step, and a batched expert
-episode; every test below reuses them.
+episode; every test below reuses them. Those compiles take 30 to 50 s per task
+on a 2-core CPU, so the per-task tests are in the slow tier; the fast tier
+keeps the tasks' configs, encoders and data (tests/test_sim_config.py,
+tests/test_sim_data.py).
 """
 
 from __future__ import annotations
@@ -89,6 +92,7 @@ def _states_with(task: Compiled, qpos: np.ndarray, qvel: np.ndarray):
     return states.replace(data=data, info=info)
 
 
+@pytest.mark.slow
 def test_reset_and_step_shapes_and_no_nan(task: Compiled):
     env = task.env
     states = task.reset(task.keys())
@@ -118,6 +122,7 @@ def test_reset_and_step_shapes_and_no_nan(task: Compiled):
     assert np.allclose(np.asarray(env.decode(env.encode(obs))), obs, rtol=0, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_reset_without_forward_changes_no_trajectory(task: Compiled):
     """`reset` skips `mjx.forward` (sim/env.py): the first step recomputes what it would derive, so
     a trajectory from the reset state equals, bitwise, one from the state forwarded first."""
@@ -135,6 +140,7 @@ def test_reset_without_forward_changes_no_trajectory(task: Compiled):
         np.testing.assert_array_equal(np.asarray(getattr(end_a.data, field)), np.asarray(getattr(end_b.data, field)))
 
 
+@pytest.mark.slow
 def test_expert_meets_bar(task: Compiled):
     obs, success, kick = task.expert_runs()
     final = success[:, -1] > 0.5
@@ -145,6 +151,7 @@ def test_expert_meets_bar(task: Compiled):
     assert np.all(kick[:BATCH] == NO_DISTURBANCE) and np.all(kick[BATCH:] >= 0)
 
 
+@pytest.mark.slow
 def test_disturbance_changes_trajectory_exactly_at_its_time(task: Compiled):
     obs, _, kick = task.expert_runs()
     clean, kicked = obs[:BATCH], obs[BATCH:]
@@ -158,6 +165,7 @@ def test_disturbance_changes_trajectory_exactly_at_its_time(task: Compiled):
         assert jump > 1e-3, f"episode {e}: kick at {t} did not change obs[{t + 1}] ({jump})"
 
 
+@pytest.mark.slow
 def test_same_key_same_trajectory_bitwise(task: Compiled):
     obs, success, _ = task.expert_runs()
     again_obs, again_success, _ = task.run_expert(True)
@@ -169,6 +177,7 @@ def test_same_key_same_trajectory_bitwise(task: Compiled):
     assert not np.array_equal(np.asarray(first.obs), np.asarray(different.obs))
 
 
+@pytest.mark.slow
 def test_agent_contact_moves_object(task: Compiled):
     """The tool driven into a resting object (contact at ~x = -0.1) pushes it along +x."""
     env = task.env
@@ -191,6 +200,7 @@ def test_agent_contact_moves_object(task: Compiled):
     np.testing.assert_array_equal(np.asarray(big), np.asarray(one))
 
 
+@pytest.mark.slow
 def test_ball_collision_changes_velocities(task: Compiled):
     """At the first ball-ball contact both velocities jump and momentum is (nearly) conserved."""
     if task.env.name != "ball_collision":
