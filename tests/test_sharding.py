@@ -1,4 +1,4 @@
-"""Sharded rollouts over 4 forced host devices equal the unsharded ones (issue: scale past one device)."""
+"""Sharded rollouts over 4 forced host devices equal the unsharded ones; so do two joined processes."""
 
 import json
 import os

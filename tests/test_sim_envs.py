@@ -2,8 +2,8 @@
 
 Each task compiles three programs once (module-scoped fixtures): the batched
 reset, a 500-step open-loop scan of the batched step, and a batched expert
-episode; every test below reuses them. Those compiles take 30 to 50 s per task
-on a 2-core CPU, so the per-task tests are in the slow tier; the fast tier
+episode; every test below reuses them. Those MJX compiles are most of the
+suite's sim time, so the per-task tests are in the slow tier; the fast tier
 keeps the tasks' configs, encoders and data (tests/test_sim_config.py,
 tests/test_sim_data.py).
 """
