@@ -178,8 +178,7 @@ def test_reuse_with_every_step_native_matches_plain(problem):
     field, x0, committed, latents = problem
     plain = _run(field, x0, committed, latents, masks.Mode.FBFM)
     reused = _run(field, x0, committed, latents, masks.Mode.FBFM, reuse=True, native=jnp.ones(K, bool))
-    for a, b in zip(jax.tree.leaves(plain.x), jax.tree.leaves(reused.x), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    chex.assert_trees_all_close(plain.x, reused.x, rtol=1e-5, atol=1e-6)
 
 
 def test_reuse_recomputes_residual_from_current_sample(problem):
@@ -205,8 +204,7 @@ def test_reuse_recomputes_residual_from_current_sample(problem):
         weight = masks.joint_weights(feedback.slot_weights(fb), w_a, DZ, DA)
         vg, _ = guidance.guide_from_linearization(v, pullback, x, taus[k], JointChunk(fb.target, committed), weight)
         x, st = ab2.update(st, x, vg, v, taus[k + 1] - taus[k])
-    for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(res.x), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    chex.assert_trees_all_close(x, res.x, rtol=1e-5, atol=1e-5)
     # And skipping evaluations changes the result (the reuse is real).
     plain = _run(field, x0, committed, latents, masks.Mode.FBFM, solver=solvers.AdamsBashforth2())
     assert float(jnp.abs(plain.x.a - res.x.a).max()) > 1e-4
