@@ -2,12 +2,13 @@
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fbfm_jax import clock, feedback, guidance, masks, samplers, solvers
+from fbfm_jax import clock, feedback, guidance, masks, samplers, solvers, world
 from fbfm_jax.masks import JointChunk
 from tests.helpers import count_traces, joint_field, mlp_field, tree_equal
 
@@ -39,7 +40,7 @@ def _run(field, x0, committed, latents, mode, delay=8, kp=1.0, beta=10.0, reuse=
     sched = samplers.make_schedule(solvers.flow_times(K), clock.lockstep_clock(K, delay), native)
     params = samplers.guidance_params(mode=mode, kp=kp, beta=beta)
     return samplers.sample_joint(
-        field, x0, cons, params, sched, world=samplers.replay_world(), world_state=(latents, 0),
+        field, x0, cons, params, sched, world=world.replay_world(), world_state=(latents, 0),
         overlap_actions=committed, reuse=reuse, solver=solver or solvers.Euler(),
     )
 
@@ -48,14 +49,14 @@ def test_none_mode_is_bitwise_the_unguided_sampler(problem):
     field, x0, committed, latents = problem
     ref = samplers.sample_unguided(field, x0, solvers.flow_times(K))
     res = _run(field, x0, committed, latents, masks.Mode.NONE)
-    assert tree_equal(res.x, ref)
+    chex.assert_trees_all_equal(res.x, ref)
     # Feedback arrived (versions grew), yet it never changed the chunk.
     assert int(res.diagnostics.version[-1]) == 2
     other = _run(field, x0, committed, -latents, masks.Mode.NONE)
-    assert tree_equal(other.x, res.x)
+    chex.assert_trees_all_equal(other.x, res.x)
     jit_ref = jax.jit(lambda x: samplers.sample_unguided(field, x, solvers.flow_times(K)))(x0)
     jit_res = jax.jit(lambda x: _run(field, x, committed, latents, masks.Mode.NONE).x)(x0)
-    assert tree_equal(jit_res, jit_ref)
+    chex.assert_trees_all_equal(jit_res, jit_ref)
 
 
 def test_modes_constrain_what_they_should(problem):
@@ -134,8 +135,7 @@ def test_jit_equals_eager(problem):
     field, x0, committed, latents = problem
     eager = _run(field, x0, committed, latents, masks.Mode.FBFM)
     jitted = jax.jit(lambda x: _run(field, x, committed, latents, masks.Mode.FBFM))(x0)
-    for a, b in zip(jax.tree.leaves(eager.x), jax.tree.leaves(jitted.x), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    chex.assert_trees_all_close(eager.x, jitted.x, rtol=1e-5, atol=1e-5)
 
 
 def test_vmap_over_modes_and_gains_equals_loop(problem):
@@ -145,8 +145,7 @@ def test_vmap_over_modes_and_gains_equals_loop(problem):
     batched = jax.jit(jax.vmap(lambda m, kp: _run(field, x0, committed, latents, m, kp=kp).x))(modes, kps)
     for i in range(5):
         single = _run(field, x0, committed, latents, int(modes[i]), kp=float(kps[i])).x
-        for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(batched), strict=True):
-            np.testing.assert_allclose(a, b[i], rtol=1e-5, atol=1e-5)
+        chex.assert_trees_all_close(single, jax.tree.map(lambda b, i=i: b[i], batched), rtol=1e-5, atol=1e-5)
 
 
 def test_changing_traced_values_does_not_recompile(problem):
@@ -154,7 +153,7 @@ def test_changing_traced_values_does_not_recompile(problem):
 
     @jax.jit
     def run(params, cons, sched):
-        return samplers.sample_joint(field, x0, cons, params, sched, world=samplers.replay_world(),
+        return samplers.sample_joint(field, x0, cons, params, sched, world=world.replay_world(),
                                      world_state=(latents, 0), overlap_actions=committed).x
 
     settings = [
@@ -179,8 +178,7 @@ def test_reuse_with_every_step_native_matches_plain(problem):
     field, x0, committed, latents = problem
     plain = _run(field, x0, committed, latents, masks.Mode.FBFM)
     reused = _run(field, x0, committed, latents, masks.Mode.FBFM, reuse=True, native=jnp.ones(K, bool))
-    for a, b in zip(jax.tree.leaves(plain.x), jax.tree.leaves(reused.x), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    chex.assert_trees_all_close(plain.x, reused.x, rtol=1e-5, atol=1e-6)
 
 
 def test_reuse_recomputes_residual_from_current_sample(problem):
@@ -206,8 +204,7 @@ def test_reuse_recomputes_residual_from_current_sample(problem):
         weight = masks.joint_weights(feedback.slot_weights(fb), w_a, DZ, DA)
         vg, _ = guidance.guide_from_linearization(v, pullback, x, taus[k], JointChunk(fb.target, committed), weight)
         x, st = ab2.update(st, x, vg, v, taus[k + 1] - taus[k])
-    for a, b in zip(jax.tree.leaves(x), jax.tree.leaves(res.x), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    chex.assert_trees_all_close(x, res.x, rtol=1e-5, atol=1e-5)
     # And skipping evaluations changes the result (the reuse is real).
     plain = _run(field, x0, committed, latents, masks.Mode.FBFM, solver=solvers.AdamsBashforth2())
     assert float(jnp.abs(plain.x.a - res.x.a).max()) > 1e-4
@@ -219,7 +216,7 @@ def test_non_finite_guided_update_is_rejected_and_counted(problem):
     res = _run(field, x0, bad, latents, masks.Mode.RTC)
     assert bool(res.diagnostics.rejected.all())
     assert bool(jnp.all(jnp.isfinite(res.x.a)))
-    assert tree_equal(res.x, samplers.sample_unguided(field, x0, solvers.flow_times(K)))
+    chex.assert_trees_all_equal(res.x, samplers.sample_unguided(field, x0, solvers.flow_times(K)))
 
 
 def _stagewise_fields():
@@ -243,15 +240,15 @@ def test_stagewise_feedback_after_state_flow_refreshes_only_the_action_context(p
     def run(mode):
         return samplers.sample_stagewise(
             state_field, action_field, x0.z, x0.a, _constraints(committed), samplers.guidance_params(mode=mode),
-            sz, sa, world=samplers.replay_world(), world_state=(latents, 0), overlap_actions=committed)
+            sz, sa, world=world.replay_world(), world_state=(latents, 0), overlap_actions=committed)
 
     rtc, fbfm = run(masks.Mode.RTC), run(masks.Mode.FBFM)
     # The state flow was not restarted: identical state endpoints.
-    assert tree_equal(rtc.x.z, fbfm.x.z)
+    chex.assert_trees_all_equal(rtc.x.z, fbfm.x.z)
     # The refreshed context holds the observations for observed slots, the prediction elsewhere.
     np.testing.assert_array_equal(fbfm.context[:2], jnp.stack([latents[3], latents[7]]))
     np.testing.assert_array_equal(fbfm.context[2:], fbfm.x.z[2:])
-    assert tree_equal(rtc.context, rtc.x.z)
+    chex.assert_trees_all_equal(rtc.context, rtc.x.z)
     # ... and it changed the actions generated after it arrived.
     assert float(jnp.abs(rtc.x.a[8:] - fbfm.x.a[8:]).max()) > 1e-3
     assert rtc.diagnostics.tau.shape == (kz + ka,)
@@ -265,7 +262,7 @@ def test_release_all_false_leaves_the_last_transitions_to_the_caller(problem):
     delay, kz, ka = 8, 4, 6
     released = clock.uniform_clock(K, delay)  # [0, 0, 1, ..., 7, 8]: the 8th arrives after the last evaluation
     rz, ra = samplers.split_clock(released, kz)
-    common = dict(world=samplers.replay_world(), world_state=(latents, 0), overlap_actions=committed)
+    common = dict(world=world.replay_world(), world_state=(latents, 0), overlap_actions=committed)
     params = samplers.guidance_params(mode=masks.Mode.FBFM)
     runs = {
         "joint": lambda release_all: samplers.sample_joint(
@@ -281,9 +278,10 @@ def test_release_all_false_leaves_the_last_transitions_to_the_caller(problem):
         assert int(full.exec.done) == delay and int(part.exec.done) == int(released[-2]) == delay - 1, name
         assert int(part.exec.feedback.n_stream) == delay - 1 and bool(full.exec.feedback.observed[1]), name
         assert not bool(part.exec.feedback.observed[1]), name  # slot 2 (offset 8) awaits the 8th transition
-        rest = samplers.execute(samplers.replay_world(), part.exec, committed, OFFSETS, 1, delay)
-        assert tree_equal(rest, full.exec) and tree_equal(part.x, full.x), name
-        assert tree_equal(part.diagnostics, full.diagnostics), name
+        rest = world.execute(world.replay_world(), part.exec, committed, OFFSETS, 1, delay)
+        chex.assert_trees_all_equal(rest, full.exec, custom_message=name)
+        chex.assert_trees_all_equal(part.x, full.x, custom_message=name)
+        chex.assert_trees_all_equal(part.diagnostics, full.diagnostics, custom_message=name)
 
 
 def test_stagewise_state_flow_is_guided_by_feedback(problem):
@@ -293,10 +291,10 @@ def test_stagewise_state_flow_is_guided_by_feedback(problem):
     sz, sa = samplers.make_schedule(solvers.flow_times(K), rz), samplers.make_schedule(solvers.flow_times(K), ra)
     res = {m: samplers.sample_stagewise(
         state_field, action_field, x0.z, x0.a, _constraints(committed), samplers.guidance_params(mode=m),
-        sz, sa, world=samplers.replay_world(), world_state=(latents, 0), overlap_actions=committed) for m in masks.Mode}
+        sz, sa, world=world.replay_world(), world_state=(latents, 0), overlap_actions=committed) for m in masks.Mode}
     none_err = float(jnp.abs(res[masks.Mode.NONE].x.z[0] - latents[3]).max())
     assert float(jnp.abs(res[masks.Mode.FBFM].x.z[0] - latents[3]).max()) < 0.2 * none_err
-    assert tree_equal(res[masks.Mode.NONE].x.z, res[masks.Mode.RTC].x.z)
+    chex.assert_trees_all_equal(res[masks.Mode.NONE].x.z, res[masks.Mode.RTC].x.z)
     assert float(jnp.abs(res[masks.Mode.RTC].x.a[:8] - committed[:8]).max()) < 0.05
 
 
