@@ -1,1 +1,1 @@
-"""Benchmarks of fbfm-jax (run one command each; numbers go to benchmarks/RESULTS.md)."""
+"""Benchmarks of fbfm-jax (run one command each; numbers go to docs/performance.md)."""

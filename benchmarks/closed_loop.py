@@ -1,6 +1,6 @@
 """Closed-loop throughput of the whole `fbfm eval` program (model, guidance and MJX together).
 
-    python -m benchmarks.closed_loop --out benchmarks/results/closed_loop_<device>.json
+    python -m benchmarks.closed_loop --out results/benchmarks/closed_loop_<device>.json
 
 * Environment steps per second against the episode batch (FBFM, joint model).
 * A paper-sized evaluation: 3 methods x 800 episodes x 480 steps (push_sequence
@@ -98,7 +98,7 @@ def main(argv=None) -> None:
     p.add_argument("--precision-episodes", type=int, default=1024)
     p.add_argument("--sections", default=",".join(SECTIONS),
                    help=f"comma-separated subset of {','.join(SECTIONS)} (e.g. throughput alone on the CPU)")
-    p.add_argument("--out", default="benchmarks/results/closed_loop.json")
+    p.add_argument("--out", default="results/benchmarks/closed_loop.json")
     a = p.parse_args(argv)
     sections = a.sections.split(",")
     unknown = sorted(set(sections) - set(SECTIONS))

@@ -1,6 +1,6 @@
 """Why the shipped WAMs fall short: a per-step behaviour-cloning reference and the WAM's prediction error.
 
-    python -m benchmarks.diagnose_models --task push --out results/diagnose_push.json
+    python -m benchmarks.diagnose_models --task push --out results/diagnose_models/push.json
 
 On the same kind of demonstrations the WAMs are trained on, this fits a plain
 MLP from (z_t, goal) to the expert's action and runs it closed loop (one
@@ -125,7 +125,7 @@ def main(argv=None) -> None:
     p.add_argument("--eval-episodes", type=int, default=256)
     p.add_argument("--windows", type=int, default=1024)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="results/diagnose_push.json")
+    p.add_argument("--out", default="results/diagnose_models/push.json")
     a = p.parse_args(argv)
     from models import checkpoint
     from sim import registry

@@ -1,6 +1,6 @@
 """Where push_sequence fails: goal A reached or not, and what the puck does afterwards.
 
-    python -m benchmarks.diagnose_push_sequence --arch joint --episodes 64 --out results/diagnose_push_sequence.json
+    python -m benchmarks.diagnose_push_sequence --arch joint --episodes 64 --out results/diagnose_push_sequence/run.json
 
 Runs undisturbed synchronous episodes (s = 8, the competence setting) of a
 push_sequence checkpoint and reads the realized states back from the episode
@@ -92,7 +92,7 @@ def main(argv=None) -> None:
     p.add_argument("--arch", default="joint")
     p.add_argument("--episodes", type=int, default=64)
     p.add_argument("--checkpoints", default=str(pathlib.Path(__file__).resolve().parents[1] / "checkpoints"))
-    p.add_argument("--out", default="results/diagnose_push_sequence.json")
+    p.add_argument("--out", default="results/diagnose_push_sequence/run.json")
     a = p.parse_args(argv)
     record = diagnose(a.arch, a.episodes, a.checkpoints)
     print(record, flush=True)

@@ -6,7 +6,7 @@
 # models, benchmarks and the checkpoints are this tree's; only the two packages the change touched differ.
 # Each run's log names the fbfm_jax it imported.
 set -u
-OLD=$1; OUT=${2:-results/gpu}; mkdir -p "$OUT"
+OLD=$1; OUT=${2:-results/benchmarks/gpu}; mkdir -p "$OUT"
 case $OLD in /*) ;; *) OLD=$PWD/$OLD ;; esac
 # the old wiring looks for checkpoints beside its own package
 [ -e "$OLD/checkpoints" ] || ln -s "$PWD/checkpoints" "$OLD/checkpoints"

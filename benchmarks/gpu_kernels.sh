@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The kernel profile of benchmarks/RESULTS.md section 9 on one GPU:
+# The kernel profile of docs/performance.md section 9 on one GPU:
 #   bash benchmarks/gpu_kernels.sh OUTDIR
 # benchmarks.kernel_profile (the batch-1 unguided and guided scans, rolled and
 # unrolled, and the whole FBFM chunk, traced with jax.profiler) under XLA's
@@ -7,7 +7,7 @@
 # cuBLAS instead of Triton: how many kernels a chunk launches, how long the device
 # computes and how long it idles between them; then the scans at BIG_BATCH (4096).
 set -u
-OUT=${1:-results/gpu}
+OUT=${1:-results/benchmarks/gpu}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 start=$(date +%s)

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The profile-then-optimise measurements of benchmarks/RESULTS.md on one GPU:
+# The profile-then-optimise measurements of docs/performance.md on one GPU:
 #   bash benchmarks/gpu_perf.sh OUTDIR
 # 1. the batch-1 chunk layer by layer (benchmarks.latency_breakdown; with Jacobian
 #    reuse too, and the scan variants unrolled / fused at batch 1 and 1024), once with
@@ -9,7 +9,7 @@
 #    with `jax.checkpoint(policy=dots_saveable)` (benchmarks.profile_guidance).
 # Each program runs in its own process and writes its JSON as it finishes.
 set -u
-OUT=${1:-benchmarks/results/gpu}
+OUT=${1:-results/benchmarks/gpu}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 start=$(date +%s)

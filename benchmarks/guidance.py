@@ -1,6 +1,6 @@
 """Guidance cost: overhead over the unguided field, the RTC-reference structure, chunk latency, bf16.
 
-    python -m benchmarks.guidance --out benchmarks/results/guidance_<device>.json
+    python -m benchmarks.guidance --out results/benchmarks/guidance_<device>.json
 
 1. Time per solver evaluation of the default joint and stage-wise models,
    unguided vs FBFM-guided (one `jax.vjp` of the endpoint over the batched
@@ -295,7 +295,7 @@ def main(argv=None) -> None:
     p.add_argument("--kernels", default="xla", choices=KERNELS,
                    help="the model's blocks as XLA compiles them, or fused Pallas kernels (models.fused); "
                         "applies to the overhead and latency sections")
-    p.add_argument("--out", default="benchmarks/results/guidance.json")
+    p.add_argument("--out", default="results/benchmarks/guidance.json")
     a = p.parse_args(argv)
     sections = set(a.sections.split(","))
     batches = [int(b) for b in a.batches.split(",")]

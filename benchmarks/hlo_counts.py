@@ -68,7 +68,7 @@ def main(argv=None) -> None:
     p.add_argument("--variants", default="plain,_tokens,_heads,_reduce",
                    help=f"latency_breakdown VARIANTS to compile ('plain' is the unsuffixed scan); "
                         f"of {[v[0] or 'plain' for v in VARIANTS]}")
-    p.add_argument("--out", default="benchmarks/results/cpu/hlo_counts.json")
+    p.add_argument("--out", default="results/benchmarks/cpu/hlo_counts.json")
     p.add_argument("--dump", type=pathlib.Path, default=None,
                    help="folder to write each program's optimised HLO text into (NAME_bBATCH.hlo.txt)")
     a = p.parse_args(argv)

@@ -1,6 +1,6 @@
 """Where the batch-1 chunk's milliseconds go on the device: kernels, their count, and the gaps between them.
 
-    python -m benchmarks.kernel_profile --out benchmarks/results/kernel_profile.json
+    python -m benchmarks.kernel_profile --out results/benchmarks/kernel_profile.json
 
 `benchmarks.latency_breakdown` says which layer of the sampler costs what; this
 says why the floor is where it is. Each program (a scan of K unguided
@@ -213,7 +213,7 @@ def main(argv=None) -> None:
                    help="comma-separated models.policy.KERNELS to profile too, e.g. xla_heads,xla_reduce")
     p.add_argument("--batch", type=int, default=1,
                    help="episodes per program (>= 1); above 1 the scans only: where the guided / unguided excess goes")
-    p.add_argument("--out", default="benchmarks/results/kernel_profile.json")
+    p.add_argument("--out", default="results/benchmarks/kernel_profile.json")
     a = p.parse_args(argv)
     for name in ("runs", "repeats", "batch"):
         if getattr(a, name) < 1:

@@ -1,6 +1,6 @@
 """Where one batch-1 FBFM chunk spends its time: from a bare scan of fields to the full sampler.
 
-    python -m benchmarks.latency_breakdown --out benchmarks/results/latency_breakdown.json
+    python -m benchmarks.latency_breakdown --out results/benchmarks/latency_breakdown.json
 
 At batch 1 a chunk is latency bound: its cost is the number of kernels and
 host synchronisations, not arithmetic. For the default joint model this times
@@ -120,7 +120,7 @@ def main(argv=None) -> None:
                    help="comma-separated batch sizes at which to time the scans' VARIANTS too (e.g. 1,1024)")
     p.add_argument("--variants", default=",".join(v[0] or "plain" for v in VARIANTS),
                    help="which VARIANTS to time at --variant-batches ('plain' is the unsuffixed scan)")
-    p.add_argument("--out", default="benchmarks/results/latency_breakdown.json")
+    p.add_argument("--out", default="results/benchmarks/latency_breakdown.json")
     a = p.parse_args(argv)
     batches = [int(b) for b in a.variant_batches.split(",") if b]
     names = {"" if n == "plain" else n for n in a.variants.split(",")}

@@ -1,6 +1,6 @@
 """Does the blocks' hand-written GELU / softmax derivative change what FBFM does in the closed loop?
 
-    python -m benchmarks.lean_vjp --episodes 100 --out benchmarks/results/cpu/lean_vjp.json
+    python -m benchmarks.lean_vjp --episodes 100 --out results/benchmarks/cpu/lean_vjp.json
 
 `models.layers.DiTBlock.lean_vjp` (on by default) keeps the forward pass
 bitwise and changes the guidance VJP only by float32 rounding (tests). This
@@ -47,7 +47,7 @@ def main(argv=None) -> None:
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--kp", type=float, default=1.0)
     p.add_argument("--store-dir", default="results/lean_vjp")
-    p.add_argument("--out", default="benchmarks/results/cpu/lean_vjp.json")
+    p.add_argument("--out", default="results/benchmarks/cpu/lean_vjp.json")
     a = p.parse_args(argv)
     if a.episodes < 1:
         p.error(f"--episodes must be >= 1, got {a.episodes}")

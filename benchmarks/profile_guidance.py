@@ -1,6 +1,6 @@
 """Where the guided evaluation's time goes: XLA's cost model of one unguided and one FBFM-guided evaluation.
 
-    python -m benchmarks.profile_guidance --out benchmarks/results/cpu/profile.json [--trace DIR]
+    python -m benchmarks.profile_guidance --out results/benchmarks/cpu/profile.json [--trace DIR]
 
 For the default joint and stage-wise models at several batch sizes this
 compiles one solver evaluation unguided (the field) and guided (the field, its
@@ -96,7 +96,7 @@ def main(argv=None) -> None:
     p.add_argument("--batches", default="1,64,256")
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--trace", default=None, help="directory for a jax.profiler trace (optional)")
-    p.add_argument("--out", default="benchmarks/results/cpu/profile.json")
+    p.add_argument("--out", default="results/benchmarks/cpu/profile.json")
     a = p.parse_args(argv)
     batches = [int(b) for b in a.batches.split(",")]
     rows = [r for arch in ("joint", "stagewise") for r in profile(a.task, arch, batches, a.repeats, a.trace)]

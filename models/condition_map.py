@@ -5,7 +5,7 @@ and which of them is active depends on the stage flag (the last latent
 coordinate, +1 once goal A has been reached). A model that reads the raw pair
 must route the stage bit into a choice between two halves of one task token;
 the diagnosis of the stage-4 joint model (`benchmarks/diagnose_push_sequence.py`,
-results/diagnose_push_sequence_stage4.json) found goal A reached in 63 of 64
+results/diagnose_push_sequence/stage4.json) found goal A reached in 63 of 64
 episodes but every failure after it parked the puck a median 0.145 m from
 goal B, 0.123 m of it across the A->B line, as if the goal were reached: the
 second half of the token is read imprecisely.

@@ -88,7 +88,7 @@ ATTENTION = ("tokens", "heads", "reduce")
 # "auto", the default: the layout measured fastest on JAX's default backend when the block is traced (not
 # the device a program is placed on). On an H100 heads-first made the guided evaluation 5-10% faster at batch
 # 1 to 4096 with the unguided one unchanged (guided / unguided at batch 4096 2.29 -> 2.10 joint, 2.25 -> 2.11
-# stage-wise); on the CPU it was not faster (slower guided at batch 64; benchmarks/RESULTS.md section 11).
+# stage-wise); on the CPU it was not faster (slower guided at batch 64; docs/performance.md section 11).
 AUTO_ATTENTION = {"gpu": "heads"}  # backend -> layout; any other backend: "tokens"
 
 
@@ -114,7 +114,7 @@ class DiTBlock(nnx.Module):
     only what a VJP (guidance's, or training's gradient) keeps and recomputes
     changes, and its values agree to float32 rounding. On this project's CPU
     it cut a batch-1 guided chunk from 15.2 to 11.6 ms and one at batch 256
-    from 2618 to 2464 ms (benchmarks/RESULTS.md section 8). Set it False on a
+    from 2618 to 2464 ms (docs/performance.md section 8). Set it False on a
     merged model to get JAX's own derivatives (`_autodiff` in benchmarks).
 
     `attention` (a Python attribute too): one of ATTENTION, how the attention

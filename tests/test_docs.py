@@ -1,0 +1,123 @@
+"""The generated documentation: fresh against its records, links that resolve, a README example that runs."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import pathlib
+import re
+import shutil
+
+import numpy as np
+import pytest
+
+from benchmarks import report, report_docs
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+PAGES = [README, *sorted((ROOT / "docs").glob("*.md"))]
+LINK = re.compile(r"\]\(([^)\s]+)\)")
+
+
+def test_generated_files_are_fresh():
+    stale = report.stale(ROOT)
+    assert not stale, f"stale generated files {[str(p.relative_to(ROOT)) for p in stale]}: run " \
+                      "`python -m benchmarks.report`"
+
+
+def test_check_fails_on_a_stale_page(tmp_path, monkeypatch):
+    for name in ("results", "checkpoints"):
+        (tmp_path / name).symlink_to(ROOT / name)
+    shutil.copytree(ROOT / "docs", tmp_path / "docs")
+    shutil.copy(README, tmp_path / "README.md")
+    monkeypatch.setattr(report, "ROOT", tmp_path)
+    assert report.main(["--check"]) == 0
+    page = tmp_path / "docs" / "findings.md"
+    page.write_text(page.read_text().replace("| push | joint |", "| push | joint (edited) |", 1))
+    assert report.main(["--check"]) == 1
+    assert report.stale(tmp_path) == [page]
+    # A hand edit of the README's headline block is stale too; prose outside it is not generated.
+    page.write_text(report.generate(tmp_path)[page])
+    readme = tmp_path / "README.md"
+    text = readme.read_text()
+    readme.write_text(text.replace("# fbfm-jax", "# fbfm-jax, edited"))
+    assert report.stale(tmp_path) == []
+    readme.write_text(re.sub(r"\| 92\.5 \[", "| 93.5 [", text, count=1))
+    assert report.stale(tmp_path) == [readme]
+
+
+def test_readme_headline_block_needs_its_markers():
+    with pytest.raises(ValueError, match="headline:start"):
+        report_docs.with_headline("# no markers here\n", ROOT / "results")
+
+
+def test_headline_follows_the_named_campaign(tmp_path, monkeypatch):
+    """Pointing HEADLINE_CAMPAIGN elsewhere builds the table from that campaign's records alone."""
+    (tmp_path / "new_grid").mkdir()
+    for suffix in (".json", ".csv"):
+        shutil.copy(ROOT / "results" / "grid_cpu" / f"push_ball_stop{suffix}", tmp_path / "new_grid")
+    monkeypatch.setattr(report_docs, "HEADLINE_CAMPAIGN", "new_grid")
+    table = "\n".join(report_docs.headline_table(tmp_path))
+    with (tmp_path / "new_grid" / "push_ball_stop.csv").open() as f:
+        rows = {(r["task"], r["arch"], r["method"]): r for r in csv.DictReader(f)}
+    sync, fbfm = rows["push", "joint", "sync"], rows["push", "joint", "fbfm"]
+    assert f"| push | joint | {100 * float(sync['success']):.1f} [{100 * float(sync['ci_low']):.1f}, " in table
+    assert f"+{fbfm['vs_rtc_wins']}/-{fbfm['vs_rtc_losses']} (p = {float(fbfm['vs_rtc_p']):.2g}) |" in table
+    assert "results/new_grid/push_ball_stop.json" in table and "results/grid/" not in table
+    assert f"{sync['episodes']} paired episodes" in table
+    assert table.count("\n| push") == 1 and table.count("\n| ball_stop") == 1
+
+
+def test_headline_refuses_a_campaign_with_two_settings_of_a_cell(monkeypatch):
+    # grid_cpu holds push/joint FBFM at kp 1 and at kp 31.6: the table could only pick one silently.
+    monkeypatch.setattr(report_docs, "HEADLINE_CAMPAIGN", "grid_cpu")
+    with pytest.raises(ValueError, match="push_ball_stop.*push_kp31.6.*push/joint"):
+        report_docs.headline_table(ROOT / "results")
+
+
+def test_store_outcomes_agree_with_the_record():
+    """The paired tables read stores episode by episode; their sums are the record's success counts."""
+    camp = report_docs.Campaign(ROOT / "results", "grid_cpu")
+    for row in camp.runs["push_ball_stop"]["rows"]:
+        x = report_docs.store_outcomes(camp.dir / "push_ball_stop", f"{row['task']}/{row['arch']}", row["method"])
+        assert x.dtype == np.bool_ and x.size == row["episodes"]
+        assert int(x.sum()) == row["successes"], row
+    with pytest.raises(ValueError, match="no episodes of 'bid'"):
+        report_docs.store_outcomes(camp.dir / "push_ball_stop", "push/joint", "bid")
+
+
+def test_readme_is_at_most_250_lines():
+    n = len(README.read_text().splitlines())
+    assert n <= 250, f"README.md has {n} lines; the limit is 250"
+
+
+def test_readme_example_runs():
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    assert blocks, "README.md has no python example"
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        exec(compile(blocks[0], "README.md", "exec"), {})
+    first, shape = out.getvalue().splitlines()[:2]
+    lam, correction = (float(v) for v in first.split())
+    # The guidance weight is clamped at beta (App. B); at tau = 0.3 it is below the clamp and positive.
+    assert 0 < lam <= 10.0 and correction > 0
+    assert shape == "(3, 24, 2)"
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
+def test_links_resolve(page):
+    text = page.read_text()
+    # Markdown links resolve from the page's folder; plain `results/...` paths in prose from the root.
+    links = [page.parent / t.split("#")[0] for t in LINK.findall(text) if not re.match(r"[a-z]+://|#", t)]
+    paths = [ROOT / t for t in re.findall(r"`(results/[^`\s*<>]+)`", text) if "NAME" not in t]
+    missing = sorted({str(t) for t in links + paths if not t.exists()})
+    assert not missing, f"{page.name} links paths that do not exist: {missing}"
+    assert links, f"{page.name} links nothing"
+
+
+def test_every_campaign_is_indexed():
+    index = (ROOT / "docs" / "results_index.md").read_text()
+    for name in report_docs.campaigns(ROOT / "results"):
+        if report_docs.Campaign(ROOT / "results", name).runs:
+            assert f"## {name}\n" in index, name
