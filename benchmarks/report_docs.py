@@ -12,6 +12,7 @@ campaign is one run whose store is the folder itself.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import pathlib
@@ -25,6 +26,13 @@ METHOD_NAMES = {
     "fbfm": "FBFM", "fbfm_exp": "FBFM (exp prefix)",
 }
 TASK_ORDER = ("push", "ball_stop", "push_sequence", "ball_collision")
+# What a headline campaign's records cannot say themselves (its runs kept no stores, whose configurations
+# would name the checkpoints by hash); shown under its table.
+HEADLINE_NOTES = {
+    "grid": "The grid ran before the last training stages of ball_stop stage-wise and of both push_sequence "
+            "models: those three rows are of their earlier checkpoints (docs/training.md has the shipped ones' "
+            "competence).",
+}
 
 
 class Campaign:
@@ -48,12 +56,34 @@ class Campaign:
     def rel(self, run: str, suffix: str = ".json") -> str:
         return f"results/{self.name}/{run}{suffix}"
 
+    def checkpoints(self, run: str) -> dict[str, str]:
+        """The checkpoint hashes a run's store names (cell -> sha256:...), empty without a store."""
+        store = self.store(run)
+        if not store:
+            return {}
+        cfg = json.loads((self.dir.parents[0] / store.removeprefix("results/") / "config.json").read_text())
+        return cfg.get("checkpoints", {}) if isinstance(cfg.get("checkpoints"), dict) else {}
+
     def store(self, run: str) -> str | None:
         """The episode store of a run (its folder, or the campaign folder when the campaign is the run)."""
         for d in (self.dir / run, self.dir):
             if (d / "config.json").is_file() and (d == self.dir / run or run == self.name):
                 return f"results/{self.name}" + (f"/{run}" if d != self.dir else "")
         return None
+
+
+def shipped(root: pathlib.Path) -> dict[str, str]:
+    """sha256 of each shipped checkpoint (cell name -> hash), as `fbfm eval` keys its stores."""
+    return {p.stem: "sha256:" + hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted((root.parent / "checkpoints").glob("*.ckpt"))}
+
+
+def checkpoint_note(camp: Campaign, run: str, ship: dict[str, str]) -> str:
+    used = camp.checkpoints(run)
+    if not used:
+        return ""
+    other = sorted(cell for cell, h in used.items() if ship.get(cell) != h)
+    return "shipped" if not other else "not the shipped: " + ", ".join(other)
 
 
 def campaigns(root: pathlib.Path) -> list[str]:
@@ -155,10 +185,11 @@ def headline_table(root: pathlib.Path, depth: int = 0) -> list[str]:
         out.append(f"| {task} | {arch} | " + " | ".join(_pct(c[m]) if m in c else "" for m in methods)
                    + f" | {_paired(c['fbfm'], 'rtc') if 'fbfm' in c else ''} |")
     size = ", ".join(str(s) for s in sorted(sizes))
+    note = HEADLINE_NOTES.get(HEADLINE_CAMPAIGN)
     out += ["", f"Success in % of {size} paired episodes with Wilson 95% intervals; records: "
             + ", ".join(link(camp.rel(r), f"{r}.json", depth) for r in runs)
             + f" (provenance in each; all campaigns in "
-            f"{link('docs/results_index.md', 'docs/results_index.md', depth)})."]
+            f"{link('docs/results_index.md', 'docs/results_index.md', depth)})." + (f" {note}" if note else "")]
     return out
 
 
@@ -177,7 +208,9 @@ def eval_table(camp: Campaign, run: str) -> list[str]:
                                                     "solver", "clock", "native_every", "seed") if k in cfg)
     store = camp.store(run)
     files = f"{link(camp.rel(run))}" + (f", store {link(store)}" if store else "")
-    return out + ["", f"Settings: {settings}. Record {files}; {provenance(record)}.", ""]
+    ckpt = checkpoint_note(camp, run, shipped(camp.dir.parent))
+    ckpt = f" Checkpoints (by the store's hashes): {ckpt}." if ckpt else ""
+    return out + ["", f"Settings: {settings}.{ckpt} Record {files}; {provenance(record)}.", ""]
 
 
 def sweep_table(camp: Campaign, run: str) -> list[str]:
@@ -248,6 +281,12 @@ def _span(values: list[float]) -> str:
     return f"{100 * lo:.1f}%" if lo == hi else f"{100 * lo:.1f}-{100 * hi:.1f}%"
 
 
+def _kp(root: pathlib.Path) -> str:
+    """The state gain(s) the headline campaign's evaluations ran at."""
+    records = Campaign(root, HEADLINE_CAMPAIGN).runs.values()
+    return ", ".join(sorted({_num(r["config"]["kp"]) for r in records if kind(r) == "eval"}))
+
+
 def grid_reading(root: pathlib.Path) -> list[str]:
     """The grid's reading, every number read from the campaign's records."""
     cells = _rows_of(Campaign(root, HEADLINE_CAMPAIGN))
@@ -259,13 +298,21 @@ def grid_reading(root: pathlib.Path) -> list[str]:
         out.append(f"* **The delay is the whole problem.** On push and ball_stop the models succeed in {_span(sync)} "
                    f"of episodes synchronously; with the inference delay and no guidance (NONE) in {_span(delayed)}.")
     pj = cells.get(("push", "joint"), {})
-    if all(m in pj for m in ("none", "rtc", "fbfm")):
+    if all(m in pj for m in ("none", "rtc", "fbfm")) and \
+            float(pj["fbfm"]["state_error"]) < float(pj["rtc"]["state_error"]):
         e = {m: _num(pj[m]["state_error"]) for m in ("none", "rtc", "fbfm")}
-        out.append(f"* **FBFM does its job inside the chunk.** On push (joint) the generated state slots' error "
-                   f"against the observed states is {e['fbfm']} under FBFM against {e['rtc']} under RTC and "
-                   f"{e['none']} under NONE, and the committed prefix is kept as RTC keeps it (prefix error "
-                   f"{_num(pj['fbfm']['prefix_error'])} against {_num(pj['rtc']['prefix_error'])}); at the default "
-                   "gain that correction is too small to change many outcomes (the FBFM vs RTC column).")
+        out.append(f"* **FBFM does its job inside the chunk.** On push (joint) the first generated state slot's "
+                   f"mean squared error against the latent then observed is {e['fbfm']} under FBFM against "
+                   f"{e['rtc']} under RTC and {e['none']} under NONE, and the committed prefix is kept as RTC "
+                   f"keeps it (prefix error "
+                   f"{_num(pj['fbfm']['prefix_error'])} against {_num(pj['rtc']['prefix_error'])}).")
+    tests = {k: c["fbfm"] for k, c in cells.items() if c.get("fbfm", {}).get("vs_rtc_p") not in (None, "")}
+    if tests:
+        sig = [f"{t}/{a}" for (t, a), r in tests.items() if float(r["vs_rtc_p"]) < 0.05]
+        least = min(float(r["vs_rtc_p"]) for r in tests.values())
+        out.append("* **FBFM against RTC on outcomes:** " + (
+            f"no cell differs at the 5% level (smallest exact McNemar p = {_p(least)})" if not sig else
+            f"the cells that differ at the 5% level: {', '.join(sig)}") + f" (kp = {_kp(root)}).")
     return out + [""]
 
 
@@ -284,8 +331,8 @@ def gain_reading(root: pathlib.Path) -> list[str]:
                        f"{_num(low['max_action_norm'], 2)}), which the environment clips, and its predicted states "
                        f"diverge (state error {_num(best['state_error'])}): the gain works as a bang-bang "
                        "correction toward the observed state, the regime the paper's App. E warns about, not as the "
-                       "guided field tracking it. The gain was selected on these episodes; section 3 re-runs it on "
-                       "fresh ones.")
+                       "guided field tracking it. The gain was selected on these episodes; the next section "
+                       "re-runs it on fresh ones.")
         else:
             calm = [row for row in rows if row["value"] <= 1]
             top = rows[-1]
@@ -327,7 +374,7 @@ def paper_table(root: pathlib.Path) -> list[str]:
                 f"| next-state latent MSE, RTC -> FBFM | 0.6828 -> 0.6751 | {_num(s['next_state_mse_rtc'], 4)} -> "
                 f"{_num(s['next_state_mse_fbfm'], 4)} (stage-wise) |",
                 f"| joint direct correction | nonzero action correction from a state residual | "
-                f"`|lam J_ZA^T e_Z|` = {_num(j['action_correction_from_state_residual'], 2)} against "
+                f"the norm of lam J_ZA^T e_Z is {_num(j['action_correction_from_state_residual'], 2)} against "
                 f"{_num(j['state_correction'], 2)} on the states; zero at "
                 f"{j['evaluations_with_zero_action_correction']} of {j['evaluations_with_state_feedback']} "
                 "evaluations with feedback |"]
@@ -335,12 +382,10 @@ def paper_table(root: pathlib.Path) -> list[str]:
 
 
 _FINDINGS = [  # (campaign, heading, narrative before the tables)
-    ("grid", "The grid on the shipped checkpoints",
+    ("grid", "The grid: every method on every agent model",
      "Every method on every agent checkpoint, delay 8, execution horizon 8, chunks of 24 actions, 10 Euler steps, "
      "DreamZero's lockstep clock, task-default disturbances. Paired comparisons count the episodes only one of two "
-     "methods solved, with the exact McNemar p (`fbfm compare` on two stores, or the columns of one eval). The grid "
-     "ran before the last training stages of ball_stop stage-wise and of both push_sequence models "
-     "([training](training.md)); their rows are of the earlier checkpoints."),
+     "methods solved, with the exact McNemar p (`fbfm compare` on two stores, or the columns of one eval)."),
     ("gain_search", "Gain search (kp bisection and the p_z screen)",
      "`fbfm sweep --param kp --bisect N` is the paper's log bisection, all values of a round in one compile; "
      "`--param p_z` screens the paper's rules and explicit values."),
@@ -367,22 +412,25 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
 def findings_page(root: pathlib.Path) -> str:
     out = ["# Findings", "", "Generated by `python -m benchmarks.report` from the records under `results/`; every "
            "number below is read from the record linked next to it.", ""]
-    for i, (name, heading, text) in enumerate(_FINDINGS, 1):
+    number = {}
+    for name, heading, text in _FINDINGS:
         camp = Campaign(root, name)
         if not camp.runs:
             continue
-        out += [f"## {i}. {heading}", "", text, ""]
+        number[name] = len(number) + 1
+        out += [f"## {number[name]}. {heading}", "", text, ""]
         if name == HEADLINE_CAMPAIGN:
             out += headline_table(root, depth=1) + ["", "How to read it:", ""] + grid_reading(root)
         if name == "gain_search":
             out += gain_reading(root)
         for run in camp.runs:
             out += run_section(camp, run)
-    out += [f"## {len(_FINDINGS) + 1}. Paired checks across stores", "",
+    out += [f"## {len(number) + 1}. Paired checks across stores", "",
             "Jacobian reuse and the attention layouts against the default program, on the same episodes:", ""]
     out += paired_rows(root / "..", [(f"results/{a}", f"results/{b}", *rest) for a, b, *rest in FINDINGS_PAIRS])
-    out += [f"## {len(_FINDINGS) + 2}. Beside the paper's figures", "",
-            "The paper's column quotes the paper; ours reads the records of sections 2, 6 and 7.", ""]
+    sources = ", ".join(str(number[n]) for n in ("gain_search", "prediction", "mechanism") if n in number)
+    out += [f"## {len(number) + 2}. Beside the paper's figures", "",
+            f"The paper's column quotes the paper; ours reads the records of sections {sources}.", ""]
     return "\n".join(out + paper_table(root))
 
 
@@ -439,19 +487,26 @@ def training_page(root: pathlib.Path, manifest_path: pathlib.Path) -> str:
 
 
 def competence_section(root: pathlib.Path) -> list[str]:
-    """Synchronous and NONE success without disturbances per shipped cell: the latest record of each cell."""
-    camp = Campaign(root, "competence")
-    cells = _rows_of(camp)
+    """Synchronous and NONE success without disturbances per cell, from the record of the shipped checkpoint."""
+    camp, ship = Campaign(root, "competence"), shipped(root)
+    cells = {}
+    for run, record in camp.runs.items():
+        used = camp.checkpoints(run)
+        for key, methods in _cells(record, camp.csv_rows(run) or record["rows"]).items():
+            if used.get(f"{key[0]}_{key[1]}") == ship.get(f"{key[0]}_{key[1]}"):
+                cells[key] = dict(methods, _run=run)
     if not cells:
         return []
     out = ["## Competence", "", "The bar: 80% of undisturbed episodes solved synchronously with the execution "
-           "horizon of the delayed methods. Each cell from the latest record that evaluated it.", "",
+           "horizon of the delayed methods. Each cell from the record whose store names the shipped checkpoint "
+           "by its hash.", "",
            "| task | model | sync % [95% CI] | NONE % | episodes | record |", "|---|---|---|---|---|---|"]
-    for (task, arch), c in cells.items():
-        run = c["sync"]["_run"]
+    for (task, arch), c in sorted(cells.items(), key=lambda kv: (TASK_ORDER.index(kv[0][0]), kv[0][1])):
         none = f"{100 * float(c['none']['success']):.1f}" if "none" in c else ""
         out.append(f"| {task} | {arch} | {_pct(c['sync'])} | {none} | {int(float(c['sync']['episodes']))} | "
-                   f"{link(camp.rel(run), run)} |")
+                   f"{link(camp.rel(c['_run']), c['_run'])} |")
+    missing = sorted(set(ship) - {f"{t}_{a}" for t, a in cells} - {"ball_collision_world"})
+    out += [f"| {name} | | no competence record names the shipped checkpoint | | | |" for name in missing]
     return out + [""] + [f"- {link(camp.rel(run), run)}: {provenance(r)}" for run, r in camp.runs.items()] + [""]
 
 
@@ -461,11 +516,15 @@ def index_page(root: pathlib.Path, pages: dict[str, str]) -> str:
            "`results/<campaign>/`; each run has its record `<run>.json` (configuration and provenance), usually "
            "`<run>.csv` and `<run>.png`, and for evaluations its episode store `<run>/`, which "
            "`fbfm compare --a STORE --b STORE` pairs episode by episode.", ""]
+    ship = shipped(root)
+    out += ["The checkpoints column compares the hashes an evaluation store recorded with the shipped files "
+            "in `checkpoints/` (runs without a store cannot say).", ""]
     for name in campaigns(root):
         camp = Campaign(root, name)
         if not camp.runs:
             continue
-        out += [f"## {name}", "", "| run | kind | device | date | files | linked from |", "|---|---|---|---|---|---|"]
+        out += [f"## {name}", "", "| run | kind | device | date | checkpoints | files | linked from |",
+                "|---|---|---|---|---|---|---|"]
         for run, r in camp.runs.items():
             p = r.get("provenance", {})
             files = [link(camp.rel(run), "json")]
@@ -475,7 +534,7 @@ def index_page(root: pathlib.Path, pages: dict[str, str]) -> str:
             files += [link(store, "store")] if store else []
             cited = [page for page, text in pages.items() if camp.rel(run) in text]
             out.append(f"| {run} | {kind(r)} | {p.get('device', r.get('device', ''))} | {p.get('date', '')} | "
-                       f"{', '.join(files)} | {', '.join(cited)} |")
+                       f"{checkpoint_note(camp, run, ship)} | {', '.join(files)} | {', '.join(cited)} |")
         out.append("")
     loose = sorted(p.name for p in root.iterdir() if p.is_file())
     return "\n".join(out + ([f"Files outside any campaign: {', '.join(loose)}", ""] if loose else []))
