@@ -56,20 +56,22 @@ class Campaign:
     def rel(self, run: str, suffix: str = ".json") -> str:
         return f"results/{self.name}/{run}{suffix}"
 
-    def checkpoints(self, run: str) -> dict[str, str]:
-        """The checkpoint hashes a run's store names (cell -> sha256:...), empty without a store."""
-        store = self.store(run)
-        if not store:
-            return {}
-        cfg = json.loads((self.dir.parents[0] / store.removeprefix("results/") / "config.json").read_text())
-        return cfg.get("checkpoints", {}) if isinstance(cfg.get("checkpoints"), dict) else {}
+    def store_dir(self, run: str) -> pathlib.Path | None:
+        """The episode store of a run: its own folder, or the campaign folder when the campaign is the run."""
+        for d in (self.dir / run, self.dir if run == self.name else None):
+            if d is not None and (d / "config.json").is_file():
+                return d
+        return None
 
     def store(self, run: str) -> str | None:
-        """The episode store of a run (its folder, or the campaign folder when the campaign is the run)."""
-        for d in (self.dir / run, self.dir):
-            if (d / "config.json").is_file() and (d == self.dir / run or run == self.name):
-                return f"results/{self.name}" + (f"/{run}" if d != self.dir else "")
-        return None
+        d = self.store_dir(run)
+        return None if d is None else f"results/{self.name}" + ("" if d == self.dir else f"/{run}")
+
+    def checkpoints(self, run: str) -> dict[str, str]:
+        """The checkpoint hashes a run's store names (cell -> sha256:...), empty without a store."""
+        d = self.store_dir(run)
+        used = json.loads((d / "config.json").read_text()).get("checkpoints") if d else None
+        return used if isinstance(used, dict) else {}
 
 
 def shipped(root: pathlib.Path) -> dict[str, str]:

@@ -121,3 +121,23 @@ def test_every_campaign_is_indexed():
     for name in report_docs.campaigns(ROOT / "results"):
         if report_docs.Campaign(ROOT / "results", name).runs:
             assert f"## {name}\n" in index, name
+
+
+def test_campaign_reads_a_run_whose_folder_is_its_store(tmp_path):
+    """The layout the writers move to: results/NAME/ holds NAME.json, .csv and the store's files together."""
+    src = ROOT / "results" / "grid_cpu"
+    run = tmp_path / "push_ball_stop"
+    shutil.copytree(src / "push_ball_stop", run)
+    for suffix in (".json", ".csv"):
+        shutil.copy(src / f"push_ball_stop{suffix}", run)
+    camp = report_docs.Campaign(tmp_path, "push_ball_stop")
+    assert list(camp.runs) == ["push_ball_stop"]  # the store's config.json is no record
+    assert camp.store("push_ball_stop") == "results/push_ball_stop"
+    assert report_docs.kind(camp.runs["push_ball_stop"]) == "eval"
+    rows = camp.csv_rows("push_ball_stop")
+    fbfm = next(r for r in rows if (r["task"], r["arch"], r["method"]) == ("push", "joint", "fbfm"))
+    assert int(report_docs.store_outcomes(run, "push/joint", "fbfm").sum()) == int(fbfm["successes"])
+    # And the old layout, results/<campaign>/<run>.json beside the store <run>/, names the store by run.
+    old = report_docs.Campaign(ROOT / "results", "grid_cpu")
+    assert old.store("push_ball_stop") == "results/grid_cpu/push_ball_stop"
+    assert old.store("no_such_run") is None
