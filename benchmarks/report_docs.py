@@ -1,31 +1,41 @@
 """The generated pages of docs/ (findings, training, results index) and the README's headline table.
 
-Each page is a pure function of the JSON records under results/ and of
-checkpoints/manifest.json: no JAX, no timing, the same bytes on every run, so
-`python -m benchmarks.report --check` can compare them with what is committed.
-A campaign is a folder `results/<campaign>/`; its runs are the `<run>.json`
-records directly inside it (with `<run>.csv`, `<run>.png` and the episode
-store `<run>/` beside them), or the folder's own `<campaign>.json` when the
-campaign is one run whose store is the folder itself.
+Each page is a pure function of the records under results/ (read by
+benchmarks.report_records) and of checkpoints/manifest.json, the same bytes on
+every run, so `python -m benchmarks.report --check` can compare them with what
+is committed. Narrative that no record holds lives here as template text; the
+numbers in it are read from the records.
 """
 
 from __future__ import annotations
 
-import csv
-import hashlib
 import json
-import math
 import pathlib
+
+from benchmarks.report_records import (
+    METHOD_NAMES,
+    TASK_ORDER,
+    Campaign,
+    campaigns,
+    cells_of,
+    checkpoint_note,
+    kind,
+    link,
+    num,
+    p_value,
+    paired,
+    paired_rows,
+    pct,
+    provenance,
+    rows_of,
+    run_section,
+    scalar_table,
+    shipped,
+    span,
+)
 
 # The campaign whose evaluations fill the README's headline table; point it at a new one by name.
 HEADLINE_CAMPAIGN = "grid"
-
-# Methods in full, in the order the tables show them (fbfm_jax.apps.methods names).
-METHOD_NAMES = {
-    "sync": "sync", "none": "NONE", "rtc": "RTC", "rtc_exp": "RTC (exp prefix)", "bid": "BID",
-    "fbfm": "FBFM", "fbfm_exp": "FBFM (exp prefix)",
-}
-TASK_ORDER = ("push", "ball_stop", "push_sequence", "ball_collision")
 # What a headline campaign's records cannot say themselves (its runs kept no stores, whose configurations
 # would name the checkpoints by hash); shown under its table.
 HEADLINE_NOTES = {
@@ -33,135 +43,6 @@ HEADLINE_NOTES = {
             "models: those three rows are of their earlier checkpoints (docs/training.md has the shipped ones' "
             "competence).",
 }
-
-
-class Campaign:
-    """The records of one results/<campaign>/ folder, by run name."""
-
-    def __init__(self, root: pathlib.Path, name: str):
-        self.name, self.dir = name, root / name
-        self.runs = {}
-        for path in sorted(self.dir.glob("*.json")):
-            if path.name == "config.json":  # a store's own configuration, not a record
-                continue
-            self.runs[path.stem] = json.loads(path.read_text())
-
-    def csv_rows(self, run: str) -> list[dict] | None:
-        path = self.dir / f"{run}.csv"
-        if not path.is_file():
-            return None
-        with path.open() as f:
-            return list(csv.DictReader(f))
-
-    def rel(self, run: str, suffix: str = ".json") -> str:
-        return f"results/{self.name}/{run}{suffix}"
-
-    def store_dir(self, run: str) -> pathlib.Path | None:
-        """The episode store of a run: its own folder, or the campaign folder when the campaign is the run."""
-        for d in (self.dir / run, self.dir if run == self.name else None):
-            if d is not None and (d / "config.json").is_file():
-                return d
-        return None
-
-    def store(self, run: str) -> str | None:
-        d = self.store_dir(run)
-        return None if d is None else f"results/{self.name}" + ("" if d == self.dir else f"/{run}")
-
-    def checkpoints(self, run: str) -> dict[str, str]:
-        """The checkpoint hashes a run's store names (cell -> sha256:...), empty without a store."""
-        d = self.store_dir(run)
-        used = json.loads((d / "config.json").read_text()).get("checkpoints") if d else None
-        return used if isinstance(used, dict) else {}
-
-
-def shipped(root: pathlib.Path) -> dict[str, str]:
-    """sha256 of each shipped checkpoint (cell name -> hash), as `fbfm eval` keys its stores."""
-    return {p.stem: "sha256:" + hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted((root.parent / "checkpoints").glob("*.ckpt"))}
-
-
-def checkpoint_note(camp: Campaign, run: str, ship: dict[str, str]) -> str:
-    used = camp.checkpoints(run)
-    if not used:
-        return ""
-    other = sorted(cell for cell, h in used.items() if ship.get(cell) != h)
-    return "shipped" if not other else "not the shipped: " + ", ".join(other)
-
-
-def campaigns(root: pathlib.Path) -> list[str]:
-    return sorted(p.name for p in root.iterdir() if p.is_dir())
-
-
-def kind(record: dict) -> str:
-    if "methods" in record and "rows" in record:
-        return "eval"
-    if "order" in record and "rows" in record:
-        return "sweep"
-    if "per_slot_error_cm" in record:
-        return "predict"
-    if "stagewise" in record and "joint" in record:
-        return "mechanism"
-    if "comparison" in record:
-        return "paired comparison"
-    if "final_val_loss" in record:
-        return "training"
-    if "reached_goal_a" in record:
-        return "diagnosis"
-    return "benchmark" if "provenance" in record else "record"
-
-
-def link(path: str, text: str | None = None, depth: int = 1) -> str:
-    """A markdown link to a repository path from a page `depth` folders below the root."""
-    return f"[{text or path}]({'../' * depth}{path})"
-
-
-def provenance(r: dict) -> str:
-    p = r.get("provenance")
-    if not p:
-        return f"device {r.get('device', '?')}, JAX {r.get('jax', '?')}"
-    return (f"{p.get('device', '?')}, JAX {p.get('jax', '?')}, commit {p.get('commit', '?')}, {p.get('date', '?')}; "
-            f"command: `{p.get('command', '?')}`")
-
-
-def _num(x, digits=3) -> str:
-    """A measured value for a table: `digits` decimals below 10, fewer above, two significant digits at extremes."""
-    try:
-        x = float(x)
-    except (TypeError, ValueError):
-        return str(x)
-    if math.isnan(x):
-        return ""
-    if x == 0:
-        return "0"
-    if abs(x) < 10 ** -digits or abs(x) >= 1e5:
-        return f"{x:.2g}"
-    text = f"{x:.0f}" if abs(x) >= 100 else f"{x:.1f}" if abs(x) >= 10 else f"{x:.{digits}f}"
-    return text.rstrip("0").rstrip(".") if "." in text else text
-
-
-def _pct(row: dict) -> str:
-    return (f"{100 * float(row['success']):.1f} [{100 * float(row['ci_low']):.1f}, "
-            f"{100 * float(row['ci_high']):.1f}]")
-
-
-def _paired(row: dict, ref: str) -> str:
-    if row.get(f"vs_{ref}_wins") in (None, ""):
-        return ""
-    return (f"+{int(float(row[f'vs_{ref}_wins']))}/-{int(float(row[f'vs_{ref}_losses']))} "
-            f"(p = {_p(row[f'vs_{ref}_p'])})")
-
-
-def _p(p) -> str:
-    """An exact test's p with two significant digits (1e-13 stays readable)."""
-    return f"{float(p):.2g}"
-
-
-def _cells(record: dict, rows: list[dict]) -> dict[tuple[str, str], dict[str, dict]]:
-    cells = {}
-    for row in rows:
-        cells.setdefault((row["task"], row["arch"]), {})[row["method"]] = row
-    return dict(sorted(cells.items(), key=lambda kv: (TASK_ORDER.index(kv[0][0]) if kv[0][0] in TASK_ORDER
-                                                       else len(TASK_ORDER), kv[0][1])))
 
 
 def headline_table(root: pathlib.Path, depth: int = 0) -> list[str]:
@@ -172,7 +53,7 @@ def headline_table(root: pathlib.Path, depth: int = 0) -> list[str]:
         if kind(record) != "eval":
             continue
         runs.append(run)
-        for key, methods in _cells(record, camp.csv_rows(run) or record["rows"]).items():
+        for key, methods in cells_of(record, camp.csv_rows(run) or record["rows"]).items():
             for m in methods:
                 if m in cells.get(key, {}):  # two settings of one cell: the table would have to pick one
                     raise ValueError(f"headline campaign {HEADLINE_CAMPAIGN!r}: runs {cells[key][m]['_run']!r} and "
@@ -184,8 +65,8 @@ def headline_table(root: pathlib.Path, depth: int = 0) -> list[str]:
     head = ["task", "model"] + [METHOD_NAMES[m] for m in methods] + ["FBFM vs RTC: only FBFM / only RTC (p)"]
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for (task, arch), c in sorted(cells.items(), key=lambda kv: (TASK_ORDER.index(kv[0][0]), kv[0][1])):
-        out.append(f"| {task} | {arch} | " + " | ".join(_pct(c[m]) if m in c else "" for m in methods)
-                   + f" | {_paired(c['fbfm'], 'rtc') if 'fbfm' in c else ''} |")
+        out.append(f"| {task} | {arch} | " + " | ".join(pct(c[m]) if m in c else "" for m in methods)
+                   + f" | {paired(c['fbfm'], 'rtc') if 'fbfm' in c else ''} |")
     size = ", ".join(str(s) for s in sorted(sizes))
     note = HEADLINE_NOTES.get(HEADLINE_CAMPAIGN)
     out += ["", f"Success in % of {size} paired episodes with Wilson 95% intervals; records: "
@@ -195,125 +76,37 @@ def headline_table(root: pathlib.Path, depth: int = 0) -> list[str]:
     return out
 
 
-def eval_table(camp: Campaign, run: str) -> list[str]:
-    record = camp.runs[run]
-    rows = camp.csv_rows(run) or record["rows"]
-    out = ["| task | model | method | success % [95% CI] | vs RTC | vs NONE | state error | prefix error | "
-           "max action norm |", "|---|---|---|---|---|---|---|---|---|"]
-    for (task, arch), methods in _cells(record, rows).items():
-        for m, row in methods.items():
-            out.append(f"| {task} | {arch} | {METHOD_NAMES.get(m, m)} | {_pct(row)} | {_paired(row, 'rtc')} | "
-                       f"{_paired(row, 'none')} | {_num(row['state_error'])} | {_num(row['prefix_error'])} | "
-                       f"{_num(row['max_action_norm'], 2)} |")
-    cfg = record.get("config", {})
-    settings = ", ".join(f"{k} {cfg[k]}" for k in ("delay", "execution", "disturb", "kp", "p_z", "num_steps",
-                                                    "solver", "clock", "native_every", "seed") if k in cfg)
-    store = camp.store(run)
-    files = f"{link(camp.rel(run))}" + (f", store {link(store)}" if store else "")
-    ckpt = checkpoint_note(camp, run, shipped(camp.dir.parent))
-    ckpt = f" Checkpoints (by the store's hashes): {ckpt}." if ckpt else ""
-    return out + ["", f"Settings: {settings}.{ckpt} Record {files}; {provenance(record)}.", ""]
-
-
-def sweep_table(camp: Campaign, run: str) -> list[str]:
-    record = camp.runs[run]
-    rows = record["rows"]
-    if all(isinstance(r["value"], (int, float)) for r in rows):
-        rows = sorted(rows, key=lambda r: r["value"])
-    best = max(rows, key=lambda r: r["success"])
-    param = record["config"]["param"]
-    out = [f"| {param} | success % [95% CI] | vs best: only best / only this (p) | max action norm | "
-           "state error |", "|---|---|---|---|---|"]
-    for r in rows:
-        vs = (f"+{r['vs_best_losses']}/-{r['vs_best_wins']} (p = {_p(r['vs_best_p'])})"
-              if r is not best else "(best)")
-        out.append(f"| {r['label']} | {_pct(r)} | {vs} | {_num(r['max_action_norm'], 2)} | "
-                   f"{_num(r['state_error'])} |")
-    c = record["config"]
-    return out + ["", f"{c['task']}, {c['arch']}, {c['method']}, {c['episodes']} paired episodes per value, "
-                  f"{record['compiles']} compiles. Record {link(camp.rel(run))}; {provenance(record)}.", ""]
-
-
-def predict_table(camp: Campaign, run: str) -> list[str]:
-    record = camp.runs[run]
-    out = ["| observed slots | mode | mean error cm | within coverage cm | after coverage cm |",
-           "|---|---|---|---|---|"]
-    out += [f"| {r['coverage_slots']} | {r['mode']} | {_num(r['mean_error_cm'], 2)} | "
-            f"{_num(r['error_within_coverage_cm'], 2)} | {_num(r['error_after_coverage_cm'], 2)} |"
-            for r in record["rows"]]
-    return out + ["", f"{record['config']['episodes']} episodes. Record {link(camp.rel(run))}; plots "
-                  f"{link(camp.rel(run, '.png'))}, {link(camp.rel(run, '_strip.png'))}; {provenance(record)}.", ""]
-
-
-def scalar_table(record: dict, keys=None) -> list[str]:
-    keys = keys or [k for k, v in record.items() if isinstance(v, (int, float, str)) and k != "provenance"]
-    return ["| quantity | value |", "|---|---|"] + [f"| {k} | {_num(record[k], 4)} |" for k in keys
-                                                   if not isinstance(record[k], (dict, list))] + [""]
-
-
-def mechanism_table(camp: Campaign, run: str) -> list[str]:
-    record = camp.runs[run]
-    out = ["Stage-wise model, the context switch:", ""] + scalar_table(record["stagewise"])
-    out += ["Joint model, the direct correction:", ""] + scalar_table(record["joint"])
-    return out + [f"Record {link(camp.rel(run))}; plot {link(camp.rel(run, '.png'))}; {provenance(record)}.", ""]
-
-
-def run_section(camp: Campaign, run: str) -> list[str]:
-    record = camp.runs[run]
-    render = {"eval": eval_table, "sweep": sweep_table, "predict": predict_table, "mechanism": mechanism_table}
-    k = kind(record)
-    if k in render:
-        return [f"### {camp.name}/{run}", ""] + render[k](camp, run)
-    return [f"### {camp.name}/{run}", ""] + scalar_table(record) + [
-        f"Record {link(camp.rel(run))}; {provenance(record)}.", ""]
-
-
-def _rows_of(camp: Campaign) -> dict[tuple[str, str], dict[str, dict]]:
-    """(task, arch) -> method -> row over every evaluation of a campaign (later runs override earlier)."""
-    cells = {}
-    for run, record in sorted(camp.runs.items(), key=lambda kv: kv[1].get("provenance", {}).get("date", "")):
-        if kind(record) == "eval":
-            for key, methods in _cells(record, camp.csv_rows(run) or record["rows"]).items():
-                cells.setdefault(key, {}).update({m: dict(r, _run=run) for m, r in methods.items()})
-    return cells
-
-
-def _span(values: list[float]) -> str:
-    lo, hi = min(values), max(values)
-    return f"{100 * lo:.1f}%" if lo == hi else f"{100 * lo:.1f}-{100 * hi:.1f}%"
-
-
 def _kp(root: pathlib.Path) -> str:
     """The state gain(s) the headline campaign's evaluations ran at."""
     records = Campaign(root, HEADLINE_CAMPAIGN).runs.values()
-    return ", ".join(sorted({_num(r["config"]["kp"]) for r in records if kind(r) == "eval"}))
+    return ", ".join(sorted({num(r["config"]["kp"]) for r in records if kind(r) == "eval"}))
 
 
 def grid_reading(root: pathlib.Path) -> list[str]:
     """The grid's reading, every number read from the campaign's records."""
-    cells = _rows_of(Campaign(root, HEADLINE_CAMPAIGN))
+    cells = rows_of(Campaign(root, HEADLINE_CAMPAIGN))
     agents = {k: c for k, c in cells.items() if k[0] != "push_sequence"}
     sync = [float(c["sync"]["success"]) for c in agents.values() if "sync" in c]
     delayed = [float(c[m]["success"]) for c in agents.values() for m in ("none",) if m in c]
     out = []
     if sync and delayed:
-        out.append(f"* **The delay is the whole problem.** On push and ball_stop the models succeed in {_span(sync)} "
-                   f"of episodes synchronously; with the inference delay and no guidance (NONE) in {_span(delayed)}.")
+        out.append(f"* **The delay is the whole problem.** On push and ball_stop the models succeed in {span(sync)} "
+                   f"of episodes synchronously; with the inference delay and no guidance (NONE) in {span(delayed)}.")
     pj = cells.get(("push", "joint"), {})
     if all(m in pj for m in ("none", "rtc", "fbfm")) and \
             float(pj["fbfm"]["state_error"]) < float(pj["rtc"]["state_error"]):
-        e = {m: _num(pj[m]["state_error"]) for m in ("none", "rtc", "fbfm")}
+        e = {m: num(pj[m]["state_error"]) for m in ("none", "rtc", "fbfm")}
         out.append(f"* **FBFM does its job inside the chunk.** On push (joint) the first generated state slot's "
                    f"mean squared error against the latent then observed is {e['fbfm']} under FBFM against "
                    f"{e['rtc']} under RTC and {e['none']} under NONE, and the committed prefix is kept as RTC "
                    f"keeps it (prefix error "
-                   f"{_num(pj['fbfm']['prefix_error'])} against {_num(pj['rtc']['prefix_error'])}).")
+                   f"{num(pj['fbfm']['prefix_error'])} against {num(pj['rtc']['prefix_error'])}).")
     tests = {k: c["fbfm"] for k, c in cells.items() if c.get("fbfm", {}).get("vs_rtc_p") not in (None, "")}
     if tests:
         sig = [f"{t}/{a}" for (t, a), r in tests.items() if float(r["vs_rtc_p"]) < 0.05]
         least = min(float(r["vs_rtc_p"]) for r in tests.values())
         out.append("* **FBFM against RTC on outcomes:** " + (
-            f"no cell differs at the 5% level (smallest exact McNemar p = {_p(least)})" if not sig else
+            f"no cell differs at the 5% level (smallest exact McNemar p = {p_value(least)})" if not sig else
             f"the cells that differ at the 5% level: {', '.join(sig)}") + f" (kp = {_kp(root)}).")
     return out + [""]
 
@@ -329,16 +122,16 @@ def gain_reading(root: pathlib.Path) -> list[str]:
         task = r["config"]["task"]
         if best["max_action_norm"] > 2 * low["max_action_norm"]:
             out.append(f"* {task}: the best gain kp = {best['label']} ({100 * best['success']:.1f}%) executes actions "
-                       f"of norm up to {_num(best['max_action_norm'], 1)} (at kp = {low['label']}: "
-                       f"{_num(low['max_action_norm'], 2)}), which the environment clips, and its predicted states "
-                       f"diverge (state error {_num(best['state_error'])}): the gain works as a bang-bang "
+                       f"of norm up to {num(best['max_action_norm'], 1)} (at kp = {low['label']}: "
+                       f"{num(low['max_action_norm'], 2)}), which the environment clips, and its predicted states "
+                       f"diverge (state error {num(best['state_error'])}): the gain works as a bang-bang "
                        "correction toward the observed state, the regime the paper's App. E warns about, not as the "
                        "guided field tracking it. The gain was selected on these episodes; the next section "
                        "re-runs it on fresh ones.")
         else:
             calm = [row for row in rows if row["value"] <= 1]
             top = rows[-1]
-            out.append(f"* {task}: the search prefers no gain: {_span([row['success'] for row in calm])} for "
+            out.append(f"* {task}: the search prefers no gain: {span([row['success'] for row in calm])} for "
                        f"kp <= 1, {100 * top['success']:.1f}% at kp = {top['label']}.")
     return out + ["", "The p_z screen: with as many observed state coordinates as committed action coordinates "
                   "(n_A = n_Z) the paper's three rules (one, rms, l1) give the same p_z = 1.", ""]
@@ -355,29 +148,29 @@ def paper_table(root: pathlib.Path) -> list[str]:
         best = max(kp["rows"], key=lambda r: r["success"])
         out += [f"| P_Z screen | P_Z = 1: 0/100, action norms 2.55e7; L1 mass: 73/100 | rules coincide (n_A = n_Z); "
                 f"kp = {top['label']} plays the unattenuated role: {top['successes']}/{top['episodes']} on push, max "
-                f"action norm {_num(top['max_action_norm'], 0)}, state error {_num(top['state_error'])} |",
+                f"action norm {num(top['max_action_norm'], 0)}, state error {num(top['state_error'])} |",
                 f"| kp search | best 0.0487, 80% (16/20, screening) | push: best {best['label']}, "
                 f"{100 * best['success']:.1f}% ({best['successes']}/{best['episodes']}) |"]
     if pred:
         rows = {r["coverage_slots"]: r for r in pred["rows"]}
         last = max(rows)
         out += [f"| prediction (ball centre) | 173.84 px -> 3.05 px with 30 slots | "
-                f"{_num(rows[0]['mean_error_cm'], 2)} cm open loop -> {_num(rows[last]['mean_error_cm'], 2)} cm with "
+                f"{num(rows[0]['mean_error_cm'], 2)} cm open loop -> {num(rows[last]['mean_error_cm'], 2)} cm with "
                 f"{last} slots ({pred['config']['episodes']} episodes); "
-                + ", ".join(f"{k} slots {_num(v['mean_error_cm'], 2)} cm" for k, v in rows.items() if 0 < k < last)
+                + ", ".join(f"{k} slots {num(v['mean_error_cm'], 2)} cm" for k, v in rows.items() if 0 < k < last)
                 + " |"]
     if mech:
         s, j = mech["stagewise"], mech["joint"]
         out += [f"| stage-wise context switch | 7.39x the repeat floor, above it at all 51 steps, AUC ratio 2.52 | "
-                f"{_num(s['switch_over_bf16_floor'], 1)}x the bf16 repeat floor (an f32 repeat gives "
-                f"{_num(s['fresh_action_rms_repeat'])}), above it at {s['steps_switch_above_floor']} of "
-                f"{len(s['velocity_rms_switch_per_step'])} steps, AUC ratio {_num(s['auc_ratio'], 1)} "
+                f"{num(s['switch_over_bf16_floor'], 1)}x the bf16 repeat floor (an f32 repeat gives "
+                f"{num(s['fresh_action_rms_repeat'])}), above it at {s['steps_switch_above_floor']} of "
+                f"{len(s['velocity_rms_switch_per_step'])} steps, AUC ratio {num(s['auc_ratio'], 1)} "
                 f"({mech['config']['windows']} windows) |",
-                f"| next-state latent MSE, RTC -> FBFM | 0.6828 -> 0.6751 | {_num(s['next_state_mse_rtc'], 4)} -> "
-                f"{_num(s['next_state_mse_fbfm'], 4)} (stage-wise) |",
+                f"| next-state latent MSE, RTC -> FBFM | 0.6828 -> 0.6751 | {num(s['next_state_mse_rtc'], 4)} -> "
+                f"{num(s['next_state_mse_fbfm'], 4)} (stage-wise) |",
                 f"| joint direct correction | nonzero action correction from a state residual | "
-                f"the norm of lam J_ZA^T e_Z is {_num(j['action_correction_from_state_residual'], 2)} against "
-                f"{_num(j['state_correction'], 2)} on the states; zero at "
+                f"the norm of lam J_ZA^T e_Z is {num(j['action_correction_from_state_residual'], 2)} against "
+                f"{num(j['state_correction'], 2)} on the states; zero at "
                 f"{j['evaluations_with_zero_action_correction']} of {j['evaluations_with_state_feedback']} "
                 "evaluations with feedback |"]
     return out + [""]
@@ -451,14 +244,14 @@ def training_page(root: pathlib.Path, manifest_path: pathlib.Path) -> str:
            "|---|---|---|---|---|---|---|---|"]
     for name, e in manifest["checkpoints"].items():
         out.append(f"| {name} | {e['task']} | {e['arch']} | {e['params']:,} | {len(_stages(e))} | {e['steps']:,} | "
-                   f"{_num(e['final_val_loss'], 4)} | {e['model_config'].get('condition_map', 'identity')} |")
+                   f"{num(e['final_val_loss'], 4)} | {e['model_config'].get('condition_map', 'identity')} |")
     out.append("")
     for name, e in manifest["checkpoints"].items():
         out += [f"### {name}", "", "| stage | steps | batch | device | JAX | wall s | steps / s | validation loss | "
                 "date |", "|---|---|---|---|---|---|---|---|---|"]
         stages = _stages(e)
         out += [f"| {s['stage']} | {s['steps']:,} | {s.get('batch_size', '')} | {s['device']} | {s.get('jax', '')} | "
-                f"{_num(s['wall_s'], 0)} | {_num(s.get('steps_per_s', ''), 1)} | {_num(s['final_val_loss'], 4)} | "
+                f"{num(s['wall_s'], 0)} | {num(s.get('steps_per_s', ''), 1)} | {num(s['final_val_loss'], 4)} | "
                 f"{s['date']} |" for s in stages]
         out += [""] + [f"- stage {s['stage']}: `{s['command']}`" + (f"; {s['note']}" if s.get("note") else "")
                        + (f" (code: {s['code']})" if s.get("code") else "") for s in stages] + [""]
@@ -478,7 +271,7 @@ def training_page(root: pathlib.Path, manifest_path: pathlib.Path) -> str:
         keys = [k for k, v in next(iter(diag.runs.values())).items() if isinstance(v, (int, float))]
         out += ["## Where push_sequence failed (`python -m benchmarks.diagnose_push_sequence`)", "",
                 "| quantity | " + " | ".join(diag.runs) + " |", "|---|" + "---|" * len(diag.runs)]
-        out += [f"| {k} | " + " | ".join(_num(r.get(k, ""), 3) for r in diag.runs.values()) + " |" for k in keys]
+        out += [f"| {k} | " + " | ".join(num(r.get(k, ""), 3) for r in diag.runs.values()) + " |" for k in keys]
         out += [""] + [f"- {link(diag.rel(run), run)}: {provenance(r)}" for run, r in diag.runs.items()] + [""]
     cost = Campaign(root, "training_cost")
     for run, r in cost.runs.items():
@@ -494,7 +287,7 @@ def competence_section(root: pathlib.Path) -> list[str]:
     cells = {}
     for run, record in camp.runs.items():
         used = camp.checkpoints(run)
-        for key, methods in _cells(record, camp.csv_rows(run) or record["rows"]).items():
+        for key, methods in cells_of(record, camp.csv_rows(run) or record["rows"]).items():
             if used.get(f"{key[0]}_{key[1]}") == ship.get(f"{key[0]}_{key[1]}"):
                 cells[key] = dict(methods, _run=run)
     if not cells:
@@ -505,7 +298,7 @@ def competence_section(root: pathlib.Path) -> list[str]:
            "| task | model | sync % [95% CI] | NONE % | episodes | record |", "|---|---|---|---|---|---|"]
     for (task, arch), c in sorted(cells.items(), key=lambda kv: (TASK_ORDER.index(kv[0][0]), kv[0][1])):
         none = f"{100 * float(c['none']['success']):.1f}" if "none" in c else ""
-        out.append(f"| {task} | {arch} | {_pct(c['sync'])} | {none} | {int(float(c['sync']['episodes']))} | "
+        out.append(f"| {task} | {arch} | {pct(c['sync'])} | {none} | {int(float(c['sync']['episodes']))} | "
                    f"{link(camp.rel(c['_run']), c['_run'])} |")
     missing = sorted(set(ship) - {f"{t}_{a}" for t, a in cells} - {"ball_collision_world"})
     out += [f"| {name} | | no competence record names the shipped checkpoint | | | |" for name in missing]
@@ -605,44 +398,3 @@ TRAINING_PAIRS = [
     ("competence/push_sequence_goal_queue", "stage_checks/push_sequence_stagewise_steps20",
      "push_sequence/stagewise", "sync", "10 -> 20 solver steps per flow"),
 ]
-PAIRING_KEYS = ("seed", "episodes", "disturb")  # fbfm_jax.apps.compare's: they fix which episodes a store holds
-
-
-def store_outcomes(store: pathlib.Path, cell: str, method: str):
-    """Per-episode successes of `method` in `cell` of an eval store, in episode order (numpy only)."""
-    import numpy as np
-
-    task, arch = cell.split("/")
-    chunks = []
-    for path in sorted(store.glob(f"{task}_{arch}_*.npz")):
-        group, start = path.stem[len(f"{task}_{arch}_"):].rsplit("_", 1)
-        if method in group.split("-"):
-            chunks.append((int(start), path))
-    if not chunks:
-        raise ValueError(f"{store} holds no episodes of {method!r} in {cell!r}")
-    parts = []
-    for _, path in sorted(chunks):
-        with np.load(path) as z:
-            parts.append(z[f"{method}/success"])
-    return np.concatenate(parts)
-
-
-def paired_rows(root: pathlib.Path, pairs, depth: int = 1) -> list[str]:
-    from fbfm_jax import stats  # numpy only; the same test `fbfm compare` runs
-
-    out = ["| B against A | A | B | cell, method | episodes | A % | B % | only B / only A | exact McNemar p |",
-           "|---|---|---|---|---|---|---|---|---|"]
-    for a, b, cell, method, what in pairs:
-        ca, cb = (json.loads((root / s / "config.json").read_text()) for s in (a, b))
-        for k in PAIRING_KEYS:
-            if ca.get(k) != cb.get(k):
-                raise ValueError(f"paired comparison {a} vs {b}: {k} is {ca.get(k)!r} and {cb.get(k)!r}")
-        xa, xb = store_outcomes(root / a, cell, method), store_outcomes(root / b, cell, method)
-        ps = stats.paired_summary(xa, xb)
-        name_a, name_b = a.removeprefix("results/"), b.removeprefix("results/")
-        out.append(f"| {what} | {link(a, name_a, depth)} | {link(b, name_b, depth)} | "
-                   f"{cell}, {METHOD_NAMES.get(method, method)} | {xa.size} | {100 * ps.rate_a:.1f} | "
-                   f"{100 * ps.rate_b:.1f} | "
-                   f"+{ps.b_only}/-{ps.a_only} | {_p(ps.p_value)} |")
-    return out + ["", "Each row is `fbfm compare --a A --b B --cell CELL --method M` on the two stores, which pair "
-                  "by seed, episode count and disturbances.", ""]

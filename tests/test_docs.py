@@ -12,7 +12,7 @@ import shutil
 import numpy as np
 import pytest
 
-from benchmarks import report, report_docs
+from benchmarks import report, report_docs, report_records
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -78,13 +78,13 @@ def test_headline_refuses_a_campaign_with_two_settings_of_a_cell(monkeypatch):
 
 def test_store_outcomes_agree_with_the_record():
     """The paired tables read stores episode by episode; their sums are the record's success counts."""
-    camp = report_docs.Campaign(ROOT / "results", "grid_cpu")
+    camp = report_records.Campaign(ROOT / "results", "grid_cpu")
     for row in camp.runs["push_ball_stop"]["rows"]:
-        x = report_docs.store_outcomes(camp.dir / "push_ball_stop", f"{row['task']}/{row['arch']}", row["method"])
+        x = report_records.store_outcomes(camp.dir / "push_ball_stop", f"{row['task']}/{row['arch']}", row["method"])
         assert x.dtype == np.bool_ and x.size == row["episodes"]
         assert int(x.sum()) == row["successes"], row
     with pytest.raises(ValueError, match="no episodes of 'bid'"):
-        report_docs.store_outcomes(camp.dir / "push_ball_stop", "push/joint", "bid")
+        report_records.store_outcomes(camp.dir / "push_ball_stop", "push/joint", "bid")
 
 
 def test_readme_is_at_most_250_lines():
@@ -118,8 +118,8 @@ def test_links_resolve(page):
 
 def test_every_campaign_is_indexed():
     index = (ROOT / "docs" / "results_index.md").read_text()
-    for name in report_docs.campaigns(ROOT / "results"):
-        if report_docs.Campaign(ROOT / "results", name).runs:
+    for name in report_records.campaigns(ROOT / "results"):
+        if report_records.Campaign(ROOT / "results", name).runs:
             assert f"## {name}\n" in index, name
 
 
@@ -130,14 +130,14 @@ def test_campaign_reads_a_run_whose_folder_is_its_store(tmp_path):
     shutil.copytree(src / "push_ball_stop", run)
     for suffix in (".json", ".csv"):
         shutil.copy(src / f"push_ball_stop{suffix}", run)
-    camp = report_docs.Campaign(tmp_path, "push_ball_stop")
+    camp = report_records.Campaign(tmp_path, "push_ball_stop")
     assert list(camp.runs) == ["push_ball_stop"]  # the store's config.json is no record
     assert camp.store("push_ball_stop") == "results/push_ball_stop"
-    assert report_docs.kind(camp.runs["push_ball_stop"]) == "eval"
+    assert report_records.kind(camp.runs["push_ball_stop"]) == "eval"
     rows = camp.csv_rows("push_ball_stop")
     fbfm = next(r for r in rows if (r["task"], r["arch"], r["method"]) == ("push", "joint", "fbfm"))
-    assert int(report_docs.store_outcomes(run, "push/joint", "fbfm").sum()) == int(fbfm["successes"])
+    assert int(report_records.store_outcomes(run, "push/joint", "fbfm").sum()) == int(fbfm["successes"])
     # And the old layout, results/<campaign>/<run>.json beside the store <run>/, names the store by run.
-    old = report_docs.Campaign(ROOT / "results", "grid_cpu")
+    old = report_records.Campaign(ROOT / "results", "grid_cpu")
     assert old.store("push_ball_stop") == "results/grid_cpu/push_ball_stop"
     assert old.store("no_such_run") is None

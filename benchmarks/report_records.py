@@ -1,0 +1,283 @@
+"""Reading the JSON records of results/<campaign>/ and rendering them as markdown tables.
+
+A campaign is a folder `results/<campaign>/`; its runs are the `<run>.json`
+records directly inside it (with `<run>.csv`, `<run>.png` and the episode
+store `<run>/` beside them), or the folder's own `<campaign>.json` when the
+campaign is one run whose store is the folder itself. Everything here reads
+files and formats numbers: no JAX, so the pages built on it are deterministic
+and quick to check.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+import pathlib
+
+# Methods in full, in the order the tables show them (fbfm_jax.apps.methods names).
+METHOD_NAMES = {
+    "sync": "sync", "none": "NONE", "rtc": "RTC", "rtc_exp": "RTC (exp prefix)", "bid": "BID",
+    "fbfm": "FBFM", "fbfm_exp": "FBFM (exp prefix)",
+}
+TASK_ORDER = ("push", "ball_stop", "push_sequence", "ball_collision")
+
+PAIRING_KEYS = ("seed", "episodes", "disturb")  # fbfm_jax.apps.compare's: they fix which episodes a store holds
+
+
+class Campaign:
+    """The records of one results/<campaign>/ folder, by run name."""
+
+    def __init__(self, root: pathlib.Path, name: str):
+        self.name, self.dir = name, root / name
+        self.runs = {}
+        for path in sorted(self.dir.glob("*.json")):
+            if path.name == "config.json":  # a store's own configuration, not a record
+                continue
+            self.runs[path.stem] = json.loads(path.read_text())
+
+    def csv_rows(self, run: str) -> list[dict] | None:
+        path = self.dir / f"{run}.csv"
+        if not path.is_file():
+            return None
+        with path.open() as f:
+            return list(csv.DictReader(f))
+
+    def rel(self, run: str, suffix: str = ".json") -> str:
+        return f"results/{self.name}/{run}{suffix}"
+
+    def store_dir(self, run: str) -> pathlib.Path | None:
+        """The episode store of a run: its own folder, or the campaign folder when the campaign is the run."""
+        for d in (self.dir / run, self.dir if run == self.name else None):
+            if d is not None and (d / "config.json").is_file():
+                return d
+        return None
+
+    def store(self, run: str) -> str | None:
+        d = self.store_dir(run)
+        return None if d is None else f"results/{self.name}" + ("" if d == self.dir else f"/{run}")
+
+    def checkpoints(self, run: str) -> dict[str, str]:
+        """The checkpoint hashes a run's store names (cell -> sha256:...), empty without a store."""
+        d = self.store_dir(run)
+        used = json.loads((d / "config.json").read_text()).get("checkpoints") if d else None
+        return used if isinstance(used, dict) else {}
+
+
+def shipped(root: pathlib.Path) -> dict[str, str]:
+    """sha256 of each shipped checkpoint (cell name -> hash), as `fbfm eval` keys its stores."""
+    return {p.stem: "sha256:" + hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted((root.parent / "checkpoints").glob("*.ckpt"))}
+
+
+def checkpoint_note(camp: Campaign, run: str, ship: dict[str, str]) -> str:
+    used = camp.checkpoints(run)
+    if not used:
+        return ""
+    other = sorted(cell for cell, h in used.items() if ship.get(cell) != h)
+    return "shipped" if not other else "not the shipped: " + ", ".join(other)
+
+
+def campaigns(root: pathlib.Path) -> list[str]:
+    return sorted(p.name for p in root.iterdir() if p.is_dir())
+
+
+def kind(record: dict) -> str:
+    if "methods" in record and "rows" in record:
+        return "eval"
+    if "order" in record and "rows" in record:
+        return "sweep"
+    if "per_slot_error_cm" in record:
+        return "predict"
+    if "stagewise" in record and "joint" in record:
+        return "mechanism"
+    if "comparison" in record:
+        return "paired comparison"
+    if "final_val_loss" in record:
+        return "training"
+    if "reached_goal_a" in record:
+        return "diagnosis"
+    return "benchmark" if "provenance" in record else "record"
+
+
+def link(path: str, text: str | None = None, depth: int = 1) -> str:
+    """A markdown link to a repository path from a page `depth` folders below the root."""
+    return f"[{text or path}]({'../' * depth}{path})"
+
+
+def provenance(r: dict) -> str:
+    p = r.get("provenance")
+    if not p:
+        return f"device {r.get('device', '?')}, JAX {r.get('jax', '?')}"
+    return (f"{p.get('device', '?')}, JAX {p.get('jax', '?')}, commit {p.get('commit', '?')}, {p.get('date', '?')}; "
+            f"command: `{p.get('command', '?')}`")
+
+
+def num(x, digits=3) -> str:
+    """A measured value for a table: `digits` decimals below 10, fewer above, two significant digits at extremes."""
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return str(x)
+    if math.isnan(x):
+        return ""
+    if x == 0:
+        return "0"
+    if abs(x) < 10 ** -digits or abs(x) >= 1e5:
+        return f"{x:.2g}"
+    text = f"{x:.0f}" if abs(x) >= 100 else f"{x:.1f}" if abs(x) >= 10 else f"{x:.{digits}f}"
+    return text.rstrip("0").rstrip(".") if "." in text else text
+
+
+def pct(row: dict) -> str:
+    return (f"{100 * float(row['success']):.1f} [{100 * float(row['ci_low']):.1f}, "
+            f"{100 * float(row['ci_high']):.1f}]")
+
+
+def paired(row: dict, ref: str) -> str:
+    if row.get(f"vs_{ref}_wins") in (None, ""):
+        return ""
+    return (f"+{int(float(row[f'vs_{ref}_wins']))}/-{int(float(row[f'vs_{ref}_losses']))} "
+            f"(p = {p_value(row[f'vs_{ref}_p'])})")
+
+
+def p_value(p) -> str:
+    """An exact test's p with two significant digits (1e-13 stays readable)."""
+    return f"{float(p):.2g}"
+
+
+def cells_of(record: dict, rows: list[dict]) -> dict[tuple[str, str], dict[str, dict]]:
+    cells = {}
+    for row in rows:
+        cells.setdefault((row["task"], row["arch"]), {})[row["method"]] = row
+    return dict(sorted(cells.items(), key=lambda kv: (TASK_ORDER.index(kv[0][0]) if kv[0][0] in TASK_ORDER
+                                                       else len(TASK_ORDER), kv[0][1])))
+
+
+def eval_table(camp: Campaign, run: str) -> list[str]:
+    record = camp.runs[run]
+    rows = camp.csv_rows(run) or record["rows"]
+    out = ["| task | model | method | success % [95% CI] | vs RTC | vs NONE | state error | prefix error | "
+           "max action norm |", "|---|---|---|---|---|---|---|---|---|"]
+    for (task, arch), methods in cells_of(record, rows).items():
+        for m, row in methods.items():
+            out.append(f"| {task} | {arch} | {METHOD_NAMES.get(m, m)} | {pct(row)} | {paired(row, 'rtc')} | "
+                       f"{paired(row, 'none')} | {num(row['state_error'])} | {num(row['prefix_error'])} | "
+                       f"{num(row['max_action_norm'], 2)} |")
+    cfg = record.get("config", {})
+    settings = ", ".join(f"{k} {cfg[k]}" for k in ("delay", "execution", "disturb", "kp", "p_z", "num_steps",
+                                                    "solver", "clock", "native_every", "seed") if k in cfg)
+    store = camp.store(run)
+    files = f"{link(camp.rel(run))}" + (f", store {link(store)}" if store else "")
+    ckpt = checkpoint_note(camp, run, shipped(camp.dir.parent))
+    ckpt = f" Checkpoints (by the store's hashes): {ckpt}." if ckpt else ""
+    return out + ["", f"Settings: {settings}.{ckpt} Record {files}; {provenance(record)}.", ""]
+
+
+def sweep_table(camp: Campaign, run: str) -> list[str]:
+    record = camp.runs[run]
+    rows = record["rows"]
+    if all(isinstance(r["value"], (int, float)) for r in rows):
+        rows = sorted(rows, key=lambda r: r["value"])
+    best = max(rows, key=lambda r: r["success"])
+    param = record["config"]["param"]
+    out = [f"| {param} | success % [95% CI] | vs best: only best / only this (p) | max action norm | "
+           "state error |", "|---|---|---|---|---|"]
+    for r in rows:
+        vs = (f"+{r['vs_best_losses']}/-{r['vs_best_wins']} (p = {p_value(r['vs_best_p'])})"
+              if r is not best else "(best)")
+        out.append(f"| {r['label']} | {pct(r)} | {vs} | {num(r['max_action_norm'], 2)} | "
+                   f"{num(r['state_error'])} |")
+    c = record["config"]
+    return out + ["", f"{c['task']}, {c['arch']}, {c['method']}, {c['episodes']} paired episodes per value, "
+                  f"{record['compiles']} compiles. Record {link(camp.rel(run))}; {provenance(record)}.", ""]
+
+
+def predict_table(camp: Campaign, run: str) -> list[str]:
+    record = camp.runs[run]
+    out = ["| observed slots | mode | mean error cm | within coverage cm | after coverage cm |",
+           "|---|---|---|---|---|"]
+    out += [f"| {r['coverage_slots']} | {r['mode']} | {num(r['mean_error_cm'], 2)} | "
+            f"{num(r['error_within_coverage_cm'], 2)} | {num(r['error_after_coverage_cm'], 2)} |"
+            for r in record["rows"]]
+    return out + ["", f"{record['config']['episodes']} episodes. Record {link(camp.rel(run))}; plots "
+                  f"{link(camp.rel(run, '.png'))}, {link(camp.rel(run, '_strip.png'))}; {provenance(record)}.", ""]
+
+
+def scalar_table(record: dict, keys=None) -> list[str]:
+    keys = keys or [k for k, v in record.items() if isinstance(v, (int, float, str)) and k != "provenance"]
+    return ["| quantity | value |", "|---|---|"] + [f"| {k} | {num(record[k], 4)} |" for k in keys
+                                                   if not isinstance(record[k], (dict, list))] + [""]
+
+
+def mechanism_table(camp: Campaign, run: str) -> list[str]:
+    record = camp.runs[run]
+    out = ["Stage-wise model, the context switch:", ""] + scalar_table(record["stagewise"])
+    out += ["Joint model, the direct correction:", ""] + scalar_table(record["joint"])
+    return out + [f"Record {link(camp.rel(run))}; plot {link(camp.rel(run, '.png'))}; {provenance(record)}.", ""]
+
+
+def run_section(camp: Campaign, run: str) -> list[str]:
+    record = camp.runs[run]
+    render = {"eval": eval_table, "sweep": sweep_table, "predict": predict_table, "mechanism": mechanism_table}
+    k = kind(record)
+    if k in render:
+        return [f"### {camp.name}/{run}", ""] + render[k](camp, run)
+    return [f"### {camp.name}/{run}", ""] + scalar_table(record) + [
+        f"Record {link(camp.rel(run))}; {provenance(record)}.", ""]
+
+
+def rows_of(camp: Campaign) -> dict[tuple[str, str], dict[str, dict]]:
+    """(task, arch) -> method -> row over every evaluation of a campaign (later runs override earlier)."""
+    cells = {}
+    for run, record in sorted(camp.runs.items(), key=lambda kv: kv[1].get("provenance", {}).get("date", "")):
+        if kind(record) == "eval":
+            for key, methods in cells_of(record, camp.csv_rows(run) or record["rows"]).items():
+                cells.setdefault(key, {}).update({m: dict(r, _run=run) for m, r in methods.items()})
+    return cells
+
+
+def span(values: list[float]) -> str:
+    lo, hi = min(values), max(values)
+    return f"{100 * lo:.1f}%" if lo == hi else f"{100 * lo:.1f}-{100 * hi:.1f}%"
+
+
+def store_outcomes(store: pathlib.Path, cell: str, method: str):
+    """Per-episode successes of `method` in `cell` of an eval store, in episode order (numpy only)."""
+    import numpy as np
+
+    task, arch = cell.split("/")
+    chunks = []
+    for path in sorted(store.glob(f"{task}_{arch}_*.npz")):
+        group, start = path.stem[len(f"{task}_{arch}_"):].rsplit("_", 1)
+        if method in group.split("-"):
+            chunks.append((int(start), path))
+    if not chunks:
+        raise ValueError(f"{store} holds no episodes of {method!r} in {cell!r}")
+    parts = []
+    for _, path in sorted(chunks):
+        with np.load(path) as z:
+            parts.append(z[f"{method}/success"])
+    return np.concatenate(parts)
+
+
+def paired_rows(root: pathlib.Path, pairs, depth: int = 1) -> list[str]:
+    from fbfm_jax import stats  # numpy only; the same test `fbfm compare` runs
+
+    out = ["| B against A | A | B | cell, method | episodes | A % | B % | only B / only A | exact McNemar p |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for a, b, cell, method, what in pairs:
+        ca, cb = (json.loads((root / s / "config.json").read_text()) for s in (a, b))
+        for k in PAIRING_KEYS:
+            if ca.get(k) != cb.get(k):
+                raise ValueError(f"paired comparison {a} vs {b}: {k} is {ca.get(k)!r} and {cb.get(k)!r}")
+        xa, xb = store_outcomes(root / a, cell, method), store_outcomes(root / b, cell, method)
+        ps = stats.paired_summary(xa, xb)
+        name_a, name_b = a.removeprefix("results/"), b.removeprefix("results/")
+        out.append(f"| {what} | {link(a, name_a, depth)} | {link(b, name_b, depth)} | "
+                   f"{cell}, {METHOD_NAMES.get(method, method)} | {xa.size} | {100 * ps.rate_a:.1f} | "
+                   f"{100 * ps.rate_b:.1f} | "
+                   f"+{ps.b_only}/-{ps.a_only} | {p_value(ps.p_value)} |")
+    return out + ["", "Each row is `fbfm compare --a A --b B --cell CELL --method M` on the two stores, which pair "
+                  "by seed, episode count and disturbances.", ""]
