@@ -27,7 +27,8 @@ DOCS = ROOT / "docs"
 
 
 def _load(path: pathlib.Path) -> dict | None:
-    return json.loads(path.read_text()) if path.is_file() else None
+    """A record, with the repository path it was read from (`_file`) for its link."""
+    return dict(json.loads(path.read_text()), _file=_repo_path(path)) if path.is_file() else None
 
 
 def _prov(r: dict) -> str:
@@ -36,8 +37,9 @@ def _prov(r: dict) -> str:
                if r.get("partial") else "")
     # `--kernels xla` (and a plain scan) traces attention heads-first on a GPU since commit 788fbf6: say which
     layout = f", attention {p['default_attention']} by default" if p.get("default_attention") else ""
+    record = f"; record [{r['_file'].rsplit('/', 1)[-1]}](../{r['_file']})" if "_file" in r else ""
     return (f"{p['device']}, JAX {p['jax']}, commit {p['commit']}{layout}, {p['date']}; command: "
-            f"`{p['command']}`{stopped}")
+            f"`{p['command']}`{stopped}{record}")
 
 
 def overhead_table(g: dict) -> list[str]:

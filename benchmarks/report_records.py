@@ -80,7 +80,15 @@ def checkpoint_note(camp: Campaign, run: str, ship: dict[str, str]) -> str:
 
 
 def campaigns(root: pathlib.Path) -> list[str]:
-    return sorted(p.name for p in root.iterdir() if p.is_dir())
+    """Campaign names under `root`: every folder holding records, nested ones as `parent/child`
+    (results/benchmarks/gpu). An episode store holds only its config.json and chunks; a store that also holds
+    its own `<name>.json` is a one-run campaign."""
+    found = []
+    for d in sorted(p for p in root.rglob("*") if p.is_dir()):
+        records = [f for f in d.glob("*.json") if f.name != "config.json"]
+        if records and (not (d / "config.json").is_file() or (d / f"{d.name}.json").is_file()):
+            found.append(d.relative_to(root).as_posix())
+    return found
 
 
 def kind(record: dict) -> str:

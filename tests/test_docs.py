@@ -116,11 +116,13 @@ def test_links_resolve(page):
     assert links, f"{page.name} links nothing"
 
 
-def test_every_campaign_is_indexed():
+def test_every_record_is_indexed():
+    """Each JSON record under results/ (not a store's config.json) has its row and link in the index."""
     index = (ROOT / "docs" / "results_index.md").read_text()
-    for name in report_records.campaigns(ROOT / "results"):
-        if report_records.Campaign(ROOT / "results", name).runs:
-            assert f"## {name}\n" in index, name
+    records = [f for f in (ROOT / "results").rglob("*.json") if f.name != "config.json"]
+    assert len(records) > 50
+    missing = [str(f.relative_to(ROOT)) for f in records if f"(../{f.relative_to(ROOT).as_posix()})" not in index]
+    assert not missing, f"records the index does not link: {missing}"
 
 
 def test_campaign_reads_a_run_whose_folder_is_its_store(tmp_path):
