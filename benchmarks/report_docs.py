@@ -45,6 +45,18 @@ HEADLINE_NOTES = {
 }
 
 
+def _settings(camp: Campaign, runs: list[str]) -> str:
+    """The protocol settings every run of the campaign shares, as a clause."""
+    cfgs = [camp.runs[r]["config"] for r in runs]
+    shared = {k: cfgs[0][k] for k in ("delay", "execution", "num_steps", "solver", "clock", "disturb", "kp")
+              if all(k in c and c[k] == cfgs[0][k] for c in cfgs)}
+    words = {"delay": "delay {}", "execution": "execution horizon {}", "num_steps": "{} solver steps",
+             "solver": "solver {}", "clock": "{} clock", "disturb": "disturbances {}", "kp": "kp = {}"}
+    if shared.get("execution") == 0 and "delay" in shared:  # 0 means s = delay (the paper's protocol)
+        shared["execution"] = shared["delay"]
+    return "".join(f", {words[k].format(num(v) if isinstance(v, float) else v)}" for k, v in shared.items())
+
+
 def headline_table(root: pathlib.Path, depth: int = 0) -> list[str]:
     """Success per (task, model) and method over the headline campaign's evaluations, one row per cell."""
     camp = Campaign(root, HEADLINE_CAMPAIGN)
@@ -69,7 +81,7 @@ def headline_table(root: pathlib.Path, depth: int = 0) -> list[str]:
                    + f" | {paired(c['fbfm'], 'rtc') if 'fbfm' in c else ''} |")
     size = ", ".join(str(s) for s in sorted(sizes))
     note = HEADLINE_NOTES.get(HEADLINE_CAMPAIGN)
-    out += ["", f"Success in % of {size} paired episodes with Wilson 95% intervals; records: "
+    out += ["", f"Success in % of {size} paired episodes with Wilson 95% intervals{_settings(camp, runs)}; records: "
             + ", ".join(link(camp.rel(r), f"{r}.json", depth) for r in runs)
             + f" (provenance in each; all campaigns in "
             f"{link('docs/results_index.md', 'docs/results_index.md', depth)})." + (f" {note}" if note else "")]

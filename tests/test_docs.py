@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
+import json
 import pathlib
 import re
 import shutil
@@ -66,6 +67,8 @@ def test_headline_follows_the_named_campaign(tmp_path, monkeypatch):
     assert f"+{fbfm['vs_rtc_wins']}/-{fbfm['vs_rtc_losses']} (p = {float(fbfm['vs_rtc_p']):.2g}) |" in table
     assert "results/new_grid/push_ball_stop.json" in table and "results/grid/" not in table
     assert f"{sync['episodes']} paired episodes" in table
+    cfg = json.loads((tmp_path / "new_grid" / "push_ball_stop.json").read_text())["config"]
+    assert f", delay {cfg['delay']}, execution horizon {cfg['execution'] or cfg['delay']}," in table
     assert table.count("\n| push") == 1 and table.count("\n| ball_stop") == 1
 
 
