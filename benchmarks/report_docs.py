@@ -336,7 +336,7 @@ def index_page(root: pathlib.Path, pages: dict[str, str]) -> str:
             p = r.get("provenance", {})
             files = [link(camp.rel(run), "json")]
             files += [link(camp.rel(run, s), s[1:]) for s in (".csv", ".png")
-                      if (camp.dir / f"{run}{s}").is_file()]
+                      if camp.has(run, s)]
             store = camp.store(run)
             files += [link(store, "store")] if store else []
             cited = [page for page, text in pages.items() if camp.rel(run) in text]

@@ -26,37 +26,51 @@ TASK_ORDER = ("push", "ball_stop", "push_sequence", "ball_collision")
 PAIRING_KEYS = ("seed", "episodes", "disturb")  # fbfm_jax.apps.compare's: they fix which episodes a store holds
 
 
+def _is_run_folder(d: pathlib.Path, root: pathlib.Path) -> bool:
+    """A run's own folder inside a campaign (`<campaign>/<run>/<run>.json`, the store's files beside it)."""
+    return d.parent != root and (d / f"{d.name}.json").is_file()
+
+
 class Campaign:
-    """The records of one results/<campaign>/ folder, by run name."""
+    """The records of one results/<campaign>/ folder, by run name, in either layout: `<campaign>/<run>.json`
+    beside the store `<campaign>/<run>/`, or everything of a run in `<campaign>/<run>/` (`<run>.json` among the
+    store's files); a campaign that is one run may be `<name>/<name>.json` itself."""
 
     def __init__(self, root: pathlib.Path, name: str):
-        self.name, self.dir = name, root / name
-        self.runs = {}
+        self.root, self.name, self.dir = root, name, root / name
+        self.home = {}  # run -> the folder holding its record, CSV and plot
         for path in sorted(self.dir.glob("*.json")):
-            if path.name == "config.json":  # a store's own configuration, not a record
-                continue
-            self.runs[path.stem] = json.loads(path.read_text())
+            if path.name != "config.json":  # a store's own configuration is no record
+                self.home[path.stem] = self.dir
+        for d in sorted(p for p in self.dir.glob("*/") if _is_run_folder(p, root)):
+            self.home.setdefault(d.name, d)
+        self.runs = {run: json.loads((d / f"{run}.json").read_text()) for run, d in sorted(self.home.items())}
 
     def csv_rows(self, run: str) -> list[dict] | None:
-        path = self.dir / f"{run}.csv"
+        path = self.home[run] / f"{run}.csv"
         if not path.is_file():
             return None
         with path.open() as f:
             return list(csv.DictReader(f))
 
+    def has(self, run: str, suffix: str) -> bool:
+        return (self.home[run] / f"{run}{suffix}").is_file()
+
     def rel(self, run: str, suffix: str = ".json") -> str:
-        return f"results/{self.name}/{run}{suffix}"
+        """The repository path of one of a run's files (`results/...`)."""
+        return "results/" + (self.home[run] / f"{run}{suffix}").relative_to(self.root).as_posix()
 
     def store_dir(self, run: str) -> pathlib.Path | None:
-        """The episode store of a run: its own folder, or the campaign folder when the campaign is the run."""
-        for d in (self.dir / run, self.dir if run == self.name else None):
+        """The episode store of a run: beside its record, or the folder that holds its record."""
+        home = self.home.get(run)
+        for d in (None if home is None else home / run, home if home is not None and home.name == run else None):
             if d is not None and (d / "config.json").is_file():
                 return d
         return None
 
     def store(self, run: str) -> str | None:
         d = self.store_dir(run)
-        return None if d is None else f"results/{self.name}" + ("" if d == self.dir else f"/{run}")
+        return None if d is None else "results/" + d.relative_to(self.root).as_posix()
 
     def checkpoints(self, run: str) -> dict[str, str]:
         """The checkpoint hashes a run's store names (cell -> sha256:...), empty without a store."""
@@ -80,13 +94,15 @@ def checkpoint_note(camp: Campaign, run: str, ship: dict[str, str]) -> str:
 
 
 def campaigns(root: pathlib.Path) -> list[str]:
-    """Campaign names under `root`: every folder holding records, nested ones as `parent/child`
-    (results/benchmarks/gpu). An episode store holds only its config.json and chunks; a store that also holds
-    its own `<name>.json` is a one-run campaign."""
+    """Campaign names under `root`: every folder holding records or run folders, nested ones as `parent/child`
+    (results/benchmarks/gpu). An episode store alone (config.json and chunks) and a run's own folder are parts
+    of a campaign, not campaigns."""
     found = []
     for d in sorted(p for p in root.rglob("*") if p.is_dir()):
+        if _is_run_folder(d, root):
+            continue
         records = [f for f in d.glob("*.json") if f.name != "config.json"]
-        if records and (not (d / "config.json").is_file() or (d / f"{d.name}.json").is_file()):
+        if records or any(_is_run_folder(c, root) for c in d.glob("*/")):
             found.append(d.relative_to(root).as_posix())
     return found
 
@@ -178,7 +194,7 @@ def eval_table(camp: Campaign, run: str) -> list[str]:
                                                     "solver", "clock", "native_every", "seed") if k in cfg)
     store = camp.store(run)
     files = f"{link(camp.rel(run))}" + (f", store {link(store)}" if store else "")
-    ckpt = checkpoint_note(camp, run, shipped(camp.dir.parent))
+    ckpt = checkpoint_note(camp, run, shipped(camp.root))
     ckpt = f" Checkpoints (by the store's hashes): {ckpt}." if ckpt else ""
     return out + ["", f"Settings: {settings}.{ckpt} Record {files}; {provenance(record)}.", ""]
 

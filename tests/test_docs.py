@@ -128,21 +128,38 @@ def test_every_record_is_indexed():
     assert not missing, f"records the index does not link: {missing}"
 
 
-def test_campaign_reads_a_run_whose_folder_is_its_store(tmp_path):
-    """The layout the writers move to: results/NAME/ holds NAME.json, .csv and the store's files together."""
-    src = ROOT / "results" / "grid_cpu"
-    run = tmp_path / "push_ball_stop"
-    shutil.copytree(src / "push_ball_stop", run)
+def _run_folder(src: pathlib.Path, run: str, dest: pathlib.Path) -> pathlib.Path:
+    """A run in the writers' coming layout: dest/ holds <run>.json, <run>.csv and the store's files together."""
+    shutil.copytree(src / run, dest)
     for suffix in (".json", ".csv"):
-        shutil.copy(src / f"push_ball_stop{suffix}", run)
-    camp = report_records.Campaign(tmp_path, "push_ball_stop")
-    assert list(camp.runs) == ["push_ball_stop"]  # the store's config.json is no record
-    assert camp.store("push_ball_stop") == "results/push_ball_stop"
-    assert report_records.kind(camp.runs["push_ball_stop"]) == "eval"
-    rows = camp.csv_rows("push_ball_stop")
-    fbfm = next(r for r in rows if (r["task"], r["arch"], r["method"]) == ("push", "joint", "fbfm"))
-    assert int(report_records.store_outcomes(run, "push/joint", "fbfm").sum()) == int(fbfm["successes"])
-    # And the old layout, results/<campaign>/<run>.json beside the store <run>/, names the store by run.
-    old = report_records.Campaign(ROOT / "results", "grid_cpu")
-    assert old.store("push_ball_stop") == "results/grid_cpu/push_ball_stop"
-    assert old.store("no_such_run") is None
+        shutil.copy(src / f"{run}{suffix}", dest / f"{dest.name}{suffix}")
+    return dest
+
+
+@pytest.mark.parametrize("layout", ["one-run campaign", "run folder in a campaign"])
+def test_campaign_reads_a_run_whose_folder_is_its_store(tmp_path, layout):
+    src = ROOT / "results" / "grid_cpu"
+    if layout == "one-run campaign":  # results/NAME/NAME.json: `fbfm eval --out results --name NAME`
+        name, run = "push_ball_stop", "push_ball_stop"
+        folder = _run_folder(src, run, tmp_path / name)
+    else:  # results/CAMPAIGN/RUN/RUN.json: `fbfm eval --out results/CAMPAIGN --name RUN`
+        name, run = "campaign", "push_ball_stop"
+        folder = _run_folder(src, run, tmp_path / name / run)
+    assert report_records.campaigns(tmp_path) == [name]  # neither the store nor a run folder is a campaign
+    camp = report_records.Campaign(tmp_path, name)
+    assert list(camp.runs) == [run]  # the store's config.json is no record
+    assert camp.store(run) == "results/" + folder.relative_to(tmp_path).as_posix()
+    assert camp.rel(run) == camp.store(run) + f"/{run}.json"
+    assert report_records.kind(camp.runs[run]) == "eval" and camp.has(run, ".csv")
+    fbfm = next(r for r in camp.csv_rows(run) if (r["task"], r["arch"], r["method"]) == ("push", "joint", "fbfm"))
+    assert int(report_records.store_outcomes(folder, "push/joint", "fbfm").sum()) == int(fbfm["successes"])
+    assert camp.checkpoints(run) == json.loads((folder / "config.json").read_text())["checkpoints"]
+
+
+def test_campaign_reads_a_record_beside_its_store():
+    """Today's layout: results/<campaign>/<run>.json beside the store <run>/."""
+    camp = report_records.Campaign(ROOT / "results", "grid_cpu")
+    assert camp.store("push_ball_stop") == "results/grid_cpu/push_ball_stop"
+    assert camp.rel("push_ball_stop", ".png") == "results/grid_cpu/push_ball_stop.png"
+    assert camp.store("no_such_run") is None
+    assert report_records.Campaign(ROOT / "results", "grid").store("push_joint") is None  # the grid kept none
