@@ -190,8 +190,11 @@ def eval_table(camp: Campaign, run: str) -> list[str]:
                        f"{paired(row, 'none')} | {num(row['state_error'])} | {num(row['prefix_error'])} | "
                        f"{num(row['max_action_norm'], 2)} |")
     cfg = record.get("config", {})
-    settings = ", ".join(f"{k} {cfg[k]}" for k in ("delay", "execution", "disturb", "kp", "p_z", "num_steps",
-                                                    "solver", "clock", "native_every", "seed") if k in cfg)
+    shown = {k: cfg[k] for k in ("delay", "execution", "disturb", "kp", "p_z", "num_steps", "solver", "clock",
+                                 "native_every", "seed") if k in cfg}
+    if shown.get("execution") == 0:  # 0 means s = delay (the paper's protocol)
+        shown["execution"] = f"0 (= delay {cfg.get('delay')})"
+    settings = ", ".join(f"{k} {v}" for k, v in shown.items())
     store = camp.store(run)
     files = f"{link(camp.rel(run))}" + (f", store {link(store)}" if store else "")
     ckpt = checkpoint_note(camp, run, shipped(camp.root))
@@ -215,7 +218,7 @@ def sweep_table(camp: Campaign, run: str) -> list[str]:
                    f"{num(r['state_error'])} |")
     c = record["config"]
     return out + ["", f"{c['task']}, {c['arch']}, {c['method']}, {c['episodes']} paired episodes per value, "
-                  f"{record['compiles']} compiles. Record {link(camp.rel(run))}; {provenance(record)}.", ""]
+                  f"{record['compiles']} compile{'s' if record['compiles'] != 1 else ''}. Record {link(camp.rel(run))}; {provenance(record)}.", ""]
 
 
 def predict_table(camp: Campaign, run: str) -> list[str]:
