@@ -216,9 +216,9 @@ def sweep_table(camp: Campaign, run: str) -> list[str]:
               if r is not best else "(best)")
         out.append(f"| {r['label']} | {pct(r)} | {vs} | {num(r['max_action_norm'], 2)} | "
                    f"{num(r['state_error'])} |")
-    c = record["config"]
+    c, n = record["config"], record["compiles"]
     return out + ["", f"{c['task']}, {c['arch']}, {c['method']}, {c['episodes']} paired episodes per value, "
-                  f"{record['compiles']} compile{'s' if record['compiles'] != 1 else ''}. Record {link(camp.rel(run))}; {provenance(record)}.", ""]
+                  f"{n} compile{'s' if n != 1 else ''}. Record {link(camp.rel(run))}; {provenance(record)}.", ""]
 
 
 def predict_table(camp: Campaign, run: str) -> list[str]:
