@@ -337,6 +337,9 @@ def index_page(root: pathlib.Path, pages: dict[str, str]) -> str:
             files = [link(camp.rel(run), "json")]
             files += [link(camp.rel(run, s), s[1:]) for s in (".csv", ".png")
                       if camp.has(run, s)]
+            loss = run.removesuffix("_train") + "_loss"
+            files += [link(camp.rel(run, s).replace(run + s, loss + s), f"loss {s[1:]}") for s in (".csv", ".png")
+                      if kind(r) == "training" and (camp.home[run] / f"{loss}{s}").is_file()]
             store = camp.store(run)
             files += [link(store, "store")] if store else []
             cited = [page for page, text in pages.items() if camp.rel(run) in text]

@@ -251,8 +251,12 @@ def run_section(camp: Campaign, run: str) -> list[str]:
     k = kind(record)
     if k in render:
         return [f"### {camp.name}/{run}", ""] + render[k](camp, run)
+    # A training record `<name>_train.json` keeps its loss curve as `<name>_loss.png` beside it.
+    loss = run.removesuffix("_train") + "_loss"
+    curve = f"; loss curve {link(camp.rel(run, '.png').replace(run + '.png', loss + '.png'))}" \
+        if (camp.home[run] / f"{loss}.png").is_file() else ""
     return [f"### {camp.name}/{run}", ""] + scalar_table(record) + [
-        f"Record {link(camp.rel(run))}; {provenance(record)}.", ""]
+        f"Record {link(camp.rel(run))}{curve}; {provenance(record)}.", ""]
 
 
 def rows_of(camp: Campaign) -> dict[tuple[str, str], dict[str, dict]]:
