@@ -234,7 +234,7 @@ def findings_page(root: pathlib.Path) -> str:
             out += run_section(camp, run)
     out += [f"## {len(number) + 1}. Paired checks across stores", "",
             "Jacobian reuse and the attention layouts against the default program, on the same episodes:", ""]
-    out += paired_rows(root / "..", [(f"results/{a}", f"results/{b}", *rest) for a, b, *rest in FINDINGS_PAIRS])
+    out += paired_rows(root, FINDINGS_PAIRS)
     sources = ", ".join(str(number[n]) for n in ("gain_search", "prediction", "mechanism") if n in number)
     out += [f"## {len(number) + 2}. Beside the paper's figures", "",
             f"The paper's column quotes the paper; ours reads the records of sections {sources}.", ""]
@@ -270,7 +270,7 @@ def training_page(root: pathlib.Path, manifest_path: pathlib.Path) -> str:
     out += competence_section(root)
     out += ["## Each stage against the one before", "", "A stage was shipped only where it beat the one before on "
             "the same undisturbed paired episodes:", ""]
-    out += paired_rows(root / "..", [(f"results/{a}", f"results/{b}", *rest) for a, b, *rest in TRAINING_PAIRS])
+    out += paired_rows(root, TRAINING_PAIRS)
     for name, heading in (("stage_checks", "Evaluations of intermediate and candidate checkpoints"),
                           ("competence_stage1", "The stage-1 checkpoints")):
         camp = Campaign(root, name)

@@ -294,7 +294,9 @@ def store_outcomes(store: pathlib.Path, cell: str, method: str):
 
 
 def paired_rows(root: pathlib.Path, pairs, depth: int = 1) -> list[str]:
-    from fbfm_jax import stats  # numpy only; the same test `fbfm compare` runs
+    """A table of paired comparisons, each `(A, B, cell, method, what B changes)` with A and B stores named
+    `campaign/run` under `root` (results/); refuses stores that do not pair."""
+    from fbfm_jax import stats  # numpy only; the test `fbfm compare` runs
 
     out = ["| B against A | A | B | cell, method | episodes | A % | B % | only B / only A | exact McNemar p |",
            "|---|---|---|---|---|---|---|---|---|"]
@@ -305,10 +307,8 @@ def paired_rows(root: pathlib.Path, pairs, depth: int = 1) -> list[str]:
                 raise ValueError(f"paired comparison {a} vs {b}: {k} is {ca.get(k)!r} and {cb.get(k)!r}")
         xa, xb = store_outcomes(root / a, cell, method), store_outcomes(root / b, cell, method)
         ps = stats.paired_summary(xa, xb)
-        name_a, name_b = a.removeprefix("results/"), b.removeprefix("results/")
-        out.append(f"| {what} | {link(a, name_a, depth)} | {link(b, name_b, depth)} | "
+        out.append(f"| {what} | {link(f'results/{a}', a, depth)} | {link(f'results/{b}', b, depth)} | "
                    f"{cell}, {METHOD_NAMES.get(method, method)} | {xa.size} | {100 * ps.rate_a:.1f} | "
-                   f"{100 * ps.rate_b:.1f} | "
-                   f"+{ps.b_only}/-{ps.a_only} | {p_value(ps.p_value)} |")
+                   f"{100 * ps.rate_b:.1f} | +{ps.b_only}/-{ps.a_only} | {p_value(ps.p_value)} |")
     return out + ["", "Each row is `fbfm compare --a A --b B --cell CELL --method M` on the two stores, which pair "
                   "by seed, episode count and disturbances.", ""]

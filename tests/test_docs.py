@@ -163,3 +163,23 @@ def test_campaign_reads_a_record_beside_its_store():
     assert camp.rel("push_ball_stop", ".png") == "results/grid_cpu/push_ball_stop.png"
     assert camp.store("no_such_run") is None
     assert report_records.Campaign(ROOT / "results", "grid").store("push_joint") is None  # the grid kept none
+
+
+def test_paired_rows_refuse_stores_that_do_not_pair():
+    # 100 episodes against 200: episode i is the same draw in both, but the counts differ, so no pairing.
+    pair = ("competence_stage1/push_joint_execution1", "competence/push_ball_stop", "push/joint", "sync", "x")
+    with pytest.raises(ValueError, match="episodes is 100 and 200"):
+        report_records.paired_rows(ROOT / "results", [pair])
+
+
+def test_paired_rows_count_discordant_episodes():
+    """Against itself a store has no discordant episode; against another, the counts are the store's."""
+    same = ("grid_cpu/push_ball_stop", "grid_cpu/push_ball_stop", "push/joint", "fbfm", "itself")
+    row = report_records.paired_rows(ROOT / "results", [same])[2]
+    assert "| +0/-0 | 1 |" in row
+    a = report_records.store_outcomes(ROOT / "results" / "grid_cpu" / "push_ball_stop", "push/joint", "fbfm")
+    b = report_records.store_outcomes(ROOT / "results" / "jacobian_reuse" / "push", "push/joint", "fbfm")
+    pair = ("grid_cpu/push_ball_stop", "jacobian_reuse/push", "push/joint", "fbfm", "reuse")
+    row = report_records.paired_rows(ROOT / "results", [pair])[2]
+    assert f"| +{int(np.sum(b & ~a))}/-{int(np.sum(a & ~b))} |" in row
+    assert f"| {100 * a.mean():.1f} | {100 * b.mean():.1f} |" in row
