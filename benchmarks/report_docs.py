@@ -1,0 +1,415 @@
+"""The generated pages of docs/ (findings, training, results index) and the README's headline table.
+
+Each page is a pure function of the records under results/ (read by
+benchmarks.report_records) and of checkpoints/manifest.json, the same bytes on
+every run, so `python -m benchmarks.report --check` can compare them with what
+is committed. Narrative that no record holds lives here as template text; the
+numbers in it are read from the records.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+from benchmarks.report_records import (
+    METHOD_NAMES,
+    TASK_ORDER,
+    Campaign,
+    campaigns,
+    cells_of,
+    checkpoint_note,
+    kind,
+    link,
+    num,
+    p_value,
+    paired,
+    paired_rows,
+    pct,
+    provenance,
+    rows_of,
+    run_section,
+    scalar_table,
+    shipped,
+    span,
+)
+
+# The campaign whose evaluations fill the README's headline table; point it at a new one by name.
+HEADLINE_CAMPAIGN = "grid"
+# What a headline campaign's records cannot say themselves (its runs kept no stores, whose configurations
+# would name the checkpoints by hash); shown under its table.
+HEADLINE_NOTES = {
+    "grid": "The grid ran before the last training stages of ball_stop stage-wise and of both push_sequence "
+            "models: those three rows are of their earlier checkpoints (docs/training.md has the shipped ones' "
+            "competence).",
+}
+
+
+def _settings(camp: Campaign, runs: list[str]) -> str:
+    """The protocol settings every run of the campaign shares, as a clause."""
+    cfgs = [camp.runs[r]["config"] for r in runs]
+    shared = {k: cfgs[0][k] for k in ("delay", "execution", "num_steps", "solver", "clock", "disturb", "kp")
+              if all(k in c and c[k] == cfgs[0][k] for c in cfgs)}
+    words = {"delay": "delay {}", "execution": "execution horizon {}", "num_steps": "{} solver steps",
+             "solver": "solver {}", "clock": "{} clock", "disturb": "disturbances {}", "kp": "kp = {}"}
+    if shared.get("execution") == 0 and "delay" in shared:  # 0 means s = delay (the paper's protocol)
+        shared["execution"] = shared["delay"]
+    return "".join(f", {words[k].format(num(v) if isinstance(v, float) else v)}" for k, v in shared.items())
+
+
+def headline_table(root: pathlib.Path, depth: int = 0) -> list[str]:
+    """Success per (task, model) and method over the headline campaign's evaluations, one row per cell."""
+    camp = Campaign(root, HEADLINE_CAMPAIGN)
+    cells, runs, sizes = {}, [], set()
+    for run, record in camp.runs.items():
+        if kind(record) != "eval":
+            continue
+        runs.append(run)
+        for key, methods in cells_of(record, camp.csv_rows(run) or record["rows"]).items():
+            for m in methods:
+                if m in cells.get(key, {}):  # two settings of one cell: the table would have to pick one
+                    raise ValueError(f"headline campaign {HEADLINE_CAMPAIGN!r}: runs {cells[key][m]['_run']!r} and "
+                                     f"{run!r} both evaluate {m} on {key[0]}/{key[1]}; a headline campaign holds "
+                                     "each (task, model, method) once")
+            cells.setdefault(key, {}).update({m: dict(r, _run=run) for m, r in methods.items()})
+            sizes |= {int(float(r["episodes"])) for r in methods.values()}
+    methods = [m for m in METHOD_NAMES if any(m in c for c in cells.values())]
+    head = ["task", "model"] + [METHOD_NAMES[m] for m in methods] + ["FBFM vs RTC: only FBFM / only RTC (p)"]
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for (task, arch), c in sorted(cells.items(), key=lambda kv: (TASK_ORDER.index(kv[0][0]), kv[0][1])):
+        out.append(f"| {task} | {arch} | " + " | ".join(pct(c[m]) if m in c else "" for m in methods)
+                   + f" | {paired(c['fbfm'], 'rtc') if 'fbfm' in c else ''} |")
+    size = ", ".join(str(s) for s in sorted(sizes))
+    note = HEADLINE_NOTES.get(HEADLINE_CAMPAIGN)
+    out += ["", f"Success in % of {size} paired episodes with Wilson 95% intervals{_settings(camp, runs)}; records: "
+            + ", ".join(link(camp.rel(r), f"{r}.json", depth) for r in runs)
+            + f" (provenance in each; all campaigns in "
+            f"{link('docs/results_index.md', 'docs/results_index.md', depth)})." + (f" {note}" if note else "")]
+    return out
+
+
+def _kp(root: pathlib.Path) -> str:
+    """The state gain(s) the headline campaign's evaluations ran at."""
+    records = Campaign(root, HEADLINE_CAMPAIGN).runs.values()
+    return ", ".join(sorted({num(r["config"]["kp"]) for r in records if kind(r) == "eval"}))
+
+
+def grid_reading(root: pathlib.Path) -> list[str]:
+    """The grid's reading, every number read from the campaign's records."""
+    cells = rows_of(Campaign(root, HEADLINE_CAMPAIGN))
+    agents = {k: c for k, c in cells.items() if k[0] != "push_sequence"}
+    sync = [float(c["sync"]["success"]) for c in agents.values() if "sync" in c]
+    delayed = [float(c[m]["success"]) for c in agents.values() for m in ("none",) if m in c]
+    out = []
+    if sync and delayed:
+        out.append(f"* **The delay is the whole problem.** On push and ball_stop the models succeed in {span(sync)} "
+                   f"of episodes synchronously; with the inference delay and no guidance (NONE) in {span(delayed)}.")
+    pj = cells.get(("push", "joint"), {})
+    if all(m in pj for m in ("none", "rtc", "fbfm")) and \
+            float(pj["fbfm"]["state_error"]) < float(pj["rtc"]["state_error"]):
+        e = {m: num(pj[m]["state_error"]) for m in ("none", "rtc", "fbfm")}
+        out.append(f"* **FBFM does its job inside the chunk.** On push (joint) the first generated state slot's "
+                   f"mean squared error against the latent then observed is {e['fbfm']} under FBFM against "
+                   f"{e['rtc']} under RTC and {e['none']} under NONE, and the committed prefix is kept as RTC "
+                   f"keeps it (prefix error "
+                   f"{num(pj['fbfm']['prefix_error'])} against {num(pj['rtc']['prefix_error'])}).")
+    tests = {k: c["fbfm"] for k, c in cells.items() if c.get("fbfm", {}).get("vs_rtc_p") not in (None, "")}
+    if tests:
+        sig = [f"{t}/{a}" for (t, a), r in tests.items() if float(r["vs_rtc_p"]) < 0.05]
+        least = min(float(r["vs_rtc_p"]) for r in tests.values())
+        out.append("* **FBFM against RTC on outcomes:** " + (
+            f"no cell differs at the 5% level (smallest exact McNemar p = {p_value(least)})" if not sig else
+            f"the cells that differ at the 5% level: {', '.join(sig)}") + f" (kp = {_kp(root)}).")
+    return out + [""]
+
+
+def gain_reading(root: pathlib.Path) -> list[str]:
+    """Per task, the gain the kp search selected and whether it works by saturating the actions."""
+    out = []
+    for r in Campaign(root, "gain_search").runs.values():
+        if r["config"]["param"] != "kp":
+            continue
+        rows = sorted(r["rows"], key=lambda row: row["value"])
+        best, low = max(rows, key=lambda row: row["success"]), rows[0]
+        task = r["config"]["task"]
+        if best["max_action_norm"] > 2 * low["max_action_norm"]:
+            out.append(f"* {task}: the best gain kp = {best['label']} ({100 * best['success']:.1f}%) executes actions "
+                       f"of norm up to {num(best['max_action_norm'], 1)} (at kp = {low['label']}: "
+                       f"{num(low['max_action_norm'], 2)}), which the environment clips, and its predicted states "
+                       f"diverge (state error {num(best['state_error'])}): the gain works as a bang-bang "
+                       "correction toward the observed state, the regime the paper's App. E warns about, not as the "
+                       "guided field tracking it. The gain was selected on these episodes; the next section "
+                       "re-runs it on fresh ones.")
+        else:
+            calm = [row for row in rows if row["value"] <= 1]
+            top = rows[-1]
+            out.append(f"* {task}: the search prefers no gain: {span([row['success'] for row in calm])} for "
+                       f"kp <= 1, {100 * top['success']:.1f}% at kp = {top['label']}.")
+    return out + ["", "The p_z screen: with as many observed state coordinates as committed action coordinates "
+                  "(n_A = n_Z) the paper's three rules (one, rms, l1) give the same p_z = 1.", ""]
+
+
+def paper_table(root: pathlib.Path) -> list[str]:
+    """Our figures beside the paper's (the paper's column is quoted from the paper, ours from the records)."""
+    kp = Campaign(root, "gain_search").runs.get("kp_push")
+    pred = Campaign(root, "prediction").runs.get("ball_collision")
+    mech = Campaign(root, "mechanism").runs.get("push")
+    out = ["| | paper | here |", "|---|---|---|"]
+    if kp:
+        top = max(kp["rows"], key=lambda r: r["value"])
+        best = max(kp["rows"], key=lambda r: r["success"])
+        out += [f"| P_Z screen | P_Z = 1: 0/100, action norms 2.55e7; L1 mass: 73/100 | rules coincide (n_A = n_Z); "
+                f"kp = {top['label']} plays the unattenuated role: {top['successes']}/{top['episodes']} on push, max "
+                f"action norm {num(top['max_action_norm'], 0)}, state error {num(top['state_error'])} |",
+                f"| kp search | best 0.0487, 80% (16/20, screening) | push: best {best['label']}, "
+                f"{100 * best['success']:.1f}% ({best['successes']}/{best['episodes']}) |"]
+    if pred:
+        rows = {r["coverage_slots"]: r for r in pred["rows"]}
+        last = max(rows)
+        out += [f"| prediction (ball centre) | 173.84 px -> 3.05 px with 30 slots | "
+                f"{num(rows[0]['mean_error_cm'], 2)} cm open loop -> {num(rows[last]['mean_error_cm'], 2)} cm with "
+                f"{last} slots ({pred['config']['episodes']} episodes); "
+                + ", ".join(f"{k} slots {num(v['mean_error_cm'], 2)} cm" for k, v in rows.items() if 0 < k < last)
+                + " |"]
+    if mech:
+        s, j = mech["stagewise"], mech["joint"]
+        out += [f"| stage-wise context switch | 7.39x the repeat floor, above it at all 51 steps, AUC ratio 2.52 | "
+                f"{num(s['switch_over_bf16_floor'], 1)}x the bf16 repeat floor (an f32 repeat gives "
+                f"{num(s['fresh_action_rms_repeat'])}), above it at {s['steps_switch_above_floor']} of "
+                f"{len(s['velocity_rms_switch_per_step'])} steps, AUC ratio {num(s['auc_ratio'], 1)} "
+                f"({mech['config']['windows']} windows) |",
+                f"| next-state latent MSE, RTC -> FBFM | 0.6828 -> 0.6751 | {num(s['next_state_mse_rtc'], 4)} -> "
+                f"{num(s['next_state_mse_fbfm'], 4)} (stage-wise) |",
+                f"| joint direct correction | nonzero action correction from a state residual | "
+                f"the norm of lam J_ZA^T e_Z is {num(j['action_correction_from_state_residual'], 2)} against "
+                f"{num(j['state_correction'], 2)} on the states; zero at "
+                f"{j['evaluations_with_zero_action_correction']} of {j['evaluations_with_state_feedback']} "
+                "evaluations with feedback |"]
+    return out + [""]
+
+
+_FINDINGS = [  # (campaign, heading, narrative before the tables)
+    ("grid", "The grid: every method on every agent model",
+     "Every method on every agent checkpoint, delay 8, execution horizon 8, chunks of 24 actions, 10 Euler steps, "
+     "DreamZero's lockstep clock, task-default disturbances. Paired comparisons count the episodes only one of two "
+     "methods solved, with the exact McNemar p (`fbfm compare` on two stores, or the columns of one eval)."),
+    ("gain_search", "Gain search (kp bisection and the p_z screen)",
+     "`fbfm sweep --param kp --bisect N` is the paper's log bisection, all values of a round in one compile; "
+     "`--param p_z` screens the paper's rules and explicit values."),
+    ("gain_confirm", "The selected gain on fresh episodes",
+     "The gain the search selected on push, re-run on episodes it was not selected on (another seed)."),
+    ("grid_cpu", "The grid on the CPU", "The same comparison with fewer episodes on a CPU."),
+    ("grid_push_sequence", "push_sequence on the shipped checkpoints",
+     "The shipped push_sequence models, at the default gain and at push's selected gain."),
+    ("prediction", "Prediction: the ball_collision coverage ablation",
+     "`fbfm predict`: the world model predicts both balls' paths while FBFM feeds it the first N observed "
+     "state slots; the error of the predicted ball centres per slot, inside and after the covered prefix."),
+    ("mechanism", "Mechanism (`fbfm mechanism`, Section 5.2)",
+     "On held-out demonstration windows: how far the stage-wise model's fresh actions move when its state context "
+     "switches, against the rounding floor of repeating the same context; and the joint model's action correction "
+     "that comes from a state residual alone."),
+    ("jacobian_reuse", "Jacobian reuse in the closed loop",
+     "`--native-every 2`: the model at every second solver step, its velocity and endpoint Jacobian reused in "
+     "between (App. C); to be read against the same episodes in `grid_cpu` with `fbfm compare`."),
+    ("attention_layouts", "Attention layouts decide the same episodes",
+     "The same evaluation with attention tokens-first and heads-first; pair them with `fbfm compare`."),
+]
+
+
+def findings_page(root: pathlib.Path) -> str:
+    out = ["# Findings", "", "Generated by `python -m benchmarks.report` from the records under `results/`; every "
+           "number below is read from the record linked next to it.", ""]
+    number = {}
+    for name, heading, text in _FINDINGS:
+        camp = Campaign(root, name)
+        if not camp.runs:
+            continue
+        number[name] = len(number) + 1
+        out += [f"## {number[name]}. {heading}", "", text, ""]
+        if name == HEADLINE_CAMPAIGN:
+            out += headline_table(root, depth=1) + ["", "How to read it:", ""] + grid_reading(root)
+        if name == "gain_search":
+            out += gain_reading(root)
+        for run in camp.runs:
+            out += run_section(camp, run)
+    out += [f"## {len(number) + 1}. Paired checks across stores", "",
+            "Jacobian reuse and the attention layouts against the default program, on the same episodes:", ""]
+    out += paired_rows(root, FINDINGS_PAIRS)
+    sources = ", ".join(str(number[n]) for n in ("gain_search", "prediction", "mechanism") if n in number)
+    out += [f"## {len(number) + 2}. Beside the paper's figures", "",
+            f"The paper's column quotes the paper; ours reads the records of sections {sources}.", ""]
+    return "\n".join(out + paper_table(root))
+
+
+def _stages(entry: dict) -> list[dict]:
+    return entry.get("stages") or [dict(entry, stage=1)]
+
+
+def training_page(root: pathlib.Path, manifest_path: pathlib.Path) -> str:
+    manifest = json.loads(manifest_path.read_text())
+    out = ["# Training record", "", "Generated by `python -m benchmarks.report` from "
+           f"{link('checkpoints/manifest.json')} (per checkpoint and stage: data, steps, losses, device, wall time, "
+           "command) and the evaluations under `results/`. Each stage's loss curve is in "
+           f"{link('checkpoints/train_logs', 'checkpoints/train_logs/')}.", "",
+           "## Shipped checkpoints", "",
+           "| checkpoint | task | model | parameters | stages | steps | final validation loss | condition map |",
+           "|---|---|---|---|---|---|---|---|"]
+    for name, e in manifest["checkpoints"].items():
+        out.append(f"| {name} | {e['task']} | {e['arch']} | {e['params']:,} | {len(_stages(e))} | {e['steps']:,} | "
+                   f"{num(e['final_val_loss'], 4)} | {e['model_config'].get('condition_map', 'identity')} |")
+    out.append("")
+    for name, e in manifest["checkpoints"].items():
+        out += [f"### {name}", "", "| stage | steps | batch | device | JAX | wall s | steps / s | validation loss | "
+                "date |", "|---|---|---|---|---|---|---|---|---|"]
+        stages = _stages(e)
+        out += [f"| {s['stage']} | {s['steps']:,} | {s.get('batch_size', '')} | {s['device']} | {s.get('jax', '')} | "
+                f"{num(s['wall_s'], 0)} | {num(s.get('steps_per_s', ''), 1)} | {num(s['final_val_loss'], 4)} | "
+                f"{s['date']} |" for s in stages]
+        out += [""] + [f"- stage {s['stage']}: `{s['command']}`" + (f"; {s['note']}" if s.get("note") else "")
+                       + (f" (code: {s['code']})" if s.get("code") else "") for s in stages] + [""]
+    out += competence_section(root)
+    out += ["## Each stage against the one before", "", "A stage was shipped only where it beat the one before on "
+            "the same undisturbed paired episodes:", ""]
+    out += paired_rows(root, TRAINING_PAIRS)
+    for name, heading in (("stage_checks", "Evaluations of intermediate and candidate checkpoints"),
+                          ("competence_stage1", "The stage-1 checkpoints")):
+        camp = Campaign(root, name)
+        if camp.runs:
+            out += [f"## {heading}", ""]
+            for run in camp.runs:
+                out += run_section(camp, run)
+    diag = Campaign(root, "diagnose_push_sequence")
+    if diag.runs:
+        keys = [k for k, v in next(iter(diag.runs.values())).items() if isinstance(v, (int, float))]
+        out += ["## Where push_sequence failed (`python -m benchmarks.diagnose_push_sequence`)", "",
+                "| quantity | " + " | ".join(diag.runs) + " |", "|---|" + "---|" * len(diag.runs)]
+        out += [f"| {k} | " + " | ".join(num(r.get(k, ""), 3) for r in diag.runs.values()) + " |" for k in keys]
+        out += [""] + [f"- {link(diag.rel(run), run)}: {provenance(r)}" for run, r in diag.runs.items()] + [""]
+    cost = Campaign(root, "training_cost")
+    for run, r in cost.runs.items():
+        out += [f"## Training cost: {run}", ""] + scalar_table(r, ["task", "arch", "steps", "params",
+                                                                    "compile_and_first_call_s", "steps_per_s"])
+        out += [f"Record {link(cost.rel(run))}; {provenance(r)}.", ""]
+    return "\n".join(out)
+
+
+def competence_section(root: pathlib.Path) -> list[str]:
+    """Synchronous and NONE success without disturbances per cell, from the record of the shipped checkpoint."""
+    camp, ship = Campaign(root, "competence"), shipped(root)
+    cells = {}
+    for run, record in camp.runs.items():
+        used = camp.checkpoints(run)
+        for key, methods in cells_of(record, camp.csv_rows(run) or record["rows"]).items():
+            if used.get(f"{key[0]}_{key[1]}") == ship.get(f"{key[0]}_{key[1]}"):
+                cells[key] = dict(methods, _run=run)
+    if not cells:
+        return []
+    out = ["## Competence", "", "The bar: 80% of undisturbed episodes solved synchronously with the execution "
+           "horizon of the delayed methods. Each cell from the record whose store names the shipped checkpoint "
+           "by its hash.", "",
+           "| task | model | sync % [95% CI] | NONE % | episodes | record |", "|---|---|---|---|---|---|"]
+    for (task, arch), c in sorted(cells.items(), key=lambda kv: (TASK_ORDER.index(kv[0][0]), kv[0][1])):
+        none = f"{100 * float(c['none']['success']):.1f}" if "none" in c else ""
+        out.append(f"| {task} | {arch} | {pct(c['sync'])} | {none} | {int(float(c['sync']['episodes']))} | "
+                   f"{link(camp.rel(c['_run']), c['_run'])} |")
+    missing = sorted(set(ship) - {f"{t}_{a}" for t, a in cells} - {"ball_collision_world"})
+    out += [f"| {name} | | no competence record names the shipped checkpoint | | | |" for name in missing]
+    return out + [""] + [f"- {link(camp.rel(run), run)}: {provenance(r)}" for run, r in camp.runs.items()] + [""]
+
+
+def index_page(root: pathlib.Path, pages: dict[str, str]) -> str:
+    """Every campaign under results/, its runs and the pages that link them."""
+    out = ["# Results index", "", "Generated by `python -m benchmarks.report`. A campaign is a folder "
+           "`results/<campaign>/`; each run has its record `<run>.json` (configuration and provenance), usually "
+           "`<run>.csv` and `<run>.png`, and for evaluations its episode store `<run>/`, which "
+           "`fbfm compare --a STORE --b STORE` pairs episode by episode.", ""]
+    ship = shipped(root)
+    out += ["The checkpoints column compares the hashes an evaluation store recorded with the shipped files "
+            "in `checkpoints/` (runs without a store cannot say).", ""]
+    for name in campaigns(root):
+        camp = Campaign(root, name)
+        if not camp.runs:
+            continue
+        out += [f"## {name}", "", "| run | kind | device | date | checkpoints | files | linked from |",
+                "|---|---|---|---|---|---|---|"]
+        for run, r in camp.runs.items():
+            p = r.get("provenance", {})
+            files = [link(camp.rel(run), "json")]
+            files += [link(camp.rel(run, s), s[1:]) for s in (".csv", ".png")
+                      if camp.has(run, s)]
+            loss = run.removesuffix("_train") + "_loss"
+            files += [link(camp.rel(run, s).replace(run + s, loss + s), f"loss {s[1:]}") for s in (".csv", ".png")
+                      if kind(r) == "training" and (camp.home[run] / f"{loss}{s}").is_file()]
+            store = camp.store(run)
+            files += [link(store, "store")] if store else []
+            cited = [page for page, text in pages.items() if camp.rel(run) in text]
+            out.append(f"| {run} | {kind(r)} | {p.get('device', r.get('device', ''))} | {p.get('date', '')} | "
+                       f"{checkpoint_note(camp, run, ship)} | {', '.join(files)} | {', '.join(cited)} |")
+        out.append("")
+    loose = sorted(p.name for p in root.iterdir() if p.is_file())
+    return "\n".join(out + ([f"Files outside any campaign: {', '.join(loose)}", ""] if loose else []))
+
+
+HEADLINE_START, HEADLINE_END = "<!-- headline:start -->", "<!-- headline:end -->"
+
+
+def with_headline(readme: str, root: pathlib.Path) -> str:
+    """The README with its headline block replaced by the generated table."""
+    start, end = readme.find(HEADLINE_START), readme.find(HEADLINE_END)
+    if start < 0 or end < start:
+        raise ValueError(f"README.md must hold the markers {HEADLINE_START} and {HEADLINE_END} in that order")
+    block = "\n".join([HEADLINE_START] + headline_table(root, depth=0) + [""])
+    return readme[:start] + block + readme[end:]
+
+
+# Paired comparisons of two stores on the same episodes, as `fbfm compare --a A --b B --cell C --method M`
+# computes them: (A, B, cell, method, what B changes against A); A and B are campaign/run.
+FINDINGS_PAIRS = [
+    ("grid_cpu/push_ball_stop", "jacobian_reuse/push", "push/joint", "rtc", "Jacobian reuse, RTC"),
+    ("grid_cpu/push_ball_stop", "jacobian_reuse/push", "push/joint", "fbfm", "Jacobian reuse, FBFM"),
+    ("grid_cpu/push_kp31.6", "jacobian_reuse/push_kp31.6", "push/joint", "fbfm", "Jacobian reuse, FBFM at kp 31.6"),
+    ("attention_layouts/joint_tokens", "attention_layouts/joint_heads", "push/joint", "none", "heads-first, NONE"),
+    ("attention_layouts/joint_tokens", "attention_layouts/joint_heads", "push/joint", "fbfm", "heads-first, FBFM"),
+    ("attention_layouts/stagewise_tokens", "attention_layouts/stagewise_heads", "push/stagewise", "none",
+     "heads-first, NONE"),
+    ("attention_layouts/stagewise_tokens", "attention_layouts/stagewise_heads", "push/stagewise", "fbfm",
+     "heads-first, FBFM"),
+]
+TRAINING_PAIRS = [
+    ("competence_stage1/push_ball_stop", "competence/push_ball_stop", "push/joint", "sync", "stage 1 -> shipped"),
+    ("competence_stage1/push_ball_stop", "competence/push_ball_stop", "push/stagewise", "sync", "stage 1 -> shipped"),
+    ("competence_stage1/push_ball_stop", "competence/push_ball_stop", "ball_stop/joint", "sync",
+     "stage 1 -> shipped"),
+    ("competence_stage1/push_ball_stop", "competence/push_ball_stop", "ball_stop/stagewise", "sync",
+     "stage 1 -> stage 3"),
+    ("competence/push_ball_stop", "competence/ball_stop_stagewise", "ball_stop/stagewise", "sync",
+     "stage 3 -> stage 4 (shipped)"),
+    ("competence/push_ball_stop", "stage_checks/ball_stop_stagewise_cpu_finetune", "ball_stop/stagewise", "sync",
+     "stage 3 -> a CPU fine-tune (not shipped)"),
+    ("competence_stage1/push_ball_stop", "stage_checks/push_joint_cpu_finetune", "push/joint", "sync",
+     "stage 1 -> a CPU fine-tune (not shipped)"),
+    ("competence_stage1/push_ball_stop", "stage_checks/push_stagewise_cpu_finetune", "push/stagewise", "sync",
+     "stage 1 -> a CPU fine-tune (not shipped)"),
+    ("competence_stage1/push_ball_stop", "stage_checks/push_sequence_joint_cpu_finetune", "push_sequence/joint",
+     "sync", "stage 1 -> stage 2"),
+    ("stage_checks/push_sequence_joint_cpu_finetune", "stage_checks/push_sequence_stage3", "push_sequence/joint",
+     "sync", "stage 2 -> stage 3"),
+    ("stage_checks/push_sequence_stage3", "stage_checks/push_sequence_joint_stage4", "push_sequence/joint", "sync",
+     "stage 3 -> stage 4"),
+    ("stage_checks/push_sequence_joint_stage4", "competence/push_sequence_goal_queue", "push_sequence/joint", "sync",
+     "stage 4 -> goal-queue stages (shipped)"),
+    ("competence_stage1/push_ball_stop", "stage_checks/push_sequence_stagewise_cpu_finetune",
+     "push_sequence/stagewise", "sync", "stage 1 -> stage 2"),
+    ("stage_checks/push_sequence_stagewise_cpu_finetune", "stage_checks/push_sequence_stage3",
+     "push_sequence/stagewise", "sync", "stage 2 -> stage 3"),
+    ("stage_checks/push_sequence_stage3", "competence/push_sequence_goal_queue", "push_sequence/stagewise", "sync",
+     "stage 3 -> goal-queue stages"),
+    ("competence/push_sequence_goal_queue", "competence/push_sequence_stagewise", "push_sequence/stagewise", "sync",
+     "goal-queue stages -> four more GPU stages (shipped)"),
+    ("competence/push_sequence_goal_queue", "stage_checks/push_sequence_stagewise_goal_queue_cpu_finetune",
+     "push_sequence/stagewise", "sync", "goal-queue stages -> a CPU fine-tune (not shipped)"),
+    ("stage_checks/push_sequence_stage3", "stage_checks/push_sequence_stagewise_stage4_recipe",
+     "push_sequence/stagewise", "sync", "stage 3 -> the joint model's stage-4 recipe (not shipped)"),
+    ("competence/push_sequence_goal_queue", "stage_checks/push_sequence_stagewise_steps20",
+     "push_sequence/stagewise", "sync", "10 -> 20 solver steps per flow"),
+]
