@@ -40,6 +40,7 @@ import numpy as np
 from fbfm_jax import clock, feedback, masks, rollout, samplers, solvers
 from fbfm_jax.apps import provenance, reporting, wiring
 from fbfm_jax.masks import JointChunk
+from fbfm_jax.world import replay_world
 
 METHODS = ("none", "rtc", "fbfm")
 _MODES = {"none": masks.Mode.NONE, "rtc": masks.Mode.RTC, "fbfm": masks.Mode.FBFM}
@@ -124,7 +125,7 @@ class _Model:
         mc = self.mc
         cons = samplers.Constraints(target, self.weight, feedback.feedback_init(launch, mc.n_slots, mc.d_z,
                                                                                 mc.horizon), self.offsets)
-        world = dict(world=samplers.replay_world(), world_state=(future, jnp.zeros((), jnp.int32)),
+        world = dict(world=replay_world(), world_state=(future, jnp.zeros((), jnp.int32)),
                      overlap_actions=target)
         if mc.arch == "joint":
             field = lambda x, t: self.pol.field(x, t, cond)  # noqa: E731

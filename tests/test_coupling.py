@@ -1,0 +1,92 @@
+"""`fbfm coupling`: the Jacobian blocks against a full Jacobian, and the oracle distance's limits."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fbfm_jax import rollout
+from fbfm_jax.apps import coupling, wiring
+from fbfm_jax.masks import JointChunk
+from tests.helpers import save_random_checkpoint
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory):
+    d = tmp_path_factory.mktemp("coupling_ckpts")
+    save_random_checkpoint(d, "push", "joint", seed=2)
+    save_random_checkpoint(d, "push", "stagewise", seed=3)
+    return d
+
+
+@pytest.mark.parametrize("arch", ["joint", "stagewise"])
+def test_jacobian_blocks_are_the_spectral_norms_of_the_full_jacobian(ckpts, arch):
+    """Each reported norm is the largest singular value of the named block of d X_hat^1 / d X^tau, cut from the
+    Jacobian of the whole flattened chunk (jacfwd) by the test's own indices."""
+    from models import checkpoint
+
+    cfg = coupling.CouplingConfig(tasks=("push",), archs=(arch,), delay=4, execution=6, checkpoints=str(ckpts))
+    ckpt = checkpoint.load(wiring.checkpoint_path(ckpts, "push", arch))
+    model = coupling._Model(cfg, ckpt)
+    mc = ckpt.config  # horizon 16, stride 4: slot 0 (offset 4) is realised within d = 4
+    k = jax.random.split(jax.random.PRNGKey(0), 5)
+    cond = rollout.Condition(jax.random.normal(k[0], (mc.n_hist, mc.d_z)), jax.random.normal(k[1], (mc.d_c,)))
+    noise = model.noise(k[2])
+    x1 = JointChunk(jax.random.normal(k[3], (mc.n_slots, mc.d_z)), jax.random.normal(k[4], (mc.horizon, mc.d_a)))
+    taus = np.array([0.0, 0.5, 0.9])
+    norms = jax.device_get(model.jacobian_norms(cond, x1, x1.z, noise, taus))
+    n_z = mc.n_slots * mc.d_z
+    for i, tau in enumerate(taus):
+        if arch == "joint":
+            x = np.concatenate([((1 - tau) * noise[0] + tau * x1.z).ravel(), ((1 - tau) * noise[1] + tau * x1.a).ravel()])
+
+            def endpoint(flat, tau=tau):
+                z, a = flat[:n_z].reshape(mc.n_slots, mc.d_z), flat[n_z:].reshape(mc.horizon, mc.d_a)
+                v = model.pol.field(JointChunk(z, a), jnp.float32(tau), cond)
+                return jnp.concatenate([(z + (1 - tau) * v.z).ravel(), (a + (1 - tau) * v.a).ravel()])
+
+            full = np.asarray(jax.jacfwd(endpoint)(jnp.asarray(x, jnp.float32)))
+            act = lambda j: n_z + j * mc.d_a  # noqa: E731 - flat index of action j's first coordinate
+            rows = slice(act(4), act(10))
+            slots, prefix, pre_rows = full[rows, : mc.d_z], full[rows, act(0) : act(4)], full[act(0) : act(4), act(0) : act(4)]
+        else:
+            a = ((1 - tau) * noise[1] + tau * x1.a).ravel()
+            ctx = np.asarray(x1.z).ravel()
+
+            def endpoint(flat, tau=tau):
+                c, a = flat[:n_z].reshape(mc.n_slots, mc.d_z), flat[n_z:].reshape(mc.horizon, mc.d_a)
+                return (a + (1 - tau) * model.pol.action_field(a, jnp.float32(tau), cond, c)).ravel()
+
+            full = np.asarray(jax.jacfwd(endpoint)(jnp.asarray(np.concatenate([ctx, a]), jnp.float32)))
+            rows = slice(4 * mc.d_a, 10 * mc.d_a)
+            slots, prefix = full[rows, : mc.d_z], full[rows, n_z : n_z + 4 * mc.d_a]
+            pre_rows = full[: 4 * mc.d_a, n_z : n_z + 4 * mc.d_a]
+        np.testing.assert_allclose(norms["fresh_from_observed_slots"][i], np.linalg.norm(slots, 2), rtol=1e-4)
+        np.testing.assert_allclose(norms["fresh_from_prefix"][i], np.linalg.norm(prefix, 2), rtol=1e-4)
+        np.testing.assert_allclose(norms["prefix_from_prefix"][i], np.linalg.norm(pre_rows, 2), rtol=1e-4)
+    assert norms["fresh_from_observed_slots"].min() > 0  # the random field is coupled
+
+
+@pytest.mark.slow
+def test_oracle_distance_of_fbfm_tends_to_rtc_as_the_gain_vanishes(ckpts):
+    """FBFM is RTC plus a state term scaled by kp (eq. fbfm-guided-field): at kp = 1e-7 its fresh actions, hence
+    its oracle distance, are RTC's; every distance and the seed spread are finite and positive."""
+    cfg = coupling.CouplingConfig(tasks=("push",), archs=("joint",), episodes=2, delay=4, kp=1e-7, num_steps=4,
+                                  checkpoints=str(ckpts))
+    cell = coupling.analyse_cell(cfg, "push", "joint")
+    dist = cell["oracle_distance"]
+    assert cell["launches"] == 2 * 9  # (150 - 4 - 4 - 4) // 16 + 1 launches per 150-step episode
+    np.testing.assert_allclose(dist["fbfm"], dist["rtc"], rtol=1e-4)
+    assert all(np.isfinite(v) and v > 0 for v in dist.values()) and cell["oracle_seed_spread"] > 0
+    assert len(cell["jacobian"]["tau"]) == len(cell["jacobian"]["fresh_from_prefix"]) == 10
+
+
+def test_config_refuses_bad_values():
+    with pytest.raises(ValueError, match="kp must be finite and > 0; got inf"):
+        coupling.CouplingConfig(kp=float("inf"))
+    with pytest.raises(ValueError, match="tasks must be a non-empty subset"):
+        coupling.CouplingConfig(tasks=("ball_collision",))
+    with pytest.raises(ValueError, match="episodes must be >= 1"):
+        coupling.CouplingConfig(episodes=0)
