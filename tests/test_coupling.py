@@ -40,7 +40,8 @@ def test_jacobian_blocks_are_the_spectral_norms_of_the_full_jacobian(ckpts, arch
     n_z = mc.n_slots * mc.d_z
     for i, tau in enumerate(taus):
         if arch == "joint":
-            x = np.concatenate([((1 - tau) * noise[0] + tau * x1.z).ravel(), ((1 - tau) * noise[1] + tau * x1.a).ravel()])
+            x = np.concatenate([((1 - tau) * noise[0] + tau * x1.z).ravel(),
+                                ((1 - tau) * noise[1] + tau * x1.a).ravel()])
 
             def endpoint(flat, tau=tau):
                 z, a = flat[:n_z].reshape(mc.n_slots, mc.d_z), flat[n_z:].reshape(mc.horizon, mc.d_a)
@@ -50,7 +51,8 @@ def test_jacobian_blocks_are_the_spectral_norms_of_the_full_jacobian(ckpts, arch
             full = np.asarray(jax.jacfwd(endpoint)(jnp.asarray(x, jnp.float32)))
             act = lambda j: n_z + j * mc.d_a  # noqa: E731 - flat index of action j's first coordinate
             rows = slice(act(4), act(10))
-            slots, prefix, pre_rows = full[rows, : mc.d_z], full[rows, act(0) : act(4)], full[act(0) : act(4), act(0) : act(4)]
+            slots, prefix = full[rows, : mc.d_z], full[rows, act(0) : act(4)]
+            pre_rows = full[act(0) : act(4), act(0) : act(4)]
         else:
             a = ((1 - tau) * noise[1] + tau * x1.a).ravel()
             ctx = np.asarray(x1.z).ravel()
