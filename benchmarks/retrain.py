@@ -31,7 +31,7 @@ TRAIN_FLAGS = ("steps", "batch_size", "lr", "warmup", "width", "depth", "token_l
 
 def make_data(task: str, out: pathlib.Path, episodes: int, seed: int, recipe: str, shard_size: int) -> dict:
     """The task's demonstrations (resumed if present) and their latent file; returns a record."""
-    from models import dataset
+    from fbfm_jax.apps import demos
     from sim import data as sim_data
 
     root = out / "data" / f"{task}_{recipe}"
@@ -40,7 +40,7 @@ def make_data(task: str, out: pathlib.Path, episodes: int, seed: int, recipe: st
                                                     recipe=recipe, shard_size=shard_size), progress=False)
     latents = out / f"{task}_{recipe}.latents.npz"
     if not latents.is_file():
-        dataset.export_latents(task, str(root), str(latents))
+        demos.export_latents(task, str(root), str(latents))
     return {"task": task, "recipe": recipe, "episodes": episodes, "seed": seed, "data": str(root),
             "latents": str(latents), "latents_bytes": latents.stat().st_size, "data_s": time.time() - t0,
             "expert_success": summary["success_rate"],

@@ -178,27 +178,6 @@ def load_latents(path) -> dict:
                 "meta": json.loads(str(f["meta"])), "forks": forks}
 
 
-def export_latents(task: str, data_dir: str, out: str) -> dict:
-    """Encodes a `sim.data` dataset with the task's encoder into a latent-demonstration file."""
-    import jax
-
-    from sim import data as sim_data
-    from sim import registry
-
-    env = registry.load(task)
-    demo = sim_data.load(data_dir)
-    if demo["meta"].get("task") != task:
-        raise ValueError(f"{data_dir} holds task {demo['meta'].get('task')!r}, not {task!r}")
-    encode = jax.jit(env.encode)
-    z = np.asarray(encode(demo["obs"]))
-    forks = None
-    if "fork_obs" in demo:
-        forks = Forked(np.asarray(encode(demo["fork_obs"])), demo["fork_action"], demo["fork_every"])
-    save_latents(out, z, demo["label"], demo["condition"], {"task": task, "source": str(data_dir), **demo["meta"]},
-                 disturb_time=demo["disturb_time"], forks=forks)
-    return {"task": task, "episodes": int(z.shape[0]), "steps": int(z.shape[1] - 1), "out": out}
-
-
 def truncate_latents(src: str, out: str, max_steps: int) -> dict:
     """Keeps the first `max_steps` control steps of every episode of a latent-demonstration file.
 
@@ -219,32 +198,3 @@ def truncate_latents(src: str, out: str, max_steps: int) -> dict:
     save_latents(out, lat["z"][:, : max_steps + 1], lat["label"][:, :max_steps], lat["condition"], meta,
                  disturb_time=lat["disturb_time"], forks=forks)
     return {"episodes": int(len(lat["z"])), "steps": int(max_steps), "out": out}
-
-
-def main(argv=None) -> None:
-    """`python -m models.dataset --task push --data data/push --out data/push.latents.npz`.
-
-    With `--max-steps N` and a latent file as `--data`, writes its first N steps
-    per episode instead (see `truncate_latents`).
-    """
-    import argparse
-
-    p = argparse.ArgumentParser(description=export_latents.__doc__)
-    p.add_argument("--task", required=True)
-    p.add_argument("--data", required=True)
-    p.add_argument("--out", required=True)
-    p.add_argument("--max-steps", type=int, default=None)
-    a = p.parse_args(argv)
-    if a.max_steps is not None:
-        if not a.data.endswith(".npz"):
-            raise SystemExit("--max-steps needs a latent-demonstration .npz as --data")
-        task = load_latents(a.data)["meta"].get("task")
-        if task != a.task:
-            raise SystemExit(f"{a.data} holds task {task!r}, not {a.task!r}")
-        print(truncate_latents(a.data, a.out, a.max_steps))
-    else:
-        print(export_latents(a.task, a.data, a.out))
-
-
-if __name__ == "__main__":
-    main()

@@ -26,7 +26,7 @@ import optax
 from flax import nnx, serialization
 
 from models import checkpoint, condition_map, dataset, objective, wam
-from models.config import ARCHS, GPU_SCALE, WAMConfig
+from models.config import ARCHS, GPU_SCALE, TOKEN_LAYOUTS, WAMConfig
 from models.normalize import fit
 
 
@@ -83,6 +83,8 @@ class TrainConfig:
         if not (self.lr > 0 and 0 <= self.ema_decay < 1 and self.grad_clip > 0):
             raise ValueError("lr and grad_clip must be > 0 and ema_decay in [0, 1)")
         objective.sample_tau(jax.random.PRNGKey(0), (1,), self.tau_sampling)  # validates the name
+        if self.token_layout not in TOKEN_LAYOUTS:
+            raise ValueError(f"token_layout must be one of {TOKEN_LAYOUTS}; got {self.token_layout!r}")
         if self.condition_map and self.condition_map not in condition_map.CONDITION_MAPS:
             raise ValueError(f"condition_map must be '' (the init checkpoint's) or one of "
                              f"{condition_map.CONDITION_MAPS}; got {self.condition_map!r}")
@@ -195,19 +197,34 @@ def make_step_fn(cfg: TrainConfig, mcfg: WAMConfig, graphdef, tx, demos: dataset
     return run, jax.jit(loss_fn)
 
 
-def _load_demos(cfg: TrainConfig):
+def latent_source(cfg: TrainConfig, source: str):
+    """One latent-demonstration `.npz` source: (z, labels, conditions, kick times, forks, meta).
+
+    Simulator datasets (directories) are encoded where the simulator is wired in:
+    `fbfm_jax.apps.demos.load_source`, which `fbfm train` passes to `train`.
+    """
+    if not source.endswith(".npz"):
+        raise ValueError(f"data source {source!r} is not a latent-demonstration .npz; simulator datasets are "
+                         f"encoded by `fbfm train` (fbfm_jax.apps.demos) or `python -m fbfm_jax.apps.demos`")
+    lat = dataset.load_latents(source)
+    if lat["meta"].get("task") != cfg.task:
+        raise ValueError(f"{source} holds task {lat['meta'].get('task')!r}, not {cfg.task!r}")
+    return lat["z"], lat["label"], lat["condition"], lat["disturb_time"], lat["forks"], lat["meta"]
+
+
+def _load_demos(cfg: TrainConfig, load_source=latent_source):
     """Latents z [E, T+1, d_z], labels [E, T, d_a], conditions [E, d_c], kick times [E], forks and the data's meta.
 
-    `cfg.data` is a `sim.data` directory (encoded here with the task's encoder;
-    generated on first use), a latent-demonstration `.npz` (no simulator
-    needed), or several of either separated by commas, concatenated in order
-    (e.g. noisy and clean demonstrations of the same task). `forks` is a
+    `cfg.data` is one source or several separated by commas, concatenated in
+    order (e.g. noisy and clean demonstrations of the same task), each read by
+    `load_source(cfg, source)`: here latent-demonstration `.npz` files (no
+    simulator needed); `fbfm train` adds `sim.data` directories. `forks` is a
     `dataset.Forked` when every source holds self-consistent chunks, else None.
     """
     sources = [s for s in cfg.data.split(",") if s] if cfg.data else [""]
     if len(sources) == 1:
-        return _load_source(cfg, sources[0])
-    parts = [_load_source(cfg, s) for s in sources]
+        return load_source(cfg, sources[0])
+    parts = [load_source(cfg, s) for s in sources]
     shapes = {(p[0].shape[1:], p[1].shape[1:], p[2].shape[1:]) for p in parts}
     if len(shapes) != 1:
         raise ValueError(f"data sources {sources} differ in episode length or sizes: {sorted(shapes)}")
@@ -226,36 +243,14 @@ def _load_demos(cfg: TrainConfig):
                                                            for s, p in zip(sources, parts, strict=True)]})
 
 
-def _load_source(cfg: TrainConfig, source: str):
-    if source.endswith(".npz"):
-        lat = dataset.load_latents(source)
-        if lat["meta"].get("task") != cfg.task:
-            raise ValueError(f"{source} holds task {lat['meta'].get('task')!r}, not {cfg.task!r}")
-        return lat["z"], lat["label"], lat["condition"], lat["disturb_time"], lat["forks"], lat["meta"]
-    from sim import data as sim_data
-    from sim import registry
+def train(cfg: TrainConfig, load_source=latent_source) -> dict:
+    """Runs (or resumes) a training run; returns its record (also in out/train.json).
 
-    env = registry.load(cfg.task)
-    root = pathlib.Path(source or f"data/{cfg.task}")
-    if not (root / "meta.json").is_file():
-        sim_data.generate(sim_data.DataConfig(task=cfg.task, episodes=cfg.episodes, out=str(root), seed=cfg.seed),
-                          progress=cfg.progress)
-    demo = sim_data.load(str(root))
-    encode = jax.jit(env.encode)
-    z = np.asarray(encode(jnp.asarray(demo["obs"])))
-    forks = None
-    if "fork_obs" in demo:
-        forks = dataset.Forked(np.asarray(encode(jnp.asarray(demo["fork_obs"]))), demo["fork_action"],
-                               demo["fork_every"])
-    return (z, np.asarray(demo["label"]), np.asarray(demo["condition"]), np.asarray(demo["disturb_time"]), forks,
-            demo["meta"])
-
-
-def train(cfg: TrainConfig) -> dict:
-    """Runs (or resumes) a training run; returns its record (also in out/train.json)."""
+    `load_source(cfg, source)` reads one data source (default: latent `.npz` files only).
+    """
     out = pathlib.Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    z, a, c, kick, forks, data_meta = _load_demos(cfg)
+    z, a, c, kick, forks, data_meta = _load_demos(cfg, load_source)
     train_idx, val_idx = dataset.split_episodes(len(z), cfg.val_fraction, cfg.seed)
     mcfg = model_config(cfg, z.shape[-1], a.shape[-1], c.shape[-1])
     start = None

@@ -8,6 +8,7 @@ Modules (imported on demand, so ``import sim`` stays light):
     rollout          closed-loop lax.scan rollouts with action-noise injection
     data             DataConfig / generate / load: resumable demonstration shards
     render           RenderConfig / render / render_episodes: annotated GIFs
-    measure_experts  python -m sim.measure_experts: expert success rates
-    benchmark        python -m sim.benchmark: compile times and batched throughput
+
+Expert success rates and simulator throughput are measured by
+``python -m benchmarks.measure_experts`` and ``python -m benchmarks.sim_throughput``.
 """

@@ -1,6 +1,6 @@
 """Measure the scripted experts' success rates, undisturbed and disturbed, with Wilson intervals.
 
-``python -m sim.measure_experts --episodes 256`` runs every task on the same
+``python -m benchmarks.measure_experts --episodes 256`` runs every task on the same
 seeded initial states: the expert without disturbance, the expert with a
 disturbance in every episode (``disturb_prob = 1`` with the task's default
 magnitude and window), a do-nothing baseline (zero actions, no disturbance)

@@ -1,4 +1,4 @@
-"""Compile times and throughput of the batched tasks: ``python -m sim.benchmark [--batch 64]``.
+"""Compile times and throughput of the batched tasks: ``python -m benchmarks.sim_throughput [--batch 64]``.
 
 For every task it times (wall clock, after ``block_until_ready``) the first
 call (compile + run) and a second call of: ``jit(vmap(reset))``,
