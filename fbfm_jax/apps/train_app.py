@@ -6,9 +6,10 @@ import json
 
 
 def train_main(cfg) -> int:
+    from fbfm_jax.apps import demos
     from models import train
 
-    record = train.train(cfg)
+    record = train.train(cfg, load_source=demos.load_source)
     print(json.dumps({k: record[k] for k in ("task", "arch", "steps", "params", "final_train_loss",
                                              "final_val_loss", "steps_per_s", "device")}, indent=2))
     print(f"wrote {cfg.out}/model.ckpt, loss.csv, loss.png, train.json")
