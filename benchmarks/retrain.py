@@ -83,10 +83,10 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    import jax
+    from fbfm_jax.apps import provenance
 
-    record = {"command": "python -m benchmarks.retrain " + " ".join(argv if argv is not None else sys.argv[1:]),
-              "device": jax.devices()[0].device_kind, "jax": jax.__version__, "data": [], "runs": []}
+    command = "python -m benchmarks.retrain " + " ".join(argv if argv is not None else sys.argv[1:])
+    record = {"provenance": provenance.record(command), "data": [], "runs": []}
     for task in args.tasks:
         record["data"].append(make_data(task, out, args.episodes, args.seed, args.recipe, args.shard_size))
         print(json.dumps(record["data"][-1]), flush=True)

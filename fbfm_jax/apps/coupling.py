@@ -274,6 +274,18 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
     }
 
 
+def command(cfg: CouplingConfig) -> str:
+    """The `fbfm coupling` command line that runs `cfg` (flags away from their defaults)."""
+    default = CouplingConfig()
+    flags = []
+    for field in dataclasses.fields(cfg):
+        value = getattr(cfg, field.name)
+        if value != getattr(default, field.name):
+            shown = " ".join(map(str, value)) if isinstance(value, tuple) else value
+            flags.append(f"--{field.name.replace('_', '-')} {shown}")
+    return " ".join(["fbfm coupling", *flags])
+
+
 def run(cfg: CouplingConfig) -> dict:
     """Every cell of the config; writes OUT/NAME/coupling.json and the Jacobian plot beside it."""
     out = pathlib.Path(cfg.out) / cfg.name
@@ -282,7 +294,7 @@ def run(cfg: CouplingConfig) -> dict:
         for arch in cfg.archs:
             print(f"coupling {task}/{arch} ...", flush=True)
             cells.append(analyse_cell(cfg, task, arch))
-    record = {"config": dataclasses.asdict(cfg), "provenance": provenance.record(), "cells": cells}
+    record = {"config": dataclasses.asdict(cfg), "provenance": provenance.record(command(cfg)), "cells": cells}
     out.mkdir(parents=True, exist_ok=True)
     reporting.write_json(out / "coupling.json", record)
     plot(out / "coupling.png", record)
