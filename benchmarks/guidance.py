@@ -32,7 +32,7 @@ from benchmarks.common import compile_timed, default_model, peak_memory, saver, 
 from fbfm_jax import clock, feedback, guidance, masks, rollout, samplers, solvers
 from fbfm_jax.masks import JointChunk
 from models import wam
-from models.policy import KERNELS, use_kernels
+from models.policy import LAYOUTS, set_attention
 
 K = 10  # solver evaluations per chunk
 
@@ -53,16 +53,15 @@ def feedback_weight(cfg):
                                masks.prefix_weights(8, 8, cfg.horizon, "zeros"), cfg.d_z, cfg.d_a)
 
 
-def _fields(graphdef, params, cfg, fused: bool = False, lean: bool | None = None, kernels: str = "xla"):
+def _fields(graphdef, params, cfg, fused: bool = False, lean: bool | None = None, attention: str = "auto"):
     """Batched native fields of the model: the joint field or the stage-wise action field.
 
     `fused`: the backbones' one-matmul adaLN modulation (`Backbone.fused_modulation`);
     `lean`: the blocks' hand-written GELU and softmax derivatives (`DiTBlock.lean_vjp`; None: the
-    model's default, which is on); `kernels`: one of `models.policy.KERNELS` ("pallas...": one Pallas
-    kernel per block and one per block pullback, `models.fused`).
+    model's default, which is on); `attention`: the blocks' layout, one of `models.policy.LAYOUTS`.
     """
     model = nnx.merge(graphdef, params)
-    use_kernels(model, kernels)
+    set_attention(model, attention)
     for backbone in wam.backbones(model):
         backbone.fused_modulation = fused
         if lean is not None:
@@ -79,15 +78,15 @@ def _fields(graphdef, params, cfg, fused: bool = False, lean: bool | None = None
 
 
 def scan_programs(graphdef, cfg, target, weight, precond, unroll: int = 1, fused: bool = False,
-                  lean: bool | None = None, kernels: str = "xla"):
+                  lean: bool | None = None, attention: str = "auto"):
     """K Euler steps of the native field and of the FBFM-guided field: `(params, x, cond) -> x`.
 
-    `unroll` is `lax.scan`'s (K: straight-line code, no loop); `fused`, `lean` and `kernels` as in `_fields`.
+    `unroll` is `lax.scan`'s (K: straight-line code, no loop); `fused`, `lean` and `attention` as in `_fields`.
     """
     taus = solvers.flow_times(K)
 
     def unguided(params, x, cond):
-        field = _fields(graphdef, params, cfg, fused, lean, kernels)
+        field = _fields(graphdef, params, cfg, fused, lean, attention)
 
         def step(x, k):
             v = field(x, taus[k], cond)
@@ -95,7 +94,7 @@ def scan_programs(graphdef, cfg, target, weight, precond, unroll: int = 1, fused
         return jax.lax.scan(step, x, jnp.arange(K), unroll=unroll)[0]
 
     def guided(params, x, cond):
-        field = _fields(graphdef, params, cfg, fused, lean, kernels)
+        field = _fields(graphdef, params, cfg, fused, lean, attention)
 
         def step(x, k):
             v, _ = guidance.guided_velocity(lambda x_, t_: field(x_, t_, cond), x, taus[k], target, weight,
@@ -106,17 +105,17 @@ def scan_programs(graphdef, cfg, target, weight, precond, unroll: int = 1, fused
     return unguided, guided
 
 
-def overhead(graphdef, params, cfg, batches, repeats, kernels: str = "xla", rows=None, save=None) -> list[dict]:
+def overhead(graphdef, params, cfg, batches, repeats, attention: str = "auto", rows=None, save=None) -> list[dict]:
     """Guided / unguided per batch, appended to `rows` (a new list if None); `save()` after each batch."""
     rows = [] if rows is None else rows
     for b in batches:
         x, cond, target = _inputs(cfg, b, jax.random.PRNGKey(b))
         unguided, guided = scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(0.5, 1.0),
-                                         kernels=kernels)
+                                         attention=attention)
         fu, cu = compile_timed(unguided, params, x, cond)
         fg, cg = compile_timed(guided, params, x, cond)
         tu, tg = timeit(fu, params, x, cond, repeats=repeats), timeit(fg, params, x, cond, repeats=repeats)
-        rows.append({"arch": cfg.arch, "batch": b, "kernels": kernels, "unguided_ms_per_eval": 1e3 * tu["median_s"] / K,
+        rows.append({"arch": cfg.arch, "batch": b, "attention": attention, "unguided_ms_per_eval": 1e3 * tu["median_s"] / K,
                      "guided_ms_per_eval": 1e3 * tg["median_s"] / K, "ratio": tg["median_s"] / tu["median_s"],
                      "compile_s": cu + cg})
         print(rows[-1], flush=True)
@@ -199,7 +198,7 @@ def reference_vs_ours(graphdef, params, cfg, batch: int, repeats: int) -> dict:
             "sweep_speedup": ref_wall / ours_wall, "per_chunk_speedup": ref_step["median_s"] / ours_step["median_s"]}
 
 
-def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: int = 1, kernels: str = "xla"):
+def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: int = 1, attention: str = "auto"):
     """One FBFM chunk at batch 1 with the world (a replayed latent stream) inside the scan.
 
     Returns `(chunk, args)`: `chunk(*args)` is the chunk's final sample.
@@ -208,7 +207,7 @@ def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: 
     `native_every = n > 1` evaluates the model at every n-th solver step and
     reuses the native velocity and endpoint Jacobian in between (App. C; `fbfm
     eval --native-every n`): K solver steps for ceil(K / n) model evaluations.
-    `kernels` as in `models.policy.policy`.
+    `attention` as in `models.policy.policy`.
     """
     x, cond, target = _inputs(cfg, 1, jax.random.PRNGKey(1))
     x, cond = jax.tree.map(lambda a: a[0], (x, cond))
@@ -220,7 +219,7 @@ def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: 
         from models.policy import policy as make_policy
 
         z, a, c = jnp.zeros(cfg.d_z), jnp.zeros(cfg.d_a), jnp.zeros(cfg.d_c)
-        p = make_policy(graphdef, params, Normalizer(z - 1, z + 1, a - 1, a + 1, c - 1, c + 1), kernels)
+        p = make_policy(graphdef, params, Normalizer(z - 1, z + 1, a - 1, a + 1, c - 1, c + 1), attention)
         fb0 = feedback.feedback_init(jnp.zeros(cfg.d_z), cfg.n_slots, cfg.d_z, cfg.horizon)
         cons = samplers.Constraints(jnp.zeros((cfg.horizon, cfg.d_a)), masks.action_weights(8, 8, cfg.horizon), fb0,
                                     offsets)
@@ -242,13 +241,13 @@ def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: 
 
 
 def latency(graphdef, params, cfg, repeats: int, with_world: bool = True, native_every: int = 1,
-            kernels: str = "xla") -> dict:
+            attention: str = "auto") -> dict:
     """Wall time of `chunk_program` (compiled once, then timed `5 * repeats` times)."""
-    chunk, args = chunk_program(graphdef, params, cfg, with_world, native_every, kernels)
+    chunk, args = chunk_program(graphdef, params, cfg, with_world, native_every, attention)
     fn, c_s = compile_timed(chunk, *args)
     t = timeit(fn, *args, repeats=repeats * 5)
     evals = (1 if cfg.arch == "joint" else 2) * math.ceil(K / native_every)
-    return {"arch": cfg.arch, "with_world": with_world, "native_every": native_every, "kernels": kernels,
+    return {"arch": cfg.arch, "with_world": with_world, "native_every": native_every, "attention": attention,
             "evaluations": evals,
             "solver_steps": K if cfg.arch == "joint" else 2 * K, "ms_per_chunk": 1e3 * t["median_s"],
             "ms_per_guided_eval": 1e3 * t["median_s"] / evals, "compile_s": c_s}
@@ -292,14 +291,14 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--sections", default="overhead,latency,reference,precision")
     p.add_argument("--archs", default="joint,stagewise")
-    p.add_argument("--kernels", default="xla", choices=KERNELS,
-                   help="the model's blocks as XLA compiles them, or fused Pallas kernels (models.fused); "
+    p.add_argument("--attention", default="auto", choices=LAYOUTS,
+                   help="the blocks' attention layout (auto: the backend's fastest); "
                         "applies to the overhead and latency sections")
     p.add_argument("--out", default="benchmarks/results/guidance.json")
     a = p.parse_args(argv)
     sections = set(a.sections.split(","))
     batches = [int(b) for b in a.batches.split(",")]
-    record = {"task": a.task, "K": K, "kernels": a.kernels, "overhead": [], "latency": [], "precision": []}
+    record = {"task": a.task, "K": K, "attention": a.attention, "overhead": [], "latency": [], "precision": []}
     out = pathlib.Path(a.out)
     save = saver(out, "benchmarks.guidance")  # after every section and batch: a time limit keeps what was measured
     for arch in a.archs.split(","):
@@ -307,10 +306,10 @@ def main(argv=None) -> None:
         record[f"{arch}_model"] = {"source": source, "config": cfg.to_dict()}
         if "latency" in sections:
             for n in (1, 2):  # every solver step evaluates the model / every second one (Jacobian reuse)
-                record["latency"].append(latency(graphdef, params, cfg, a.repeats, native_every=n, kernels=a.kernels))
+                record["latency"].append(latency(graphdef, params, cfg, a.repeats, native_every=n, attention=a.attention))
             save(record)
         if "overhead" in sections:
-            overhead(graphdef, params, cfg, batches, a.repeats, a.kernels, record["overhead"], lambda: save(record))
+            overhead(graphdef, params, cfg, batches, a.repeats, a.attention, record["overhead"], lambda: save(record))
         if arch == "joint" and "reference" in sections:
             record["reference"] = reference_vs_ours(graphdef, params, cfg, a.reference_batch, a.repeats)
             save(record)

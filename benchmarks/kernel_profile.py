@@ -159,27 +159,27 @@ def profile(fn, args, runs: int) -> dict:
 
 
 def run(task: str, runs: int, repeats: int, unroll: bool, batch: int = 1, autodiff: bool = False,
-        kernels=(), save=None) -> dict:
+        attention=(), save=None) -> dict:
     """The record; `save(record)`, if given, is called with the programs so far after each program.
 
-    `kernels`: other `models.policy.KERNELS` to profile beside XLA's default blocks (their scans and, at
-    batch 1, their chunk)."""
+    `attention`: fixed layouts (`models.policy.LAYOUTS`) to profile beside the backend's default (their scans
+    and, at batch 1, their chunk)."""
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
-    known = {v[4] for v in VARIANTS} - {"xla"}
-    if set(kernels) - known:
-        raise ValueError(f"kernels must be some of {sorted(known)}; got {sorted(set(kernels) - known)}")
+    known = {v[4] for v in VARIANTS} - {"auto"}
+    if set(attention) - known:
+        raise ValueError(f"attention must be some of {sorted(known)}; got {sorted(set(attention) - known)}")
     graphdef, params, _, cfg, source = default_model(task, "joint")
     # The rolled scans and, with `unroll`, the fully unrolled ones of benchmarks.latency_breakdown.
     wanted = ({""} | ({"_unroll"} if unroll else set()) | ({"_autodiff"} if autodiff else set())
-              | {v[0] for v in VARIANTS if v[4] in kernels})
+              | {v[0] for v in VARIANTS if v[4] in attention})
     variants = [v for v in VARIANTS if v[0] in wanted]
     programs = scan_variant_programs(graphdef, params, cfg, batch, variants)
     if batch == 1:  # the chunk program (world in the scan) exists at batch 1 only: the latency target's setting
         programs["chunk"] = chunk_program(graphdef, params, cfg, with_world=True)
-        for suffix, *_, kernels in variants:
-            if kernels != "xla":
-                programs["chunk" + suffix] = chunk_program(graphdef, params, cfg, with_world=True, kernels=kernels)
+        for suffix, *_, layout in variants:
+            if layout != "auto":
+                programs["chunk" + suffix] = chunk_program(graphdef, params, cfg, with_world=True, attention=layout)
     out = {}
     record = {"model": source, "evaluations": K, "runs": runs, "batch": batch, "programs": out,
               "xla_flags": os.environ.get("XLA_FLAGS", ""), "device": jax.devices()[0].device_kind}
@@ -206,11 +206,8 @@ def main(argv=None) -> None:
     p.add_argument("--no-unroll", action="store_true", help="skip the fully unrolled scans")
     p.add_argument("--autodiff", action="store_true",
                    help="also the scans with JAX's own GELU / softmax derivatives (DiTBlock.lean_vjp off)")
-    p.add_argument("--pallas", action="store_true",
-                   help="also the scans and the chunk with the fused Pallas blocks (models.fused), "
-                        "whole samples and row tiles of 16 (= --kernels pallas,pallas_rows16)")
-    p.add_argument("--kernels", default="",
-                   help="comma-separated models.policy.KERNELS to profile too, e.g. xla_heads,xla_reduce")
+    p.add_argument("--attention", default="",
+                   help="comma-separated fixed attention layouts to profile too, e.g. tokens,reduce")
     p.add_argument("--batch", type=int, default=1,
                    help="episodes per program (>= 1); above 1 the scans only: where the guided / unguided excess goes")
     p.add_argument("--out", default="benchmarks/results/kernel_profile.json")
@@ -219,8 +216,8 @@ def main(argv=None) -> None:
         if getattr(a, name) < 1:
             p.error(f"--{name} must be >= 1, got {getattr(a, name)}")
     out = pathlib.Path(a.out)
-    kernels = [k for k in a.kernels.split(",") if k] + (["pallas", "pallas_rows16"] if a.pallas else [])
-    write(out, run(a.task, a.runs, a.repeats, not a.no_unroll, a.batch, a.autodiff, kernels,
+    layouts = [k for k in a.attention.split(",") if k]
+    write(out, run(a.task, a.runs, a.repeats, not a.no_unroll, a.batch, a.autodiff, layouts,
                    saver(out, "benchmarks.kernel_profile")),
           "benchmarks.kernel_profile")
 

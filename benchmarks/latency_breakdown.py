@@ -21,8 +21,8 @@ The gaps between consecutive rows say what each layer costs. With
 `--variant-batches` the two scans are also timed with candidate optimisations
 (`VARIANTS`: the scan fully unrolled, the adaLN modulations fused into one
 matmul, both, JAX's own GELU and softmax derivatives instead of the
-blocks' hand-written ones, the fused Pallas blocks and the other attention
-layouts; the last two are timed as whole chunks too). Run it under
+blocks' hand-written ones, and the fixed attention layouts, which are
+timed as whole chunks too). Run it under
 different `XLA_FLAGS` (e.g. command buffers for loops) to compare backends'
 handling of the in-scan control flow; the flags are recorded.
 """
@@ -43,24 +43,22 @@ from fbfm_jax.masks import JointChunk
 # Candidate optimisations of the scans, timed side by side: (suffix, scan unroll, fused adaLN modulation,
 # lean VJP: `models.layers.DiTBlock.lean_vjp`, None = the model's default, on; `_autodiff` turns it off:
 # GELU and softmax differentiated by JAX through their primitives, as before 2026-12-14, whose records
-# name the hand-written derivatives `_lean` instead; kernels: one of `models.policy.KERNELS`, "pallas" =
-# `models.fused`, one kernel per block and one per block pullback, "pallas_rows16": with row tiles of 16;
-# "xla_tokens" / "xla_heads" / "xla_reduce": the blocks' attention in one layout, `models.layers.ATTENTION`;
-# the plain "xla" takes the backend's default layout, heads-first on a GPU since 2026-12-17).
-VARIANTS = (("", 1, False, None, "xla"), ("_unroll", K, False, None, "xla"), ("_fused", 1, True, None, "xla"),
-            ("_fused_unroll", K, True, None, "xla"), ("_autodiff", 1, False, False, "xla"),
-            ("_pallas", 1, False, None, "pallas"), ("_pallas_rows16", 1, False, None, "pallas_rows16"),
-            ("_heads", 1, False, None, "xla_heads"), ("_reduce", 1, False, None, "xla_reduce"),
-            ("_tokens", 1, False, None, "xla_tokens"))
+# name the hand-written derivatives `_lean` instead; attention: one of `models.policy.LAYOUTS`, "tokens" /
+# "heads" / "reduce" fix the blocks' layout, `models.layers.ATTENTION`; "auto" takes the backend's default,
+# heads-first on a GPU).
+VARIANTS = (("", 1, False, None, "auto"), ("_unroll", K, False, None, "auto"), ("_fused", 1, True, None, "auto"),
+            ("_fused_unroll", K, True, None, "auto"), ("_autodiff", 1, False, False, "auto"),
+            ("_heads", 1, False, None, "heads"), ("_reduce", 1, False, None, "reduce"),
+            ("_tokens", 1, False, None, "tokens"))
 
 
 def scan_variant_programs(graphdef, params, cfg, batch: int = 1, variants=VARIANTS[:1]) -> dict:
     """`{name: (fn, args)}`: the unguided and guided 10-evaluation scans of each variant, `fn(*args)` a sample."""
     x, cond, target = _inputs(cfg, batch, jax.random.PRNGKey(1))
     programs = {}
-    for suffix, unroll, fused, lean, kernels in variants:
+    for suffix, unroll, fused, lean, attention in variants:
         fns = scan_programs(graphdef, cfg, target, feedback_weight(cfg), JointChunk(1.0, 1.0), unroll, fused, lean,
-                            kernels)
+                            attention)
         for name, fn in zip(("unguided", "guided"), fns, strict=True):
             programs[name + suffix] = (fn, (params, x, cond))
     return programs
@@ -75,7 +73,7 @@ def _scans(graphdef, params, cfg, repeats: int, batch: int = 1, variants=VARIANT
         samples[name] = compiled(*args)
     if changes is not None:
         for name, x in samples.items():
-            plain = samples.get(name.split("_")[0])  # "guided_pallas" -> "guided"
+            plain = samples.get(name.split("_")[0])  # "guided_heads" -> "guided"
             if plain is not None and plain is not x:
                 pairs = zip(jax.tree.leaves(x), jax.tree.leaves(plain), strict=True)
                 changes[name] = max(float(jnp.max(jnp.abs(a - b))) for a, b in pairs)
@@ -97,11 +95,11 @@ def breakdown(task: str, repeats: int, variant_batches=(), variants=VARIANTS, sa
     ms["sampler_world_reuse2"] = latency(graphdef, params, cfg, repeats, with_world=True,
                                          native_every=2)["ms_per_chunk"]
     saved(record)
-    for suffix, *_, kernels in variants:  # the whole chunk with the other blocks too
-        if kernels != "xla":
+    for suffix, *_, attention in variants:  # the whole chunk in the fixed layouts too
+        if attention != "auto":
             for world in (False, True):
                 ms[("sampler_world" if world else "sampler") + suffix] = latency(
-                    graphdef, params, cfg, repeats, with_world=world, kernels=kernels)["ms_per_chunk"]
+                    graphdef, params, cfg, repeats, with_world=world, attention=attention)["ms_per_chunk"]
                 saved(record)
     print({k: round(v, 3) for k, v in ms.items()}, flush=True)
     for b in variant_batches:

@@ -121,7 +121,7 @@ class DiTBlock(nnx.Module):
     contractions are written for XLA, or "auto" (the default), the one
     `attention_layout` picks for the backend at trace time; the field and its
     pullback agree across layouts to float32 rounding (tests/test_models.py).
-    `models.policy`'s kernels "xla_tokens", "xla_heads" and "xla_reduce" fix one.
+    `models.policy.set_attention` fixes one (benchmarks compare them).
     """
 
     lean_vjp: bool = True
@@ -191,7 +191,6 @@ class Backbone(nnx.Module):
     """
 
     fused_modulation: bool = False
-    fused = None  # a `models.fused.Packed`, set on a merged model by `models.fused.enable`: Pallas blocks
 
     def __init__(self, width: int, depth: int, heads: int, mlp_ratio: float, n_tokens: int, *,
                  rngs: nnx.Rngs, dtype=jnp.float32):
@@ -206,13 +205,8 @@ class Backbone(nnx.Module):
         c = self.time(jnp.broadcast_to(tau, tokens.shape[:-2]))
         x = tokens + self.pos[...]
         *mods, final = self._modulations(c)
-        if self.fused is not None:
-            from models import fused  # Pallas kernels load only where asked for
-
-            x = fused.run_blocks(self.fused, x, mods)
-        else:
-            for block, m in zip(self.blocks, mods, strict=True):
-                x = block(x, c, m)
+        for block, m in zip(self.blocks, mods, strict=True):
+            x = block(x, c, m)
         shift, scale = jnp.split(final, 2, axis=-1)
         return _modulate(self.norm(x), shift, scale)
 

@@ -19,6 +19,7 @@ from flax import nnx
 from fbfm_jax.masks import JointChunk
 from fbfm_jax.rollout import Condition, JointPolicy, StagewisePolicy
 from models import condition_map as cmap
+from models.layers import ATTENTION
 from models.normalize import Normalizer
 
 
@@ -30,51 +31,30 @@ def _task(norm: Normalizer, cond: Condition, condition_map: str) -> jax.Array:
     return norm.c(cmap.apply(condition_map, cond.task, z_t))
 
 
-# "xla": the model as written, its attention in the layout measured fastest on the backend
-# (`models.layers.attention_layout("auto")`: heads-first on a GPU, "tokens" elsewhere). "xla_tokens",
-# "xla_heads", "xla_reduce": the same blocks with their attention in one layout for XLA
-# (`models.layers.ATTENTION`: einsums over [..., n, heads, d], q, k, v transposed once to heads-first, or
-# both contractions as fused broadcast-reduce; same arithmetic, other float rounding). "pallas": each transformer
-# block one fused kernel (one program per sample) and its token pullback another (`models.fused`; inference
-# only, float32). "pallas_rowsR": the same with each sample split into row tiles of R query rows, one program
-# each (more programs for a small batch).
-_ATTENTION = {"xla": "auto", "xla_tokens": "tokens", "xla_heads": "heads", "xla_reduce": "reduce"}  # -> attention
-_FUSED_ROWS = {"pallas": 0, "pallas_rows16": 16, "pallas_rows32": 32}  # kernels -> models.fused.pack's rows
-KERNELS = (*_ATTENTION, *_FUSED_ROWS)
+# How the blocks' attention is written for XLA (`models.layers.ATTENTION`; the same arithmetic, other float
+# rounding). "auto", the default, is the layout measured fastest on the backend, picked at trace time
+# (`models.layers.attention_layout`: heads-first on a GPU, "tokens" elsewhere); benchmarks fix one to compare.
+LAYOUTS = ("auto", *ATTENTION)
 
 
-def attention_of(kernels: str) -> str | None:
-    """The attention layout the "xla..." `kernels` trace on this backend (None for the fused "pallas..." ones,
-    which have their own attention): what a record should name, since "xla" means one per backend."""
-    from models.layers import attention_layout
+def set_attention(model, layout: str = "auto") -> None:
+    """Sets every block of a merged model to the attention `layout` (one of LAYOUTS)."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"attention layout must be one of {LAYOUTS}; got {layout!r}")
+    from models import wam
 
-    return attention_layout(_ATTENTION[kernels]) if kernels in _ATTENTION else None
-
-
-def use_kernels(model, kernels: str) -> None:
-    """Switch a merged model to `kernels` (one of KERNELS): the "xla..." ones set every block's attention
-    layout ("xla" the default one); the "pallas..." ones pack the blocks for `models.fused`."""
-    if kernels not in KERNELS:
-        raise ValueError(f"kernels must be one of {KERNELS}; got {kernels!r}")
-    if kernels in _ATTENTION:
-        from models import wam
-
-        for backbone in wam.backbones(model):
-            for block in backbone.blocks:
-                block.attention = _ATTENTION[kernels]
-        return
-    from models import fused  # Pallas loads only where asked for
-
-    fused.enable(model, rows=_FUSED_ROWS[kernels])
+    for backbone in wam.backbones(model):
+        for block in backbone.blocks:
+            block.attention = layout
 
 
-def policy(graphdef, params: nnx.State, norm: Normalizer, kernels: str = "xla"):
+def policy(graphdef, params: nnx.State, norm: Normalizer, attention: str = "auto"):
     """A JointPolicy or StagewisePolicy for a joint or stage-wise checkpoint.
 
-    `kernels`: one of KERNELS; the fused ones launch fewer kernels at small batch.
+    `attention`: the blocks' layout, one of LAYOUTS ("auto": the backend's fastest; benchmarks fix one).
     """
     model = nnx.merge(graphdef, params)
-    use_kernels(model, kernels)
+    set_attention(model, attention)
     cfg = model.cfg
     decode = norm.a_inv
     if cfg.arch == "joint":

@@ -98,33 +98,21 @@ def test_eval_resumes_finished_chunks(ckpts, tmp_path, monkeypatch):
     save_random_checkpoint(moved, "push", "stagewise", seed=1)
     with pytest.raises(ValueError, match="different configuration"):
         ev.run(dataclasses.replace(cfg, checkpoints=str(moved)))
-    # XLA's blocks are keyed by the attention layout they trace (heads-first on a GPU for the default
-    # kernels, where "xla" meant "tokens" before): a store is continued only in the layout it was made in,
-    # and the "tokens" program, the only one before the flag, keeps the old key under either name.
+    # The store is keyed by the attention layout the models trace on the backend: "tokens" (the CPU's) adds
+    # no key, so stores made before the layout was one resume; heads-first (a GPU's) is keyed, so a "tokens"
+    # store is not continued heads-first.
     from models import layers
-    for backend, default_key in (("cpu", set()), ("gpu", {"attention"})):
+    for backend, key in (("cpu", None), ("gpu", "heads")):
         monkeypatch.setattr(layers.jax, "default_backend", lambda b=backend: b)
-        assert {"kernels", "attention"} & set(ev.resume_key(cfg)) == default_key
-        assert not {"kernels", "attention"} & set(ev.resume_key(dataclasses.replace(cfg, kernels="xla_tokens")))
-        assert ev.resume_key(dataclasses.replace(cfg, kernels="xla_heads"))["attention"] == "heads"
-        assert ev.resume_key(dataclasses.replace(cfg, kernels="pallas"))["kernels"] == "pallas"
-    assert ev.resume_key(cfg) == ev.resume_key(dataclasses.replace(cfg, kernels="xla_heads"))  # on the "gpu"
+        assert ev.resume_key(cfg).get("attention") == key
+        assert "kernels" not in ev.resume_key(cfg)
 
 
-def test_eval_with_fused_kernels_matches_xla(push_eval):
-    """`--kernels pallas` (models.fused, Pallas' interpreter on the CPU) runs the same closed loop."""
-    cfg, record = push_eval
-    xla = record["rows"]
-    fused_record = ev.run(dataclasses.replace(cfg, kernels="pallas", name="fused"))
-    fused = fused_record["rows"]
-    # the record names the layout the default kernels traced here; the fused blocks have their own attention
+def test_eval_records_the_attention_layout(push_eval):
+    _, record = push_eval
     from models.layers import attention_layout
-    assert record["attention"] == attention_layout("auto") and fused_record["attention"] is None
-    for a, b in zip(xla, fused, strict=True):
-        assert (a["arch"], a["method"], a["successes"]) == (b["arch"], b["method"], b["successes"])
-        for key in ("state_error", "prefix_error", "correction_a", "correction_z", "max_action_norm"):
-            assert b[key] == pytest.approx(a[key], rel=1e-3, abs=1e-6), (a["arch"], a["method"], key)
-    assert any(r["correction_z"] > 0 for r in fused)  # guidance acted on the states through the fused VJP
+    import jax
+    assert record["attention"] == attention_layout("auto") == {"gpu": "heads"}.get(jax.default_backend(), "tokens")
 
 
 @pytest.mark.parametrize(
@@ -135,9 +123,6 @@ def test_eval_with_fused_kernels_matches_xla(push_eval):
         (["eval", "--methods", "magic"], "methods must be a non-empty subset"),
         (["eval", "--disturb", "sometimes"], "disturb must be"),
         (["eval", "--beta", "0"], "beta must be > 0"),
-        (["eval", "--kernels", "triton"],
-         "kernels must be one of xla|xla_tokens|xla_heads|xla_reduce|pallas|pallas_rows16|pallas_rows32"),
-        (["eval", "--kernels", "pallas_rows16", "--dtype", "bfloat16"], "pallas ones with dtype float32"),
         (["sweep", "--param", "kp", "--values", "0.1", "-1"], "log axis and must be > 0"),
         (["sweep", "--param", "gamma"], "param must be one of"),
         (["sweep", "--bisect", "3", "--lo", "1", "--hi", "0.1"], "0 < lo < hi"),
@@ -213,7 +198,7 @@ def test_sweep_equals_separate_evaluations_and_compiles_once(ckpts, tmp_path):
     cfg = sweep.SweepConfig(task="push", arch="joint", param="kp", values=("0.1", "1", "10"), episodes=3, num_steps=4,
                             checkpoints=str(ckpts), out=str(tmp_path), progress=False)
     record = sweep.run(cfg)
-    assert record["compiles"] == 1 and record["attention"] in ("tokens", "heads")  # what --kernels xla traced
+    assert record["compiles"] == 1 and record["attention"] in ("tokens", "heads")  # the backend's layout
     by_value = {r["label"]: r for r in record["rows"]}
     for kp in ("0.1", "10"):  # the two ends: each labelled row is its own value's evaluation
         single = ev.run(_cfg(ckpts, tmp_path / f"e{kp}", methods=("fbfm",), kp=float(kp), num_steps=4))

@@ -335,17 +335,17 @@ def test_attention_layouts_keep_the_field_and_its_pullback(arch="joint"):  # sta
     # DiTBlock.attention changes how XLA is asked for the same contractions: the field and the
     # VJP that FBFM guidance takes (a random cotangent) agree with the "tokens" layout to float32 rounding.
     from models import layers
-    from models.policy import use_kernels
+    from models.policy import set_attention
     model, field, x, pullback = _random_field(arch, model_seed=7, key_seed=8)
 
-    def pulled(kernels):
-        use_kernels(model, kernels)
+    def pulled(layout):
+        set_attention(model, layout)
         return pullback()
 
-    ref_v, ref_g = pulled("xla_tokens")
+    ref_v, ref_g = pulled("tokens")
     assert {blk.attention for b in wam.backbones(model) for blk in b.blocks} == {"tokens"}
-    for kernels, layout in (("xla_heads", "heads"), ("xla_reduce", "reduce")):
-        v, g = pulled(kernels)
+    for layout in ("heads", "reduce"):
+        v, g = pulled(layout)
         assert {blk.attention for b in wam.backbones(model) for blk in b.blocks} == {layout}
         for p, q in zip(ref_v, v, strict=True):
             assert float(jnp.abs(p).max()) > 0.1
@@ -353,7 +353,7 @@ def test_attention_layouts_keep_the_field_and_its_pullback(arch="joint"):  # sta
         for p, q in zip(ref_g, g, strict=True):
             assert float(jnp.abs(p).max()) > 0.01
             np.testing.assert_allclose(q, p, rtol=1e-4, atol=1e-5)
-    use_kernels(model, "xla")
+    set_attention(model, "auto")
     blk = wam.backbones(model)[0].blocks[0]
     blk.attention = "flash"
     with pytest.raises(ValueError, match=r"attention must be one of \('tokens', 'heads', 'reduce'\) or 'auto'"):
@@ -362,22 +362,22 @@ def test_attention_layouts_keep_the_field_and_its_pullback(arch="joint"):  # sta
 
 
 def test_default_attention_is_the_backends_fastest_layout(monkeypatch, arch="stagewise"):
-    # "xla" (the default kernels) leaves the blocks at "auto": heads-first where JAX's default backend is
+    # The default leaves the blocks at "auto": heads-first where JAX's default backend is
     # a GPU, "tokens" elsewhere, decided when the field is traced; the sample is bitwise the fixed layout's.
     from models import layers
-    from models.policy import use_kernels
+    from models.policy import set_attention
     assert layers.attention_layout("auto", "gpu") == "heads"
     assert layers.attention_layout("auto", "cpu") == layers.attention_layout("auto", "tpu") == "tokens"
     assert layers.attention_layout("reduce", "gpu") == "reduce"  # a fixed layout is kept on every backend
     model, field, x, pullback = _random_field(arch, model_seed=3, key_seed=4)
-    use_kernels(model, "xla")
+    set_attention(model, "auto")
     assert {blk.attention for b in wam.backbones(model) for blk in b.blocks} == {"auto"}
     outputs = {}
     for backend in ("cpu", "gpu"):
         monkeypatch.setattr(layers.jax, "default_backend", lambda b=backend: b)
-        use_kernels(model, "xla")
+        set_attention(model, "auto")
         outputs["auto", backend] = pullback()
-        use_kernels(model, {"cpu": "xla_tokens", "gpu": "xla_heads"}[backend])
+        set_attention(model, {"cpu": "tokens", "gpu": "heads"}[backend])
         outputs["fixed", backend] = pullback()
     for backend in ("cpu", "gpu"):
         for p, q in zip(jax.tree.leaves(outputs["auto", backend]), jax.tree.leaves(outputs["fixed", backend]),

@@ -51,9 +51,6 @@ class RunFlags:
     encoder_stride: int = 0
     native_every: int = 1  # evaluate the model every n-th solver step (Jacobian reuse in between)
     dtype: str = "float32"  # model compute: float32 | bfloat16 (guidance scalars stay float32)
-    # transformer blocks: xla (attention heads-first on a GPU, else tokens) | xla_tokens | xla_heads | xla_reduce
-    # (attention layouts) | pallas | pallas_rows16 | pallas_rows32 (models.fused, float32; slower on a GPU)
-    kernels: str = "xla"
     seed: int = 0
     name: str = "eval"
     out: str = "results"
@@ -79,11 +76,6 @@ class RunFlags:
         env_overrides(self.disturb)
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dtype must be float32 or bfloat16; got {self.dtype!r}")
-        from models.policy import KERNELS
-
-        if self.kernels not in KERNELS or (self.kernels.startswith("pallas") and self.dtype != "float32"):
-            raise ValueError(f"kernels must be one of {'|'.join(KERNELS)} (pallas ones with dtype float32); "
-                             f"got {self.kernels!r} with dtype {self.dtype!r}")
 
     @property
     def s(self) -> int:
@@ -236,8 +228,7 @@ def load_eval_cell(cfg, task: str, arch: str) -> wiring.Cell:
     return wiring.load_cell(task, arch, checkpoints=cfg.checkpoints, env_overrides=env_overrides(cfg.disturb),
                             num_steps=cfg.num_steps, action_steps=cfg.action_steps, solver=cfg.solver,
                             clock=cfg.clock, clock_stages=cfg.clock_stages if arch == "stagewise" else "both",
-                            native_every=cfg.native_every, min_execution=cfg.s, dtype=cfg.dtype,
-                            kernels=cfg.kernels)
+                            native_every=cfg.native_every, min_execution=cfg.s, dtype=cfg.dtype)
 
 
 def load_checked_cell(cfg, task: str, arch: str, protocols, min_execution: int, encoder_strides) -> wiring.Cell:
@@ -355,10 +346,10 @@ def run(cfg: EvalConfig) -> dict:
                                        "p_z": cell["p_z"], "spec": cell["spec"]}
     if bar is not None:
         bar.close()
-    from models.policy import attention_of
+    from models.layers import attention_layout
 
     record = {"config": dataclasses.asdict(cfg), "provenance": provenance.record(),
-              "attention": attention_of(cfg.kernels), "seed": cfg.seed,  # attention: the layout --kernels meant here
+              "attention": attention_layout("auto"), "seed": cfg.seed,  # the layout the models traced here
               "wall_s": time.time() - t_start, "cells": cells, "rows": rows,
               "methods": {m: M.DESCRIPTIONS[m] for m in cfg.methods}}
     if sharding.is_main():
@@ -382,13 +373,14 @@ def resume_key(cfg) -> dict:
     for flag, before in (("clock_stages", "both"), ("encoder_stride", 0)):  # flags added later: at their
         if key[flag] == before:  # defaults the program is the one before them, so older stores resume
             del key[flag]
-    from models.policy import attention_of
+    from models.layers import attention_layout
 
-    layout = attention_of(key["kernels"])  # None for the fused blocks, which keep their flag in the key
-    if layout is not None:  # XLA's blocks are keyed by the layout they trace, whichever flag names it:
-        del key["kernels"]  # "tokens" (the only program before the flag) has no key, so older stores resume
-        if layout != "tokens":  # with xla on the CPU or xla_tokens anywhere; a GPU store made with xla
-            key["attention"] = layout  # before commit 788fbf6 (tokens) is not continued heads-first
+    # Keyed by the attention layout the models trace on this backend: "tokens" has no key (stores made before
+    # the layout was one resume), any other layout ("heads" on a GPU) has, so a "tokens" store is not continued
+    # heads-first.
+    layout = attention_layout("auto")
+    if layout != "tokens":
+        key["attention"] = layout
     tasks = key["tasks"] if "tasks" in key else (key["task"],)
     archs = key["archs"] if "archs" in key else (key["arch"],)
     key["checkpoints"] = {f"{t}_{a}": _file_digest(wiring.checkpoint_path(cfg.checkpoints, t, a))

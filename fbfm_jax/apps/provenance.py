@@ -43,8 +43,8 @@ def record(command: str | None = None) -> dict:
         "jax": jax.__version__,
         "python": platform.python_version(),
         "command": command or " ".join(["fbfm"] + sys.argv[1:]),
-        # what a model merged without `models.policy.use_kernels` (and `--kernels xla`) traces its attention
-        # as on this backend; records before commit 788fbf6 lack the key and meant "tokens" everywhere
+        # the attention layout the models trace on this backend ("auto", models.layers.attention_layout);
+        # records without the key meant "tokens" everywhere
         "default_attention": _default_attention(),
     }
 

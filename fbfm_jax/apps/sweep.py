@@ -151,10 +151,10 @@ def run(cfg: SweepConfig) -> dict:
     else:
         evaluate(grid)
     rows = summarize(cfg, done) if main else []
-    from models.policy import attention_of
+    from models.layers import attention_layout
 
     record = {"config": dataclasses.asdict(cfg), "provenance": provenance.record(),
-              "attention": attention_of(cfg.kernels), "rows": rows,  # attention: the layout --kernels meant here
+              "attention": attention_layout("auto"), "rows": rows,  # the layout the models traced here
               "compiles": runner.compiles, "compile_s": runner.compile_s, "run_s": runner.run_s,
               "order": list(done)}
     if main:

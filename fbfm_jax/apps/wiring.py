@@ -31,7 +31,6 @@ class Cell(NamedTuple):
     env_fns: rollout.EnvFns
     ckpt: Any  # models.checkpoint.Checkpoint
     spec: rollout.RolloutSpec
-    kernels: str = "xla"  # the model's blocks: one of models.policy.KERNELS (xla or fused Pallas kernels)
 
 
 def checkpoint_path(directory: str | pathlib.Path, task: str, arch: str) -> pathlib.Path:
@@ -50,8 +49,7 @@ def env_fns(env, latent: Callable) -> rollout.EnvFns:
 
 
 def load_cell(task: str, arch: str, *, checkpoints: str | pathlib.Path = DEFAULT_CHECKPOINTS,
-              env_overrides: dict | None = None, dtype: str = "float32", kernels: str = "xla",
-              **spec_overrides) -> Cell:
+              env_overrides: dict | None = None, dtype: str = "float32", **spec_overrides) -> Cell:
     """Loads the task and its checkpoint and derives the rollout spec.
 
     Args:
@@ -60,8 +58,6 @@ def load_cell(task: str, arch: str, *, checkpoints: str | pathlib.Path = DEFAULT
       checkpoints: directory holding `<task>_<arch>.ckpt`.
       env_overrides: task config overrides (e.g. disturbance settings).
       dtype: model compute dtype ("float32" or "bfloat16"; parameters stay float32).
-      kernels: one of models.policy.KERNELS (fused transformer blocks float32 only); checked where the program is
-        traced, by `models.policy.policy` and `models.fused.pack_block`.
       spec_overrides: RolloutSpec fields (num_steps, solver, clock, min_execution, ...).
     """
     from models import checkpoint, policy
@@ -85,7 +81,7 @@ def load_cell(task: str, arch: str, *, checkpoints: str | pathlib.Path = DEFAULT
                   hist_stride=cfg.hist_stride, episode_length=env.episode_length, min_execution=cfg.horizon // 3)
     fields.update(spec_overrides)
     spec = rollout.RolloutSpec(**fields)
-    return Cell(task, arch, env, env_fns(env, policy.latent_fn(env.encode, ckpt.normalizer)), ckpt, spec, kernels)
+    return Cell(task, arch, env, env_fns(env, policy.latent_fn(env.encode, ckpt.normalizer)), ckpt, spec)
 
 
 class EpisodeMetrics(NamedTuple):
@@ -132,7 +128,7 @@ def program(cell: Cell, spec: rollout.RolloutSpec | None = None, keep: bool = Fa
     spec = spec or cell.spec
 
     def run(params, rparams, keys):
-        pol = policy(cell.ckpt.graphdef, params, cell.ckpt.normalizer, cell.kernels)
+        pol = policy(cell.ckpt.graphdef, params, cell.ckpt.normalizer)
         res = rollout.evaluate(pol, cell.env_fns, spec, rparams, keys)
         metrics = jax.vmap(lambda r: episode_metrics(r, spec))(res)
         return (metrics, res) if keep else metrics
