@@ -115,7 +115,8 @@ def overhead(graphdef, params, cfg, batches, repeats, attention: str = "auto", r
         fu, cu = compile_timed(unguided, params, x, cond)
         fg, cg = compile_timed(guided, params, x, cond)
         tu, tg = timeit(fu, params, x, cond, repeats=repeats), timeit(fg, params, x, cond, repeats=repeats)
-        rows.append({"arch": cfg.arch, "batch": b, "attention": attention, "unguided_ms_per_eval": 1e3 * tu["median_s"] / K,
+        rows.append({"arch": cfg.arch, "batch": b, "attention": attention,
+                     "unguided_ms_per_eval": 1e3 * tu["median_s"] / K,
                      "guided_ms_per_eval": 1e3 * tg["median_s"] / K, "ratio": tg["median_s"] / tu["median_s"],
                      "compile_s": cu + cg})
         print(rows[-1], flush=True)
@@ -306,7 +307,8 @@ def main(argv=None) -> None:
         record[f"{arch}_model"] = {"source": source, "config": cfg.to_dict()}
         if "latency" in sections:
             for n in (1, 2):  # every solver step evaluates the model / every second one (Jacobian reuse)
-                record["latency"].append(latency(graphdef, params, cfg, a.repeats, native_every=n, attention=a.attention))
+                record["latency"].append(latency(graphdef, params, cfg, a.repeats, native_every=n,
+                                                 attention=a.attention))
             save(record)
         if "overhead" in sections:
             overhead(graphdef, params, cfg, batches, a.repeats, a.attention, record["overhead"], lambda: save(record))

@@ -34,34 +34,34 @@ from models.normalize import fit
 class TrainConfig:
     """Training run (also the `fbfm train` flags)."""
 
-    task: str = "push"
+    task: str = "push"  # a sim.registry task (scenes without an agent take --arch world)
     arch: str = "joint"  # joint | stagewise | world
-    steps: int = 20000
-    out: str = "runs/push_joint"
+    steps: int = 20000  # optimiser steps, >= 1
+    out: str = "runs/push_joint"  # run directory: model.ckpt, loss.csv, loss.png, train.json
     # demonstrations: directory or .npz, several comma-separated ("" = data/<task>, generated if missing)
     data: str = ""
     episodes: int = 2000  # demonstrations to generate when `data` has none
-    batch_size: int = 256
-    lr: float = 3e-4
-    warmup: int = 500
-    weight_decay: float = 1e-4
-    grad_clip: float = 1.0
-    ema_decay: float = 0.999
+    batch_size: int = 256  # training windows per optimiser step, >= 1
+    lr: float = 3e-4  # peak learning rate (AdamW, cosine schedule), > 0
+    warmup: int = 500  # linear warm-up steps of the learning rate
+    weight_decay: float = 1e-4  # AdamW weight decay
+    grad_clip: float = 1.0  # global gradient-norm clip, > 0
+    ema_decay: float = 0.999  # decay of the parameters' moving average (the saved model), in [0, 1)
     tau_sampling: str = "uniform"  # uniform | logit_normal
     context_noise: float = 0.05  # stage-wise action-context noise (normalised units)
     exclude_kick_futures: bool = True  # leave out windows whose future holds the episode's kick
     init: str = ""  # warm start from this checkpoint (same task, arch and config)
-    val_fraction: float = 0.1
-    val_every: int = 1000
-    steps_per_call: int = 50
+    val_fraction: float = 0.1  # fraction of episodes held out for the validation loss
+    val_every: int = 1000  # steps between validation losses, >= 1
+    steps_per_call: int = 50  # optimiser steps per compiled call (one lax.scan), >= 1
     time_budget_s: float = 0.0  # > 0: shorten the schedule to finish within this wall time
-    seed: int = 0
+    seed: int = 0  # seed of the initialisation, batches and validation split
     scale: str = "cpu"  # cpu (default sizes) | gpu (models.config.GPU_SCALE)
     horizon: int = 0  # 0: the architecture's default (24 actions; world model 120)
     width: int = 0  # 0: the scale's default
-    depth: int = 0
+    depth: int = 0  # transformer blocks (0: the scale's default)
     condition_map: str = ""  # "" = the init checkpoint's (identity from scratch) | identity | goal_queue
-    progress: bool = True
+    progress: bool = True  # show a progress bar
 
     def __post_init__(self):
         from sim import registry

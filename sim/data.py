@@ -47,16 +47,16 @@ ARRAY_KEYS = ("obs", "action", "label", "condition", "success", "disturb_time", 
 class DataConfig:
     """What to generate (the whole config is stored in meta.json and checked on resume)."""
 
-    task: str
-    episodes: int
-    out: str
-    seed: int = 0
-    shard_size: int = 256
+    task: str  # a sim.registry task
+    episodes: int  # demonstrations to generate
+    out: str  # output directory (meta.json and the episode shards)
+    seed: int = 0  # seed of the initial states, disturbances and noise
+    shard_size: int = 256  # episodes per stored shard (the resume granularity)
     action_noise: float = 0.1  # std of executed-action noise, in action units ([-1, 1])
     noise_correlation: float = 0.8  # AR(1) coefficient per control step (0: white)
     noisy_fraction: float = 1.0  # fraction of episodes with noise (the rest are clean)
     disturb: bool = True  # False sets the task's disturb_prob to 0
-    task_overrides: dict = dataclasses.field(default_factory=dict)
+    task_overrides: dict = dataclasses.field(default_factory=dict)  # task-config fields to override: KEY VALUE ...
 
     def __post_init__(self):
         if self.task not in registry.ALL:

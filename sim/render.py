@@ -39,16 +39,16 @@ FLASH_STEPS = 6  # control steps the disturbance marker stays on
 class RenderConfig:
     """Which expert rollouts to render and how."""
 
-    task: str
+    task: str  # a sim.registry task
     out: str  # GIF path (or a directory: then <out>/<task>.gif)
-    episodes: int = 4
-    seed: int = 0
+    episodes: int = 4  # episodes, one tile each
+    seed: int = 0  # seed of the episodes
     fps: float | None = None  # default 10
     frame_stride: int | None = None  # control steps per frame; default keeps <= ~80 frames
-    backend: str = "auto"
+    backend: str = "auto"  # auto (MuJoCo where it can render here) | mujoco | matplotlib
     tile_size: int = 160  # pixels per episode tile
     disturb_prob: float = 1.0  # show the disturbance in every episode
-    task_overrides: dict = dataclasses.field(default_factory=dict)
+    task_overrides: dict = dataclasses.field(default_factory=dict)  # task-config fields to override: KEY VALUE ...
 
     def __post_init__(self):
         if self.task not in registry.ALL:

@@ -110,45 +110,50 @@ def test_eval_resumes_finished_chunks(ckpts, tmp_path, monkeypatch):
 
 def test_eval_records_the_attention_layout(push_eval):
     _, record = push_eval
-    from models.layers import attention_layout
     import jax
+
+    from models.layers import attention_layout
     assert record["attention"] == attention_layout("auto") == {"gpu": "heads"}.get(jax.default_backend(), "tokens")
 
 
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["eval", "--delay", "-1"], "delay, execution and encoder_stride must be >= 0; got -1, 0, 0"),
-        (["eval", "--tasks", "juggle"], "tasks must be a non-empty subset"),
-        (["eval", "--methods", "magic"], "methods must be a non-empty subset"),
-        (["eval", "--disturb", "sometimes"], "disturb must be"),
-        (["eval", "--beta", "0"], "beta must be > 0"),
-        (["sweep", "--param", "kp", "--values", "0.1", "-1"], "log axis and must be > 0"),
-        (["sweep", "--param", "gamma"], "param must be one of"),
-        (["sweep", "--bisect", "3", "--lo", "1", "--hi", "0.1"], "0 < lo < hi"),
-        (["predict", "--coverage", "-2"], "coverage must list slot counts >= 0"),
-        (["eval", "--clock", "async"], "clock lockstep|uniform|block; got euler, async"),
-        (["predict", "--clock", "async"], "clock must be one of lockstep|uniform|block"),
-        (["eval", "--clock-stages", "action"], "clock_stages must be both|state; got 'action'"),
-        (["eval", "--clock-stages", "state"], "clock_stages 'state' applies to stage-wise cells; archs ('joint',)"),
-        (["sweep", "--clock-stages", "state"], "clock_stages 'state' applies to a stage-wise cell; got arch 'joint'"),
-        (["eval", "--encoder-stride", "-1"], "delay, execution and encoder_stride must be >= 0"),
-        (["sweep", "--param", "encoder_stride", "--values", "1.5"], "values of encoder_stride must be non-negative"),
-        (["eval", "--p-z", "-1"], "p_z must be one of ('1', 'rms', 'l1') or a number > 0; got -1.0"),
-        (["eval", "--disturb", "goal_radius=abc"], "disturb: the value of 'goal_radius' must be a number; got 'abc'"),
-        (["eval", "--tasks", "ball_collision"], "the tasks with an agent (scenes without one, ball_collision, "
-                                                "are for fbfm predict)"),
-        (["sweep", "--task", "ball_collision"], "the tasks with an agent"),
+        (["eval", "--delay", "-1"], "--delay: an integer >= 0; got -1"),
+        (["eval", "--tasks", "juggle"], "--tasks: one of push, ball_stop, push_sequence; got juggle"),
+        (["eval", "--methods", "magic"], "--methods: one of sync, none, rtc, rtc_exp, bid, fbfm, fbfm_exp; got magic"),
+        (["eval", "--disturb", "sometimes"], "--disturb: 'default', 'off' or 'key=number,...'"),
+        (["eval", "--beta", "0"], "--beta: a finite number > 0; got 0.0"),
+        (["eval", "--kp", "inf"], "--kp: a finite number; got inf"),
+        (["sweep", "--param", "kp", "--values", "0.1", "-1"],
+         "--values: finite numbers > 0 for kp (a log axis); got -1"),
+        (["sweep", "--param", "gamma"], "--param: one of kp, p_z, beta, delay, encoder_stride; got gamma"),
+        (["sweep", "--bisect", "3", "--lo", "1", "--hi", "0.1"], "--hi: a finite number > 1.0 (above --lo); got 0.1"),
+        (["predict", "--coverage", "-2"], "--coverage: an integer >= 0; got -2"),
+        (["eval", "--clock", "async"], "--clock: one of lockstep, uniform, block; got async"),
+        (["predict", "--clock", "async"], "--clock: one of lockstep, uniform, block; got async"),
+        (["eval", "--clock-stages", "action"], "--clock-stages: one of both, state; got action"),
+        (["eval", "--clock-stages", "state"], "--clock-stages: 'both' unless --archs includes stagewise"),
+        (["sweep", "--clock-stages", "state"], "--clock-stages: 'both' unless --arch is stagewise"),
+        (["eval", "--encoder-stride", "-1"], "--encoder-stride: an integer >= 0; got -1"),
+        (["sweep", "--param", "encoder_stride", "--values", "1.5"],
+         "--values: integers >= 0 for encoder_stride; got 1.5"),
+        (["eval", "--p-z", "-1"], "--p-z: 1, rms, l1 or a finite number > 0; got -1"),
+        (["eval", "--disturb", "goal_radius=abc"], "the value of 'goal_radius' is no number; got goal_radius=abc"),
+        (["eval", "--tasks", "ball_collision"], "--tasks: one of push, ball_stop, push_sequence; got ball_collision"),
+        (["sweep", "--task", "ball_collision"], "--task: one of push, ball_stop, push_sequence; got ball_collision"),
+        (["eval", "--name", "../escape"], "--name: a plain name"),
         # checked before any demonstrations are generated (a missing .npz would fail otherwise)
         (["train", "--arch", "foo", "--data", "/nonexistent/demos.npz"],
-         "arch must be one of ('joint', 'stagewise', 'world'); got 'foo'"),
+         "--arch: must be one of ('joint', 'stagewise', 'world'); got 'foo'"),
         (["train", "--task", "ball_collision", "--arch", "joint", "--data", "/nonexistent/demos.npz"],
          "(scenes without an agent, ball_collision, take --arch world); got 'ball_collision'"),
     ],
 )
 def test_invalid_flags_exit_with_a_clear_message(argv, message, capsys):
     assert cli.main(argv) == 2
-    assert message in " ".join(capsys.readouterr().err.replace("\u2502", " ").split())  # tyro boxes its errors
+    err = capsys.readouterr().err
+    assert message in err and err.startswith(f"fbfm {argv[0]}: error: --") and err.count("\n") == 1
 
 
 def test_flags_the_checkpoint_rejects_are_named_and_leave_no_store(ckpts, tmp_path, capsys):
@@ -156,16 +161,16 @@ def test_flags_the_checkpoint_rejects_are_named_and_leave_no_store(ckpts, tmp_pa
     before a store is written, so the corrected rerun of the same --name is not refused."""
     common = ["--checkpoints", str(ckpts), "--out", str(tmp_path / "out"), "--no-progress", "--name", "n"]
     cases = [
-        (["eval", "--delay", "9"], "delay must lie in [0, 8] for the 16-action chunks of push/joint"),
+        (["eval", "--delay", "9"], "--delay: an integer in [0, 8] for the 16-action chunks of push/joint"),
         (["eval", "--delay", "4", "--execution", "13"],
-         "execution must be 0 (s = delay) or lie in [max(delay, 1), H - delay] = [4, 12] for the 16-action chunks "
+         "--execution: 0 (s = delay) or an integer in [max(delay, 1), H - delay] = [4, 12] for the 16-action chunks "
          "of push/joint with delay 4; got 13"),
         (["eval", "--archs", "stagewise", "--delay", "0", "--execution", "17"], "= [1, 16] for the 16-action chunks "
                                                                                 "of push/stagewise with delay 0"),
-        (["sweep", "--param", "delay", "--values", "4", "9"], "delay must lie in [0, 8]"),
-        (["eval", "--encoder-stride", "17"], "encoder_stride must lie in [0, 16] for the 16-action chunks of "
+        (["sweep", "--param", "delay", "--values", "4", "9"], "--delay: an integer in [0, 8]"),
+        (["eval", "--encoder-stride", "17"], "--encoder-stride: an integer in [0, 16] for the 16-action chunks of "
                                              "push/joint; got 17"),
-        (["sweep", "--param", "encoder_stride", "--values", "0", "20"], "encoder_stride must lie in [0, 16]"),
+        (["sweep", "--param", "encoder_stride", "--values", "0", "20"], "--encoder-stride: an integer in [0, 16]"),
     ]
     for argv, message in cases:
         assert cli.main(argv + common) == 2
@@ -185,7 +190,7 @@ def test_sweep_checks_the_protocols_it_runs(ckpts):
     ev.check_protocol(cell, sweep.protocols(cfg, grid))
     ev.check_protocol(cell, [(8, 8), (0, 16), (3, 13)])
     for bad in [(9, 0), (4, 13), (0, 17), (2, 1)]:
-        with pytest.raises(ValueError, match="must"):
+        with pytest.raises(ValueError, match="an integer in"):
             ev.check_protocol(cell, [bad])
 
 

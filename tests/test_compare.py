@@ -59,7 +59,7 @@ def test_refuses_stores_that_do_not_pair_or_are_incomplete(tmp_path):
         compare.load_outcomes(base, "ball_stop/joint", "sync")
     with pytest.raises(ValueError, match="not an `fbfm eval` store"):
         compare.load_outcomes(tmp_path, "push/joint", "sync")
-    with pytest.raises(ValueError, match="cell must be 'task/arch'"):
+    with pytest.raises(ValueError, match="--cell: TASK/ARCH"):
         compare.CompareConfig(a="x", b="y", cell="push")
 
 

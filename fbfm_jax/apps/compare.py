@@ -15,11 +15,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+from typing import Literal
 
 import numpy as np
 
 from fbfm_jax import stats
 from fbfm_jax.apps import eval as ev
+from fbfm_jax.apps import flags
+from fbfm_jax.apps import methods as M
+from fbfm_jax.apps.config import Method
 
 # Settings that fix which episodes a store holds; everything else may differ.
 PAIRING_KEYS = ("seed", "episodes", "disturb")
@@ -29,15 +33,23 @@ PAIRING_KEYS = ("seed", "episodes", "disturb")
 class CompareConfig:
     """Paired comparison of one method's success in one cell of two `fbfm eval` stores."""
 
-    a: str  # store directory of the reference run (results/<name>)
-    b: str  # store directory of the run compared with it
-    cell: str = "push/joint"  # task/arch
-    method: str = "sync"  # a method both stores evaluated (method b defaults to it)
-    method_b: str = ""  # "" = the same method as in A
+    a: str
+    """store directory of the reference run (results/NAME of an `fbfm eval`)"""
+    b: str
+    """store directory of the run compared with it"""
+    cell: str = "push/joint"
+    """the compared cell, TASK/ARCH (e.g. push/joint)"""
+    method: Method = "sync"
+    """a method both stores evaluated (of A, and of B unless --method-b)"""
+    method_b: Literal[Method, ""] = ""
+    """the method of B ('' : the same as --method)"""
 
     def __post_init__(self):
-        if self.cell.count("/") != 1:
-            raise ValueError(f"cell must be 'task/arch' (e.g. push/joint); got {self.cell!r}")
+        if self.cell.count("/") != 1 or not all(self.cell.split("/")):
+            raise flags.FlagError("cell", "TASK/ARCH, e.g. push/joint", self.cell)
+        flags.choice("method", self.method, tuple(M.METHODS))
+        if self.method_b:
+            flags.choice("method_b", self.method_b, tuple(M.METHODS))
 
 
 def _config(store: pathlib.Path) -> dict:

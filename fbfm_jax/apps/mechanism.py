@@ -28,34 +28,53 @@ import jax.numpy as jnp
 import numpy as np
 
 from fbfm_jax import clock, feedback, guidance, masks, rollout, samplers, solvers
-from fbfm_jax.apps import provenance, reporting, wiring
+from fbfm_jax.apps import flags, provenance, reporting, wiring
+from fbfm_jax.apps.config import Task
 from fbfm_jax.masks import JointChunk
 
 
 @dataclasses.dataclass(frozen=True)
 class MechanismConfig:
-    """Flags of `fbfm mechanism`."""
+    """Flags of `fbfm mechanism`: the context-switch and cross-modal correction analysis (Section 5.2)."""
 
-    task: str = "push"
-    windows: int = 256  # analysed waves (held-out demonstration windows)
+    task: Task = "push"
+    """task whose joint and stage-wise checkpoints are analysed"""
+    windows: int = 256
+    """analysed waves (held-out demonstration windows): an integer in [1, 10^6]"""
     delay: int = 8
+    """committed actions of each wave (its prefix and feedback): an integer in [1, H/2]"""
     num_steps: int = 10
+    """solver steps (stage-wise: of the state flow): an integer in [1, 1000]"""
     action_steps: int = 10
+    """solver steps of the stage-wise action flow: an integer in [1, 1000]"""
     kp: float = 1.0
+    """proportional state gain: a finite number > 0"""
     beta: float = 10.0
-    data: str = ""  # demonstrations (default data/<task>; generated if missing)
-    data_episodes: int = 64  # episodes to generate when there are none
+    """cap of the guidance weight lambda(tau): a finite number > 0"""
+    data: str = ""
+    """demonstration directory ('' : data/TASK, generated if missing)"""
+    data_episodes: int = 64
+    """demonstration episodes to generate when there are none: an integer in [1, 10^6]"""
     seed: int = 0
+    """seed of the window draw and the noise: an integer in [0, 2^31 - 8]"""
     name: str = "mechanism"
+    """run name: results go to OUT/NAME.json, .csv, .png; a plain name (letters, digits, '-', '_', '.')"""
     out: str = "results"
+    """directory of the results"""
     checkpoints: str = str(wiring.DEFAULT_CHECKPOINTS)
+    """directory holding TASK_joint.ckpt and TASK_stagewise.ckpt"""
     progress: bool = True
+    """show progress while demonstrations are generated"""
 
     def __post_init__(self):
-        if self.windows < 1 or self.delay < 1 or self.num_steps < 1 or self.action_steps < 1:
-            raise ValueError("windows, delay, num_steps and action_steps must be >= 1")
-        if not (self.kp > 0 and self.beta > 0):
-            raise ValueError(f"kp and beta must be > 0; got {self.kp}, {self.beta}")
+        flags.finite_floats(self)
+        flags.numbers(self, {"windows": (1, 10**6, {"integer": True}), "delay": (1, None, {"integer": True}),
+                             "num_steps": (1, 1000, {"integer": True}), "action_steps": (1, 1000, {"integer": True}),
+                             "kp": (0, None, {"lo_open": True}), "beta": (0, None, {"lo_open": True}),
+                             "data_episodes": (1, 10**6, {"integer": True}),
+                             "seed": (0, 2**31 - 8, {"integer": True})})
+        flags.choice("task", self.task, Task.__args__)
+        flags.plain_name("name", self.name)
 
 
 def _windows(cfg: MechanismConfig, ckpt, env):
@@ -236,7 +255,7 @@ def plot(path, record) -> None:
                  fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    reporting.save_figure(fig, path)
     plt.close(fig)
 
 

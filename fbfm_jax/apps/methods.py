@@ -9,47 +9,56 @@ committed prefix.
 
 from __future__ import annotations
 
+import math
+from typing import NamedTuple
+
 from fbfm_jax import masks, precondition, rollout
 
-# name -> (mode, prefix schedule, synchronous, BID)
+
+class Method(NamedTuple):
+    """One compared method: how its rows of rollout parameters are built."""
+
+    mode: masks.Mode  # which residuals guide the flow (App. C)
+    schedule: str  # prefix weights over the committed actions: "zeros" (hard) or "exp" (RTC's soft prefix)
+    synchronous: bool  # the environment waits for each chunk (delay 0)
+    bid: bool  # best of N native samples by backward loss (its own program: a static sample count)
+    description: str  # the method in words, for tables and records
+
+
 METHODS = {
-    "sync": (masks.Mode.NONE, "zeros", True, False),  # the environment waits: no delay (upper reference)
-    "none": (masks.Mode.NONE, "zeros", False, False),  # delayed, unguided
-    "rtc": (masks.Mode.RTC, "zeros", False, False),  # hard committed prefix
-    "rtc_exp": (masks.Mode.RTC, "exp", False, False),  # RTC's soft "exp" prefix over the overlap
-    "bid": (masks.Mode.NONE, "zeros", False, True),  # best of N native samples by backward loss
-    "fbfm": (masks.Mode.FBFM, "zeros", False, False),  # action prefix + dynamic state feedback
-    "fbfm_exp": (masks.Mode.FBFM, "exp", False, False),
+    "sync": Method(masks.Mode.NONE, "zeros", True, False, "sync: no delay (the environment waits for each chunk)"),
+    "none": Method(masks.Mode.NONE, "zeros", False, False, "NONE: naive asynchronous (delayed, no guidance)"),
+    "rtc": Method(masks.Mode.RTC, "zeros", False, False, "RTC: real-time chunking with the committed prefix"),
+    "rtc_exp": Method(masks.Mode.RTC, "exp", False, False, "RTC with its soft exp prefix over the overlap"),
+    "bid": Method(masks.Mode.NONE, "zeros", False, True, "BID: bidirectional decoding (best of N native samples "
+                  "by backward loss)"),
+    "fbfm": Method(masks.Mode.FBFM, "zeros", False, False, "FBFM: feedback flow matching (committed prefix and "
+                   "dynamic state feedback)"),
+    "fbfm_exp": Method(masks.Mode.FBFM, "exp", False, False, "FBFM with the soft exp prefix"),
 }
 
-DESCRIPTIONS = {
-    "sync": "native synchronous (no delay; the environment waits)",
-    "none": "delayed, no guidance",
-    "rtc": "RTC, hard prefix",
-    "rtc_exp": "RTC, soft exp prefix",
-    "bid": "BID, best of N by backward loss",
-    "fbfm": "FBFM (actions + state feedback)",
-    "fbfm_exp": "FBFM with the soft exp prefix",
-}
+DESCRIPTIONS = {name: m.description for name, m in METHODS.items()}
 
 
-def check_methods(names) -> None:
-    unknown = [m for m in names if m not in METHODS]
-    if unknown or not names:
-        raise ValueError(f"methods must be a non-empty subset of {tuple(METHODS)}; got {tuple(names)}")
+def check_methods(names, field: str = "methods") -> None:
+    from fbfm_jax.apps import flags
+
+    flags.choice(field, tuple(names), tuple(METHODS))
 
 
 def parse_p_z(p_z: str) -> str | float:
     """The `--p-z` flag as a rule name ("one", "rms", "l1"; "1" is "one") or a positive number."""
+    from fbfm_jax.apps import flags
+
     rule = {"1": "one"}.get(p_z, p_z)
     if rule in precondition.P_Z_RULES:
         return rule
     try:
         value = float(p_z)
     except ValueError:
-        raise ValueError(f"p_z must be one of ('1', 'rms', 'l1') or a positive number; got {p_z!r}") from None
-    if not value > 0:
-        raise ValueError(f"p_z must be one of ('1', 'rms', 'l1') or a number > 0; got {value}")
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise flags.FlagError("p_z", "1, rms, l1 or a finite number > 0", p_z)
     return value
 
 
@@ -70,7 +79,7 @@ def resolve_p_z(p_z: str, delay: int, horizon: int, stride: int, d_z: int, d_a: 
 def method_params(name: str, horizon: int, *, delay: int, execution: int, kp: float, p_z: float,
                   p_a: float, beta: float, encoder_stride: int = 0) -> rollout.RolloutParams:
     """RolloutParams of one method (`encoder_stride`: the rolling state target's e, fbfm_jax.feedback)."""
-    mode, schedule, synchronous, _ = METHODS[name]
-    return rollout.rollout_params(horizon, mode=mode, delay=0 if synchronous else delay, execution=execution,
-                                  schedule=schedule, kp=kp, p_z=p_z, p_a=p_a, beta=beta,
+    m = METHODS[name]
+    return rollout.rollout_params(horizon, mode=m.mode, delay=0 if m.synchronous else delay, execution=execution,
+                                  schedule=m.schedule, kp=kp, p_z=p_z, p_a=p_a, beta=beta,
                                   encoder_stride=encoder_stride)

@@ -20,36 +20,52 @@ import jax.numpy as jnp
 import numpy as np
 
 from fbfm_jax import clock, feedback, masks, rollout, samplers, solvers
-from fbfm_jax.apps import provenance, reporting, wiring
+from fbfm_jax.apps import flags, provenance, reporting, wiring
+from fbfm_jax.apps.config import ClockName
 
 
 @dataclasses.dataclass(frozen=True)
 class PredictConfig:
-    """Flags of `fbfm predict`."""
+    """Flags of `fbfm predict`: the world model's state prediction against feedback coverage."""
 
     task: str = "ball_collision"
+    """scene with a world-model checkpoint (TASK_world.ckpt in --checkpoints)"""
     episodes: int = 64
-    coverage: tuple[int, ...] = (0, 10, 20, 30)  # slots with feedback (0: open loop)
-    launch: int = 40  # control step of the launch (the history ends here)
-    num_steps: int = 20  # solver steps
-    clock: str = "uniform"  # measurements released across the solve: uniform | lockstep | block
+    """simulated reference episodes: an integer in [1, 10^6]"""
+    coverage: tuple[int, ...] = (0, 10, 20, 30)
+    """slots with feedback, one or more integers in [0, n_slots] (0: open loop; the shipped model has 30)"""
+    launch: int = 40
+    """control step of the launch, where the history ends: an integer >= 0 (launch + horizon within the
+    episode)"""
+    num_steps: int = 20
+    """solver steps: an integer in [1, 1000]"""
+    clock: ClockName = "uniform"
+    """release schedule of the measurements over the solve (fbfm_jax.clock.CLOCKS)"""
     kp: float = 1.0
+    """proportional state gain: a finite number > 0"""
     beta: float = 10.0
+    """cap of the guidance weight lambda(tau): a finite number > 0"""
     seed: int = 0
+    """seed of the reference episodes and the noise: an integer in [0, 2^31 - 2]"""
     name: str = "predict"
+    """run name: results go to OUT/NAME.json, .csv, .png; a plain name (letters, digits, '-', '_', '.')"""
     out: str = "results"
+    """directory of the results"""
     checkpoints: str = str(wiring.DEFAULT_CHECKPOINTS)
+    """directory holding TASK_world.ckpt"""
     progress: bool = True
+    """print progress (accepted for symmetry with the other commands; the run is one compiled call)"""
 
     def __post_init__(self):
-        if self.episodes < 1 or self.num_steps < 1 or self.launch < 0:
-            raise ValueError(f"episodes and num_steps must be >= 1 and launch >= 0; got "
-                             f"{self.episodes}, {self.num_steps}, {self.launch}")
-        if not self.coverage or any(c < 0 for c in self.coverage):
-            raise ValueError(f"coverage must list slot counts >= 0; got {self.coverage}")
-        if self.clock not in clock.CLOCKS or not (self.kp > 0 and self.beta > 0):
-            raise ValueError(f"clock must be one of {'|'.join(clock.CLOCKS)}, and kp and beta must be > 0; got "
-                             f"{self.clock!r}, {self.kp}, {self.beta}")
+        flags.finite_floats(self)
+        flags.numbers(self, {"episodes": (1, 10**6, {"integer": True}), "coverage": (0, None, {"integer": True}),
+                             "launch": (0, None, {"integer": True}), "num_steps": (1, 1000, {"integer": True}),
+                             "kp": (0, None, {"lo_open": True}), "beta": (0, None, {"lo_open": True}),
+                             "seed": (0, 2**31 - 2, {"integer": True})})
+        if not self.coverage:
+            raise flags.FlagError("coverage", "one or more slot counts >= 0", "nothing")
+        flags.choice("clock", self.clock, tuple(clock.CLOCKS))
+        flags.plain_name("name", self.name)
 
 
 def _reference(env, keys, length: int):
@@ -105,11 +121,12 @@ def run(cfg: PredictConfig) -> dict:
     ckpt = checkpoint.load(path, task=cfg.task, arch="world")
     mc = ckpt.config
     if max(cfg.coverage) > mc.n_slots:
-        raise ValueError(f"coverage must lie in [0, {mc.n_slots}] (the model's slots); got {cfg.coverage}")
+        raise flags.FlagError("coverage", f"slot counts in [0, {mc.n_slots}] (the model's slots)", cfg.coverage)
     env = registry.load(cfg.task)
     length = cfg.launch + mc.horizon
     if length > env.episode_length:
-        raise ValueError(f"launch + horizon = {length} exceeds the episode length {env.episode_length}")
+        raise flags.FlagError("launch", f"an integer in [0, {env.episode_length - mc.horizon}] (launch + the "
+                              f"{mc.horizon}-step horizon within the {env.episode_length}-step episode)", cfg.launch)
     t_start = time.time()
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.episodes)
     obs = _reference(env, keys, length)
@@ -157,7 +174,7 @@ def plot(path, cfg: PredictConfig, per_slot_cm, times, slot_dt) -> None:
     ax.set_title(f"{cfg.task}: prediction error vs feedback coverage ({cfg.episodes} episodes)", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    reporting.save_figure(fig, path)
     plt.close(fig)
 
 
@@ -180,7 +197,7 @@ def plot_strip(path, obs, pred_obs, cfg: PredictConfig, slot_t) -> None:
         ax.set_yticks([])
     fig.suptitle("solid: simulated reference, dashed: predicted slots", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    reporting.save_figure(fig, path)
     plt.close(fig)
 
 

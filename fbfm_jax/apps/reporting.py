@@ -5,39 +5,20 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import pathlib
-import tempfile
 
 import numpy as np
 
-
-def progress(total: int, desc: str, enabled: bool = True):
-    """A tqdm bar with rate and ETA (None when disabled)."""
-    if not enabled:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="ep", dynamic_ncols=True, smoothing=0.1)
-
-
-def atomic_write(path: pathlib.Path, write, binary: bool = False) -> None:
-    """`write(file)` into a temporary file beside `path`, then rename: readers never see a partial file."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb" if binary else "w") as f:
-            write(f)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+from fbfm_jax.io import atomic_write
 
 
 def write_npz(path: pathlib.Path, arrays: dict) -> None:
     atomic_write(path, lambda f: np.savez(f, **arrays), binary=True)
+
+
+def save_figure(fig, path: pathlib.Path) -> None:
+    """A matplotlib figure as a PNG, written atomically like every other result file."""
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120), binary=True)
 
 
 def write_json(path: pathlib.Path, record: dict) -> None:
@@ -56,12 +37,13 @@ def write_csv(path: pathlib.Path, rows: list[dict]) -> None:
     fields = []
     for r in rows:
         fields += [k for k in r if k not in fields]
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as f:
+
+    def write(f):
         w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
         w.writerows(rows)
+
+    atomic_write(path, write)
 
 
 def _fmt(x) -> str:
@@ -116,7 +98,5 @@ def plot_success(path: pathlib.Path, rows: list[dict], title: str = "") -> None:
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    save_figure(fig, path)
     plt.close(fig)

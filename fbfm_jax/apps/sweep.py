@@ -16,13 +16,14 @@ import dataclasses
 import json
 import math
 import pathlib
+from typing import Literal
 
 import numpy as np
 
 from fbfm_jax import stats
 from fbfm_jax.apps import eval as ev
+from fbfm_jax.apps import flags, provenance, reporting, sharding
 from fbfm_jax.apps import methods as M
-from fbfm_jax.apps import provenance, reporting, sharding
 
 PARAMS = ("kp", "p_z", "beta", "delay", "encoder_stride")
 INT_AXES = ("delay", "encoder_stride")
@@ -31,37 +32,49 @@ LOG_AXES = ("kp", "p_z", "beta")
 
 @dataclasses.dataclass(frozen=True)
 class SweepConfig(ev.RunFlags):
-    """Flags of `fbfm sweep`."""
+    """Flags of `fbfm sweep`: one parameter swept as a traced axis, every value in one compiled call."""
 
-    task: str = "push"
-    arch: str = "joint"
-    method: str = "fbfm"
-    param: str = "kp"  # kp | p_z | beta | delay | encoder_stride
-    values: tuple[str, ...] = ("0.01", "0.1", "1", "10")  # grid (p_z also takes 1 / rms / l1)
-    bisect: int = 0  # > 0: the paper's log bisection of `param` over [lo, hi] with this many rounds
+    task: ev.config.Task = "push"
+    """task to sweep on (a task with an agent)"""
+    arch: ev.config.Arch = "joint"
+    """model architecture"""
+    method: ev.config.Method = "fbfm"
+    """the method whose parameter is swept (see fbfm eval --help)"""
+    param: Literal["kp", "p_z", "beta", "delay", "encoder_stride"] = "kp"
+    """the swept parameter"""
+    values: tuple[str, ...] = ("0.01", "0.1", "1", "10")
+    """grid values, one or more: finite numbers > 0 for kp, p_z and beta (p_z also takes 1 / rms / l1),
+    integers >= 0 for delay and encoder_stride"""
+    bisect: int = 0
+    """0: the grid of --values; N in [1, 50]: the paper's log bisection of a log axis over [lo, hi] in N rounds"""
     lo: float = 1e-3
+    """lower end of the bisection range: a finite number > 0, below --hi"""
     hi: float = 1e2
+    """upper end of the bisection range: a finite number above --lo"""
     episodes: int = 64
+    """paired episodes per value: an integer in [1, 10^7]"""
     name: str = "sweep"
+    """run name: results go to OUT/NAME.json, .csv, .png and the store OUT/NAME/; a plain name (letters,
+    digits, '-', '_', '.'; no '/')"""
 
     def __post_init__(self):
         super().__post_init__()
-        ev.check_tasks((self.task,))
-        M.check_methods((self.method,))
-        if self.param not in PARAMS:
-            raise ValueError(f"param must be one of {PARAMS}; got {self.param!r}")
+        ev.check_tasks((self.task,), "task")
+        flags.choice("arch", self.arch, ev.config.Arch.__args__)
+        M.check_methods((self.method,), "method")
+        flags.choice("param", self.param, PARAMS)
         if self.clock_stages != "both" and self.arch != "stagewise":
-            raise ValueError(f"clock_stages {self.clock_stages!r} applies to a stage-wise cell; got arch "
-                             f"{self.arch!r}")
-        if self.episodes < 1 or self.bisect < 0:
-            raise ValueError(f"episodes must be >= 1 and bisect >= 0; got {self.episodes}, {self.bisect}")
+            raise flags.FlagError("clock_stages", f"'both' unless --arch is stagewise (a stage-wise cell's option); "
+                                  f"--arch is {self.arch}", self.clock_stages)
+        flags.numbers(self, {"episodes": (1, ev.config.MAX_EPISODES, {"integer": True}),
+                             "bisect": (0, 50, {"integer": True})})
         if self.bisect:
             if self.param not in LOG_AXES:
-                raise ValueError(f"--bisect searches a log axis {LOG_AXES}; got param {self.param!r}")
-            if not 0 < self.lo < self.hi:
-                raise ValueError(f"a log range needs 0 < lo < hi; got lo={self.lo}, hi={self.hi}")
+                raise flags.FlagError("param", f"one of the log axes {', '.join(LOG_AXES)} with --bisect", self.param)
+            flags.number("lo", self.lo, 0, None, lo_open=True)
+            flags.number("hi", self.hi, self.lo, None, lo_open=True, what="above --lo")
         elif not self.values:
-            raise ValueError("values must list at least one value (or pass --bisect N)")
+            raise flags.FlagError("values", "one or more values (or --bisect N)", "nothing")
         else:
             parse_values(self.param, self.values)
 
@@ -73,15 +86,16 @@ def parse_values(param: str, values) -> list[tuple[str, float | str]]:
         if param == "p_z" and v in ("1", "one", "rms", "l1"):
             out.append((v, v))
             continue
+        if param in INT_AXES:
+            allowed = f"integers >= 0 for {param}"
+        else:
+            allowed = f"finite numbers > 0 for {param} (a log axis)" + (", or 1 / rms / l1" if param == "p_z" else "")
         try:
             x = float(v)
         except ValueError:
-            raise ValueError(f"values of {param} must be numbers" + (" or 1 / rms / l1" if param == "p_z" else "")
-                             + f"; got {v!r}") from None
-        if param in LOG_AXES and not x > 0:
-            raise ValueError(f"values of {param} lie on a log axis and must be > 0; got {v!r}")
-        if param in INT_AXES and (x != int(x) or x < 0):
-            raise ValueError(f"values of {param} must be non-negative integers; got {v!r}")
+            raise flags.FlagError("values", allowed, v) from None
+        if not math.isfinite(x) or (param in LOG_AXES and not x > 0) or (param in INT_AXES and (x != int(x) or x < 0)):
+            raise flags.FlagError("values", allowed, v)
         out.append((v, x))
     return out
 
@@ -121,7 +135,7 @@ def run(cfg: SweepConfig) -> dict:
     strides = [int(v) for _, v in grid] if cfg.param == "encoder_stride" else [cfg.encoder_stride]
     cell = ev.load_checked_cell(cfg, cfg.task, cfg.arch, protocols(cfg, grid), min_s, strides)
     store.mkdir(parents=True, exist_ok=True)
-    ev._check_resume(store, cfg)
+    ev.store.check_resume(store, cfg)
     runner = ev.Runner(cell)
     keys = ev.episode_keys(cfg.seed, cfg.task, cfg.episodes)
     done: dict[str, dict] = {}
@@ -242,7 +256,7 @@ def plot(path: pathlib.Path, cfg: SweepConfig, rows: list[dict]) -> None:
     fig.suptitle(f"{cfg.task}/{cfg.arch} {cfg.method}: sweep of {cfg.param} ({rows[0]['episodes']} paired episodes "
                  "per point)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    reporting.save_figure(fig, path)
     plt.close(fig)
 
 
