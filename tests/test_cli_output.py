@@ -112,3 +112,11 @@ def test_compilation_cache_folder():
     assert cli.cache_dir({"FBFM_JAX_CACHE": "/x/y"}) == pathlib.Path("/x/y")
     assert cli.cache_dir({"XDG_CACHE_HOME": "/c"}) == pathlib.Path("/c/fbfm-jax/xla")
     assert cli.cache_dir({}) == pathlib.Path.home() / ".cache" / "fbfm-jax" / "xla"
+
+
+def test_interruptible_returns_the_result_and_reraises_errors():
+    from fbfm_jax.apps.interrupt import interruptible
+
+    assert interruptible(lambda: 41 + 1, lambda: "unused") == 42
+    with pytest.raises(ValueError, match="--kp"):
+        interruptible(lambda: (_ for _ in ()).throw(ValueError("--kp: bad")), lambda: "unused")

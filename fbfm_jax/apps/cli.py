@@ -145,7 +145,12 @@ def main(argv: list[str] | None = None) -> int:
         enable_compilation_cache()
         # Several processes (hosts) join into one runtime here, before any JAX computation (see sharding).
         sharding.initialize_from_env()
-        return int(run(cfg) or 0)
+        if getattr(run, "handles_interrupt", False):
+            return int(run(cfg) or 0)
+        from fbfm_jax.apps.interrupt import interruptible
+
+        line = f"interrupted: fbfm {name} stopped; the files it finished are whole (each is written atomically)"
+        return int(interruptible(lambda: run(cfg), lambda: line) or 0)
     except SystemExit as exc:
         return int(exc.code or 0) if isinstance(exc.code, int) else 2
     except ValueError as exc:

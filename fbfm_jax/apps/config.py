@@ -107,7 +107,7 @@ class RunFlags:
 class EvalConfig(RunFlags):
     """Flags of `fbfm eval`: paired closed-loop episodes of each method on the shipped checkpoints.
 
-    The defaults are a first run of about a minute on a laptop; the full grid of the README is
+    The defaults are a short first run (one task, the joint model, 30 episodes); the full grid is
     `fbfm eval --tasks push ball_stop push_sequence --archs joint stagewise --methods sync none rtc rtc_exp
     bid fbfm --episodes 1000 --batch 500 --name full`."""
 

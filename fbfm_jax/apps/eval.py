@@ -18,10 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import pathlib
-import sys
-import threading
 import time
 
 from fbfm_jax.apps import config, provenance, reporting, sharding, store, summary, wiring  # noqa: F401
@@ -35,6 +32,7 @@ from fbfm_jax.apps.config import (  # noqa: F401  (the names `fbfm_jax.apps.eval
     check_tasks,
     env_overrides,
 )
+from fbfm_jax.apps.interrupt import interruptible
 from fbfm_jax.apps.runner import (  # noqa: F401
     Progress,
     Runner,
@@ -113,38 +111,17 @@ def run(cfg: EvalConfig) -> dict:
     return record
 
 
-def _interrupted(cfg: EvalConfig) -> None:
-    """The Ctrl-C line, then exit 130 at once: every stored chunk is whole (atomic writes), and leaving
-    without the interpreter's teardown cannot crash inside a compile that is still running."""
+def interrupted_line(cfg: EvalConfig) -> str:
+    """What a Ctrl-C leaves: every stored chunk is whole (atomic writes), and the same command resumes."""
     cell_dir = pathlib.Path(cfg.out) / cfg.name
     saved = store.saved_runs(cfg, cell_dir) if cell_dir.is_dir() else 0
-    sys.stdout.flush()
-    print(f"\ninterrupted: {saved} of {cfg.episode_runs()} episode runs saved under {cell_dir}; run the same "
-          "command to resume", file=sys.stderr, flush=True)
-    os._exit(130)
+    return (f"interrupted: {saved} of {cfg.episode_runs()} episode runs saved under {cell_dir}; run the same "
+            "command to resume")
 
 
 def run_interruptible(cfg: EvalConfig) -> dict:
-    """`run` in a worker thread: the main thread stays in Python, so Ctrl-C is seen within 0.2 s even while
-    XLA compiles (a signal reaches Python code only between bytecodes of the main thread)."""
-    box: dict = {}
-
-    def work():
-        try:
-            box["record"] = run(cfg)
-        except BaseException as exc:  # re-raised in the main thread
-            box["error"] = exc
-
-    worker = threading.Thread(target=work, name="fbfm-eval", daemon=True)
-    worker.start()
-    try:
-        while worker.is_alive():
-            worker.join(0.2)
-    except KeyboardInterrupt:
-        _interrupted(cfg)
-    if "error" in box:
-        raise box["error"]
-    return box["record"]
+    """`run`, stopped within a fraction of a second by Ctrl-C (`interruptible`)."""
+    return interruptible(lambda: run(cfg), lambda: interrupted_line(cfg))
 
 
 def main(cfg: EvalConfig) -> int:
@@ -165,3 +142,6 @@ def main(cfg: EvalConfig) -> int:
     if cfg.tasks == DEFAULT_TASKS and cfg.archs == ("joint",):
         print(f"full grid: {FULL_GRID}")
     return 0
+
+
+main.handles_interrupt = True  # its Ctrl-C line counts the episode runs saved
