@@ -35,7 +35,7 @@ def test_table_shows_success_in_percent_with_its_interval_and_a_legend_for_every
         assert 0 <= row["ci_low"] <= row["success"] <= row["ci_high"] <= 1
     legend = summary.legend(("sync", "none", "rtc", "fbfm"))
     # every printed column but the self-explanatory three is explained, once
-    for column, head, text_ in summary.COLUMNS:
+    for _, head, text_ in summary.COLUMNS:
         assert head in header
         if text_:
             assert legend.count(f"\n{head}: ") == 1
