@@ -39,10 +39,10 @@ def test_table_shows_success_in_percent_with_its_interval_and_a_legend_for_every
         assert head in header
         if text_:
             assert legend.count(f"\n{head}: ") == 1
-    for name in ("sync: no delay", "NONE: naive asynchronous", "RTC: real-time chunking with the committed prefix",
-                 "FBFM: feedback flow matching"):
+    for name in ("sync  no delay", "none  NONE, naive asynchronous", "rtc   RTC, real-time chunking",
+                 "fbfm  FBFM, feedback flow matching"):
         assert name in legend
-    assert "BID: bidirectional decoding" in summary.legend(("bid",))
+    assert "bid  BID, bidirectional decoding" in summary.legend(("bid",))
 
 
 def test_paired_comparisons_in_words_match_the_counts():

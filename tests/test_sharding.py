@@ -106,8 +106,8 @@ def test_two_processes_run_one_evaluation_equal_to_one_process(tmp_path):
         d.mkdir()
     two = _eval_processes(root, argv + ["--out", str(tmp_path / "two")], 2, 2, logs[0])
     one = _eval_processes(root, argv + ["--out", str(tmp_path / "one")], 1, 4, logs[1])
-    assert "successes" in two[0] and "wrote" in two[0] and "wrote" in one[0]
-    assert "successes" not in two[1] and "wrote" not in two[1]  # process 1 prints no table and writes nothing
+    assert "success %" in two[0] and "wrote" in two[0] and "wrote" in one[0]
+    assert "success %" not in two[1] and "wrote" not in two[1]  # process 1 prints no table and writes nothing
     rec2, rec1 = (json.loads((tmp_path / d / "mh.json").read_text()) for d in ("two", "one"))
     assert rec2["provenance"]["device"].endswith("x4") and rec1["provenance"]["device"].endswith("x4")
     assert rec2["provenance"]["processes"] == 2 and rec1["provenance"]["processes"] == 1

@@ -58,10 +58,17 @@ def cache_dir(environ=None) -> pathlib.Path | None:
 
 
 def enable_compilation_cache() -> pathlib.Path | None:
-    """Points JAX's persistent compilation cache at `cache_dir()` (unless JAX_COMPILATION_CACHE_DIR is set)."""
+    """Points JAX's persistent compilation cache at `cache_dir()` (unless JAX_COMPILATION_CACHE_DIR is set).
+
+    Not by default in a run of several processes (`sharding`): there a process that reads a program from
+    the cache reaches the first collective long before one that compiles it, and the runtime gives up after
+    30 s; set JAX_COMPILATION_CACHE_DIR to share a cache that every process has filled."""
     import jax
 
-    path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or cache_dir()
+    from fbfm_jax.apps import sharding
+
+    several = os.environ.get(sharding.ENV_COORDINATOR) or os.environ.get(sharding.ENV_AUTO, "") not in ("", "0")
+    path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or (None if several else cache_dir())
     if path is None:
         return None
     path = pathlib.Path(path)
@@ -70,8 +77,9 @@ def enable_compilation_cache() -> pathlib.Path | None:
     except OSError:  # a read-only home: run without the cache rather than fail
         return None
     jax.config.update("jax_compilation_cache_dir", str(path))
-    # The evaluation's programs take tens of seconds to compile; small ones are not worth a file each.
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
+        # The evaluation's programs take tens of seconds to compile; small ones are not worth a file each.
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     return path
 
 

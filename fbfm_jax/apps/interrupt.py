@@ -23,7 +23,13 @@ EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a process stopped by 
 def interruptible(work: Callable[[], T], message: Callable[[], str]) -> T:
     """`work()` in a worker thread; on Ctrl-C prints `message()` to stderr and exits with 130.
 
-    Must be called from the main thread (the one signals reach). Exceptions of `work` are re-raised here."""
+    Must be called from the main thread (the one signals reach). Exceptions of `work` are re-raised here.
+    A run of several processes (`sharding`) calls `work` directly: its collectives stay on the thread that
+    joined the runtime, and Ctrl-C stops it as before (a traceback, no line of ours)."""
+    from fbfm_jax.apps import sharding
+
+    if os.environ.get(sharding.ENV_COORDINATOR) or os.environ.get(sharding.ENV_AUTO, "") not in ("", "0"):
+        return work()
     box: dict = {}
 
     def target():

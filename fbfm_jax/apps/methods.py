@@ -26,14 +26,16 @@ class Method(NamedTuple):
 
 
 METHODS = {
-    "sync": Method(masks.Mode.NONE, "zeros", True, False, "sync: no delay (the environment waits for each chunk)"),
-    "none": Method(masks.Mode.NONE, "zeros", False, False, "NONE: naive asynchronous (delayed, no guidance)"),
-    "rtc": Method(masks.Mode.RTC, "zeros", False, False, "RTC: real-time chunking with the committed prefix"),
+    "sync": Method(masks.Mode.NONE, "zeros", True, False, "no delay: the environment waits for each chunk (the "
+                   "upper reference)"),
+    "none": Method(masks.Mode.NONE, "zeros", False, False, "NONE, naive asynchronous: delayed, no guidance"),
+    "rtc": Method(masks.Mode.RTC, "zeros", False, False, "RTC, real-time chunking: the committed prefix guides the "
+                  "chunk"),
     "rtc_exp": Method(masks.Mode.RTC, "exp", False, False, "RTC with its soft exp prefix over the overlap"),
-    "bid": Method(masks.Mode.NONE, "zeros", False, True, "BID: bidirectional decoding (best of N native samples "
-                  "by backward loss)"),
-    "fbfm": Method(masks.Mode.FBFM, "zeros", False, False, "FBFM: feedback flow matching (committed prefix and "
-                   "dynamic state feedback)"),
+    "bid": Method(masks.Mode.NONE, "zeros", False, True, "BID, bidirectional decoding: the best of N native samples "
+                  "by backward loss"),
+    "fbfm": Method(masks.Mode.FBFM, "zeros", False, False, "FBFM, feedback flow matching: the committed prefix and "
+                   "dynamic state feedback"),
     "fbfm_exp": Method(masks.Mode.FBFM, "exp", False, False, "FBFM with the soft exp prefix"),
 }
 

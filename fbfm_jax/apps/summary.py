@@ -75,7 +75,8 @@ def table(rows: list[dict]) -> str:
 
 def legend(methods) -> str:
     """What each column and each method of the table means."""
-    out = ["methods: " + "; ".join(M.METHODS[m].description for m in methods)]
+    width = max(len(m) for m in methods)
+    out = [f"{m.ljust(width)}  {M.METHODS[m].description}" for m in methods] + [""]
     out += [f"{header}: {text}" for _, header, text in COLUMNS if text]
     return "\n".join(out)
 
