@@ -86,9 +86,9 @@ def test_oracle_distance_of_fbfm_tends_to_rtc_as_the_gain_vanishes(ckpts):
 
 
 def test_config_refuses_bad_values():
-    with pytest.raises(ValueError, match="kp must be finite and > 0; got inf"):
+    with pytest.raises(ValueError, match="--kp: a finite number; got inf"):
         coupling.CouplingConfig(kp=float("inf"))
-    with pytest.raises(ValueError, match="tasks must be a non-empty subset"):
+    with pytest.raises(ValueError, match="--tasks: one or more of push, ball_stop, push_sequence; got ball_collision"):
         coupling.CouplingConfig(tasks=("ball_collision",))
-    with pytest.raises(ValueError, match="episodes must be >= 1"):
+    with pytest.raises(ValueError, match=r"--episodes: an integer in \[1, 100000\]; got 0"):
         coupling.CouplingConfig(episodes=0)

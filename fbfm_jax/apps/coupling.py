@@ -38,51 +38,59 @@ import jax.numpy as jnp
 import numpy as np
 
 from fbfm_jax import clock, feedback, masks, rollout, samplers, solvers
-from fbfm_jax.apps import provenance, reporting, wiring
+from fbfm_jax.apps import flags, provenance, reporting, wiring
+from fbfm_jax.apps.config import Arch, Task
 from fbfm_jax.masks import JointChunk
 from fbfm_jax.world import replay_world
 
 METHODS = ("none", "rtc", "fbfm")
+TASKS = ("push", "ball_stop", "push_sequence")  # sim.registry.AGENT_TASKS
 _MODES = {"none": masks.Mode.NONE, "rtc": masks.Mode.RTC, "fbfm": masks.Mode.FBFM}
 
 
 @dataclasses.dataclass(frozen=True)
 class CouplingConfig:
-    """Flags of `fbfm coupling`."""
+    """Flags of `fbfm coupling`: endpoint-Jacobian coupling and delay-free-oracle distance of checkpoints."""
 
-    tasks: tuple[str, ...] = ("push", "ball_stop")  # tasks with an agent
-    archs: tuple[str, ...] = ("joint", "stagewise")  # joint | stagewise
-    episodes: int = 32  # rollouts per cell; each gives one launch per chunk length H
-    delay: int = 8  # committed actions executed while the chunk is generated (d)
-    execution: int = 0  # execution horizon s (0: s = delay)
-    kp: float = 1.0  # FBFM's proportional state gain (> 0)
-    beta: float = 10.0  # guidance clamp (> 0)
-    num_steps: int = 10  # solver steps (stage-wise: state flow)
-    action_steps: int = 10  # stage-wise action-flow steps
-    action_noise: float = 0.1  # std of the driving expert's AR(1) action noise (sim.data's default)
+    tasks: tuple[Task, ...] = ("push", "ball_stop")
+    """tasks whose checkpoints are analysed (tasks with an agent)"""
+    archs: tuple[Arch, ...] = ("joint", "stagewise")
+    """model architectures analysed per task"""
+    episodes: int = 32
+    """disturbed rollouts per cell, each giving one launch per chunk length H: an integer in [1, 10^5]"""
+    delay: int = 8
+    """committed actions executed while a chunk is generated (d): an integer in [1, H/2]"""
+    execution: int = 0
+    """execution horizon s (0: s = delay): an integer in [0, H - delay]"""
+    kp: float = 1.0
+    """FBFM's proportional state gain: a finite number > 0"""
+    beta: float = 10.0
+    """cap of the guidance weight lambda(tau): a finite number > 0"""
+    num_steps: int = 10
+    """solver steps (stage-wise: of the state flow): an integer in [1, 1000]"""
+    action_steps: int = 10
+    """solver steps of the stage-wise action flow: an integer in [1, 1000]"""
+    action_noise: float = 0.1
+    """std of the driving expert's AR(1) action noise (sim.data's default): a finite number in [0, 1]"""
     seed: int = 0
-    name: str = "coupling"  # output: OUT/NAME/coupling.json and coupling.png
+    """seed of the rollouts and the chunk noise: an integer in [0, 2^31 - 8]"""
+    name: str = "coupling"
+    """run name: results go to OUT/NAME/coupling.json and .png; a plain name (letters, digits, '-', '_', '.')"""
     out: str = "results"
+    """directory of the results"""
     checkpoints: str = str(wiring.DEFAULT_CHECKPOINTS)
+    """directory holding TASK_ARCH.ckpt"""
 
     def __post_init__(self):
-        from sim import registry
-
-        bad = [t for t in self.tasks if t not in registry.AGENT_TASKS]
-        if bad or not self.tasks:
-            raise ValueError(f"tasks must be a non-empty subset of {registry.AGENT_TASKS}; got {self.tasks}")
-        if not self.archs or any(a not in ("joint", "stagewise") for a in self.archs):
-            raise ValueError(f"archs must be a non-empty subset of ('joint', 'stagewise'); got {self.archs}")
-        for name in ("episodes", "delay", "num_steps", "action_steps"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
-        if self.execution < 0:
-            raise ValueError(f"execution must be 0 (s = delay) or >= delay; got {self.execution}")
-        for name in ("kp", "beta"):
-            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-                raise ValueError(f"{name} must be finite and > 0; got {getattr(self, name)}")
-        if not (np.isfinite(self.action_noise) and self.action_noise >= 0):
-            raise ValueError(f"action_noise must be finite and >= 0; got {self.action_noise}")
+        flags.finite_floats(self)
+        flags.choice("tasks", self.tasks, TASKS)
+        flags.choice("archs", self.archs, ("joint", "stagewise"))
+        flags.numbers(self, {"episodes": (1, 10**5, {"integer": True}), "delay": (1, None, {"integer": True}),
+                             "execution": (0, None, {"integer": True}), "kp": (0, None, {"lo_open": True}),
+                             "beta": (0, None, {"lo_open": True}), "num_steps": (1, 1000, {"integer": True}),
+                             "action_steps": (1, 1000, {"integer": True}), "action_noise": (0, 1, {}),
+                             "seed": (0, 2**31 - 8, {"integer": True})})
+        flags.plain_name("name", self.name)
 
     @property
     def s(self) -> int:
@@ -185,9 +193,9 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
     expert = registry.get_expert(env)
     model = _Model(cfg, ckpt)
     mc, d, s = ckpt.config, cfg.delay, cfg.s
-    if not (1 <= d <= mc.horizon // 2 and d <= s <= mc.horizon - d):
-        raise ValueError(f"delay must lie in [1, {mc.horizon // 2}] and execution in [delay, H - delay] for the "
-                         f"{mc.horizon}-action chunks of {task}/{arch}; got delay {d}, s {s}")
+    where = f"for the {mc.horizon}-action chunks of {task}/{arch}"
+    flags.number("delay", d, 1, mc.horizon // 2, integer=True, what=where)
+    flags.number("execution", s, d, mc.horizon - d, integer=True, what=f"0 for s = delay, else {where}")
     first, gap = max(s, mc.hist_stride * (mc.n_hist - 1)), mc.horizon
     launches = (env.episode_length - d - s - first) // gap + 1
     if launches < 1:

@@ -2,7 +2,25 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+
+from models.train import TrainConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainFlags(TrainConfig):
+    """Flags of `fbfm train`: flow-matching training of a world-action model on demonstrations."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        from sim import registry
+
+        tasks = registry.ALL if self.arch == "world" else registry.AGENT_TASKS
+        if self.task not in tasks:
+            scenes = ", ".join(t for t in registry.ALL if t not in registry.AGENT_TASKS)
+            raise ValueError(f"task must be one of {tasks} for arch {self.arch!r} (scenes without an agent, "
+                             f"{scenes}, take --arch world); got {self.task!r}")
 
 
 def train_main(cfg) -> int:
@@ -33,9 +51,7 @@ def render_main(cfg) -> int:
 
 
 def _table():
-    from models.train import TrainConfig
-
-    table = {"train": (TrainConfig, train_main)}
+    table = {"train": (TrainFlags, train_main)}
     try:  # data and render need mujoco; training from latent files does not
         from sim.data import DataConfig
         from sim.render import RenderConfig
