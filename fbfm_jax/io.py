@@ -26,7 +26,9 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[Any]], object], bi
     try:
         with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"newline": ""})) as f:
             write(f)
-        os.chmod(tmp, 0o644)
+            f.flush()
+            os.fsync(f.fileno())  # the data is on disk before the name points at it (a crash keeps the old file)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results and checkpoints are shared files
         os.replace(tmp, path)
     except BaseException:
         os.unlink(tmp)

@@ -14,13 +14,13 @@ import hashlib
 import json
 import os
 import pathlib
-import tempfile
 from typing import Any, NamedTuple
 
 import jax
 import numpy as np
 from flax import nnx, serialization
 
+from fbfm_jax.io import atomic_write_bytes
 from models import wam
 from models.config import WAMConfig
 from models.normalize import Normalizer
@@ -71,18 +71,7 @@ def save(path: str | os.PathLike, config: WAMConfig, params, normalizer: Normali
         "params": flat,
         "checksum": _checksum(flat),
     }
-    blob = serialization.msgpack_serialize(payload)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(blob)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; checkpoints are shared files
-        os.replace(tmp, path)
-    except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, serialization.msgpack_serialize(payload))
 
 
 def load(path: str | os.PathLike, *, task: str | None = None, arch: str | None = None) -> Checkpoint:

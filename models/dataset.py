@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fbfm_jax.io import atomic_write
 from models import condition_map as cmap
 from models.config import WAMConfig
 from models.normalize import Normalizer
@@ -151,19 +152,14 @@ def save_latents(path, z: np.ndarray, label: np.ndarray, condition: np.ndarray, 
     With `forks` (the self-consistent recipe) the forked chunks travel with it.
     """
     import json
-    import os
-    import pathlib
 
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
     kick = np.full(len(z), -1, np.int32) if disturb_time is None else np.asarray(disturb_time, np.int32)
     extra = {} if forks is None else {"fork_z": np.asarray(forks.z, np.float32),
                                       "fork_a": np.asarray(forks.a, np.float32), "fork_every": int(forks.every)}
-    np.savez_compressed(tmp, z=np.asarray(z, np.float32), label=np.asarray(label, np.float32),
-                        condition=np.asarray(condition, np.float32), disturb_time=kick, format=LATENTS_FORMAT,
-                        meta=json.dumps(meta, default=str), **extra)
-    os.replace(tmp, path)
+    atomic_write(path, lambda f: np.savez_compressed(
+        f, z=np.asarray(z, np.float32), label=np.asarray(label, np.float32),
+        condition=np.asarray(condition, np.float32), disturb_time=kick, format=LATENTS_FORMAT,
+        meta=json.dumps(meta, default=str), **extra), binary=True)
 
 
 def load_latents(path) -> dict:

@@ -14,9 +14,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import os
 import pathlib
-import tempfile
 import time
 
 import jax
@@ -25,6 +23,7 @@ import numpy as np
 import optax
 from flax import nnx, serialization
 
+from fbfm_jax.io import atomic_write_bytes
 from models import checkpoint, condition_map, dataset, objective, wam
 from models.config import ARCHS, GPU_SCALE, TOKEN_LAYOUTS, WAMConfig
 from models.normalize import fit
@@ -117,16 +116,6 @@ def learning_rate(cfg: TrainConfig, step, total) -> jax.Array:
     return cfg.lr * jnp.where(step < warm, (step + 1.0) / jnp.maximum(warm, 1.0), cosine)
 
 
-def _atomic_write(path: pathlib.Path, blob: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "wb") as f:
-        f.write(blob)
-        f.flush()
-        os.fsync(f.fileno())
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
-
-
 def _fit_budget(cfg: TrainConfig, step: int, timed_steps: int, timed_s: float, elapsed_s: float) -> int:
     """The schedule's length that ends training within `cfg.time_budget_s`: at most `cfg.steps`, at least `step`.
 
@@ -148,7 +137,7 @@ def _save_state(path: pathlib.Path, state, step: int, fingerprint: str, history:
     leaves = [np.asarray(x) for x in jax.tree.leaves(state)]
     blob = serialization.msgpack_serialize({"leaves": leaves, "step": step, "fingerprint": fingerprint,
                                             "history": json.dumps(history), "total": total})
-    _atomic_write(path, blob)
+    atomic_write_bytes(path, blob)
 
 
 def _load_state(path: pathlib.Path, template, fingerprint: str):

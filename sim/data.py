@@ -47,7 +47,6 @@ import datetime
 import json
 import os
 import pathlib
-import tempfile
 import time
 from typing import Any
 
@@ -56,6 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from fbfm_jax.io import atomic_write, atomic_write_bytes
 from sim import registry, validation
 from sim.env import MjxTask
 from sim.rollout import ActionNoise, Forks, rollout
@@ -220,23 +220,8 @@ def shard_path(out: str | os.PathLike, index: int) -> pathlib.Path:
     return pathlib.Path(out) / f"shard_{index:05d}.npz"
 
 
-def _write_atomic(path: pathlib.Path, write) -> None:
-    """Write via a temporary file in the same directory, then rename (never a partial file)."""
-    handle = tempfile.NamedTemporaryFile(
-        dir=path.parent, prefix=f".{path.name}.", suffix=".part", delete=False
-    )
-    try:
-        with handle:
-            write(handle)
-        os.chmod(handle.name, 0o644)  # NamedTemporaryFile creates 0600 files
-        os.replace(handle.name, path)
-    except BaseException:
-        os.unlink(handle.name)
-        raise
-
-
 def _write_json(path: pathlib.Path, content: dict) -> None:
-    _write_atomic(path, lambda f: f.write(json.dumps(content, indent=2).encode()))
+    atomic_write_bytes(path, json.dumps(content, indent=2).encode())
 
 
 def _fork_count(cfg: DataConfig, env: MjxTask) -> int:
@@ -338,7 +323,7 @@ def _write_shards(env: MjxTask, cfg: DataConfig, todo: list[int], progress: bool
             arrays = {k: np.asarray(v)[: counts[index]] for k, v in shard_fn(key).items()}
             arrays["shard_index"] = np.int64(index)
             arrays["key_data"] = np.asarray(jax.random.key_data(key))
-            _write_atomic(shard_path(cfg.out, index), lambda f, a=arrays: np.savez(f, **a))
+            atomic_write(shard_path(cfg.out, index), lambda f, a=arrays: np.savez(f, **a), binary=True)
             bar.update(counts[index])
 
 

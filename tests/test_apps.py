@@ -259,3 +259,10 @@ def test_predict_full_coverage_beats_open_loop(ckpts, tmp_path):
     err = {r["coverage_slots"]: r["mean_error_cm"] for r in record["rows"]}
     assert err[10] < 0.5 * err[0]
     assert (tmp_path / "predict.png").is_file() and (tmp_path / "predict_strip.png").is_file()
+
+
+def test_clipped_fraction_counts_coordinates_outside_the_action_range_within_the_episode():
+    actions = np.array([[0.5, 1.5], [-2.0, 1.0], [0.0, -1.0001], [9.0, 9.0]], np.float32)  # the last step: past T
+    # 3 executed steps x 2 coordinates; outside [-1, 1]: 1.5, -2.0, -1.0001 (1.0 exactly is in range).
+    assert float(wiring.clipped_fraction(jnp.asarray(actions), 3)) == pytest.approx(3 / 6)
+    assert float(wiring.clipped_fraction(jnp.zeros((5, 2)), 5)) == 0.0

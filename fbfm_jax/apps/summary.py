@@ -16,6 +16,8 @@ COLUMNS = (
     ("episodes", "n", None),
     ("mean_length", "steps", "mean episode length in control steps (an episode ends early at success)"),
     ("max_action_norm", "max |a|", "largest executed action norm in any episode (a guidance blow-up shows here)"),
+    ("clipped_fraction", "clipped", "fraction of executed action coordinates outside [-1, 1], which the "
+                                    "environment clipped (guidance past the action range)"),
     ("state_error", "state err", "mean squared error of the first predicted state slot against the realized "
                                  "state (model units)"),
     ("prefix_error", "prefix err", "RMS gap between the generated and the committed actions over the delay "
@@ -35,6 +37,8 @@ def summarize(task: str, arch: str, results: dict) -> list[dict]:
                "success": rs.rate, "ci_low": rs.low, "ci_high": rs.high,
                "mean_length": float(np.mean(r["length"])),
                "max_action_norm": float(np.max(r["max_action_norm"])),
+               # stores written before the metric existed lack it
+               "clipped_fraction": float(np.mean(r["clipped_fraction"])) if "clipped_fraction" in r else float("nan"),
                "state_error": float(np.mean(r["state_error"])),
                "prefix_error": float(np.mean(r["prefix_error"])),
                "correction_z": float(np.mean(r["correction_z"])),

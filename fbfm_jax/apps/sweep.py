@@ -222,6 +222,7 @@ def summarize(cfg: SweepConfig, done: dict) -> list[dict]:
                      if cfg.param != "p_z" else d["kw"]["p_z"], "successes": rs.successes, "episodes": rs.n,
                      "success": rs.rate, "ci_low": rs.low, "ci_high": rs.high,
                      "max_action_norm": float(np.max(d["max_action_norm"])),
+                     "clipped_fraction": float(np.mean(d["clipped_fraction"])),
                      "p95_action_norm": float(np.percentile(d["max_action_norm"], 95)),
                      "mean_length": float(np.mean(d["length"])), "state_error": float(np.mean(d["state_error"])),
                      "correction_z": float(np.mean(d["correction_z"])),
@@ -265,8 +266,8 @@ def main(cfg: SweepConfig) -> int:
     if not sharding.is_main():
         return 0
     print(reporting.table(record["rows"], ["label", "value", "successes", "episodes", "success", "ci_low", "ci_high",
-                                           "vs_best_p", "max_action_norm", "p95_action_norm", "state_error",
-                                           "correction_z", "correction_a"]))
+                                           "vs_best_p", "max_action_norm", "p95_action_norm", "clipped_fraction",
+                                           "state_error", "correction_z", "correction_a"]))
     print(f"\n{record['compiles']} compile(s), {record['compile_s']:.1f} s compile, {record['run_s']:.1f} s run; "
           f"wrote {cfg.out}/{cfg.name}.json, .csv, .png")
     print(json.dumps({"order": record["order"]}))

@@ -90,6 +90,7 @@ class EpisodeMetrics(NamedTuple):
     success: jax.Array
     length: jax.Array
     max_action_norm: jax.Array
+    clipped_fraction: jax.Array  # fraction of executed action coordinates outside [-1, 1] (the env clips them)
     state_error: jax.Array  # MSE of the first predicted state slot vs the realized latent (waves >= 1)
     state_error_slots: jax.Array  # [B, n_slots] the same per slot
     prefix_error: jax.Array  # RMS generated - committed over the delay prefix (waves >= 1)
@@ -98,6 +99,17 @@ class EpisodeMetrics(NamedTuple):
     rejected_updates: jax.Array  # non-finite guided updates replaced by native ones
     feedback_rejected: jax.Array  # rejected feedback installs
     promotion_mismatches: jax.Array
+
+
+def clipped_fraction(actions: jax.Array, episode_length: int) -> jax.Array:
+    """Fraction of the executed action coordinates outside [-1, 1] ([T_log, d_a] log; the first T steps count).
+
+    The log holds the decoded actions before the environment clips them to its range (sim.env.step), so
+    this is the share of what the policy asked for that the environment did not do.
+    """
+    executed = (jnp.arange(actions.shape[0]) < episode_length)[:, None]
+    outside = (jnp.abs(actions) > 1.0) & executed
+    return jnp.sum(outside) / jnp.maximum(jnp.sum(executed) * actions.shape[1], 1)
 
 
 def episode_metrics(res: rollout.EpisodeResult, spec: rollout.RolloutSpec) -> EpisodeMetrics:
@@ -114,6 +126,7 @@ def episode_metrics(res: rollout.EpisodeResult, spec: rollout.RolloutSpec) -> Ep
     d = w.diagnostics
     return EpisodeMetrics(
         success=res.success, length=res.length, max_action_norm=res.max_action_norm,
+        clipped_fraction=clipped_fraction(res.log.action, spec.episode_length),
         state_error=per_slot[0], state_error_slots=per_slot, prefix_error=mean_later(w.prefix_error),
         correction_z=mean_later(jnp.mean(d.correction_z, -1)), correction_a=mean_later(jnp.mean(d.correction_a, -1)),
         rejected_updates=jnp.sum(d.rejected), feedback_rejected=jnp.sum(w.feedback_rejected),
