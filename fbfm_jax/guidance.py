@@ -11,6 +11,12 @@ velocity as auxiliary output gives the endpoint, the pullback and the native
 velocity in a single forward pass. Everything here works on arbitrary pytrees
 (a joint chunk is a `(Z, A)` pair), so `weight` and `precond` are either one
 array broadcast against every leaf or a pytree of the same structure as `x`.
+
+Two optional extensions enter `guide_from_linearization` (and `guided_velocity`):
+a PID law that replaces e by a combined residual u before the one pullback
+(`fbfm_jax.pid`), and safeguards on the correction and the guided endpoint
+(`fbfm_jax.safeguard`). Left as None they are absent from the program, which
+is then exactly the proportional field of the paper.
 """
 
 from __future__ import annotations
@@ -22,6 +28,8 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from fbfm_jax import pid as pid_law
+from fbfm_jax import safeguard as guards
 from fbfm_jax import validation
 
 __all__ = [
@@ -45,8 +53,11 @@ class GuidanceAux(NamedTuple):
     x1_hat: PyTree  # like x: clean endpoint estimate at the current sample
     v: PyTree  # like x: native (unguided) velocity
     e: PyTree  # like x: preconditioned, masked residual P W (Y - x1_hat)
-    g: PyTree  # like x: correction J^T e (before the weight lam)
+    g: PyTree  # like x: correction J^T u (before the weight lam and any safeguard)
     lam: jax.Array  # []: guidance weight at this flow time
+    u: PyTree = None  # like x: residual pulled back (the PID law's combination; e without one)
+    pid: Any = None  # pid.PIDState after this evaluation (None without a PID law)
+    guarded: Any = None  # [] bool: a selected safeguard changed the guided velocity
 
 
 def guidance_weight(tau: jax.Array, beta: jax.Array | float = 10.0) -> jax.Array:
@@ -151,6 +162,8 @@ def guide_from_linearization(
     precond: PyTree = 1.0,
     beta: jax.Array | float = 10.0,
     schedule: Callable = guidance_weight,
+    pid: tuple | None = None,
+    safeguard: guards.SafeguardParams | None = None,
 ):
     """Guided velocity from a (possibly reused) native velocity and endpoint pullback.
 
@@ -160,15 +173,28 @@ def guide_from_linearization(
     Endpoint Guidance": reuse at skipped model evaluations). At a fresh
     evaluation this is exactly eq. fbfm-guided-field.
 
+    Args (beyond `guided_velocity`'s):
+      pid: None (the proportional law), or `(gains, state, h)`: `pid.PIDGains`, the
+        `pid.PIDState` after the previous evaluation of this flow, and the step h to the
+        next flow time; the pullback then acts on the combined residual u (fbfm_jax.pid).
+      safeguard: None, or `safeguard.SafeguardParams` (traced selection, rho, clip).
     Returns:
-      (v_guided, GuidanceAux)
+      (v_guided, GuidanceAux); `aux.pid` is the PID state after this evaluation.
     """
     x1_hat = jax.tree.map(lambda xi, vi: xi + (1.0 - tau) * vi, x, v)
     e = masked_residual(target, x1_hat, weight, precond)
-    (g,) = pullback(e)
+    u, state = e, None
+    if pid is not None:
+        gains, prev, h = pid
+        de = masked_residual(prev.x1_prev, x1_hat, weight, precond)
+        u, state = pid_law.pid_update(gains, prev, e, de, x1_hat, tau, h)
+    (g,) = pullback(u)
     lam = schedule(tau, beta)
     v_guided = jax.tree.map(lambda vi, gi: vi + (lam * gi).astype(vi.dtype), v, g)
-    return v_guided, GuidanceAux(x1_hat=x1_hat, v=v, e=e, g=g, lam=lam)
+    guarded = jnp.zeros((), bool)
+    if safeguard is not None:
+        v_guided, guarded = guards.apply_safeguard(safeguard, v, v_guided, lam, g, x, tau)
+    return v_guided, GuidanceAux(x1_hat=x1_hat, v=v, e=e, g=g, lam=lam, u=u, pid=state, guarded=guarded)
 
 
 def guided_velocity(
@@ -181,6 +207,8 @@ def guided_velocity(
     precond: PyTree = 1.0,
     beta: jax.Array | float = 10.0,
     schedule: Callable = guidance_weight,
+    pid: tuple | None = None,
+    safeguard: guards.SafeguardParams | None = None,
 ):
     """The FBFM guided field v + lam_tau J^T P W (Y - x1_hat) (eq. fbfm-guided-field).
 
@@ -196,16 +224,23 @@ def guided_velocity(
         chunk), broadcastable like `weight`; traced.
       beta: clip of the guidance weight, > 0.
       schedule: `schedule(tau, beta) -> lam`; `guidance_weight` or `constant_weight`.
+      pid, safeguard: see `guide_from_linearization` (None: the paper's field).
     Returns:
-      (v_guided, GuidanceAux(x1_hat, v, e, g, lam)).
+      (v_guided, GuidanceAux(x1_hat, v, e, g, lam, u, pid, guarded)).
     """
     validation.check_positive("beta", beta)
     weight_checked = _like("weight", weight, x)
     for w in jax.tree.leaves(weight_checked):
         validation.check_unit_interval("weight", w)
     v, _, pullback = linearize_endpoint(field, x, tau)
+    if safeguard is not None:
+        guards.check_safeguard(safeguard.code, safeguard.rho, safeguard.clip)
+    if pid is not None:
+        pid_law.check_gain("ki", pid[0].ki)
+        pid_law.check_gain("kd", pid[0].kd)
     return guide_from_linearization(
-        v, pullback, x, tau, target, weight, precond=precond, beta=beta, schedule=schedule
+        v, pullback, x, tau, target, weight, precond=precond, beta=beta, schedule=schedule, pid=pid,
+        safeguard=safeguard,
     )
 
 

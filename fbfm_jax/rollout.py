@@ -149,16 +149,24 @@ class RolloutParams:
     execution: jax.Array  # [] int32: execution horizon s, in [delay, H - delay]
     schedule: jax.Array  # [] int32: prefix schedule code (masks.PREFIX_SCHEDULES)
     encoder_stride: jax.Array  # [] int32: rolling state target's stride (fbfm_jax.feedback; 0: one install per slot)
-    guidance: samplers.GuidanceParams  # kp, p_z, p_a, beta, confidence (mode duplicated there)
+    # kp, p_z, p_a, beta, confidence (mode duplicated there); safeguard (code, rho, clip) and pid (ki, kd)
+    guidance: samplers.GuidanceParams
 
 
 def rollout_params(horizon: int, *, mode=masks.Mode.FBFM, delay=8, execution=8, schedule="zeros",
-                   kp=1.0, p_z=1.0, p_a=1.0, beta=10.0, confidence=1.0, encoder_stride=0) -> RolloutParams:
-    """RolloutParams from Python values, validated (names and allowed ranges in errors)."""
+                   kp=1.0, p_z=1.0, p_a=1.0, beta=10.0, confidence=1.0, encoder_stride=0,
+                   safeguard=None, rho=None, clip=None, ki=None, kd=None) -> RolloutParams:
+    """RolloutParams from Python values, validated (names and allowed ranges in errors).
+
+    `safeguard`, `rho`, `clip`, `ki`, `kd` go to `samplers.guidance_params` (None: compiled out).
+    Rows stacked into one `evaluate` must agree on which of the two groups they carry: give
+    every row of a sweep a safeguard ("none" included) or none, ki/kd (0 included) or none.
+    """
     validation.check_delay_and_execution(delay, execution, horizon)
     validation.check_in_range("encoder_stride", encoder_stride, 0, horizon)
     code = masks.schedule_code(schedule) if isinstance(schedule, str) else schedule
-    g = samplers.guidance_params(mode=mode, kp=kp, p_z=p_z, p_a=p_a, beta=beta, confidence=confidence)
+    g = samplers.guidance_params(mode=mode, kp=kp, p_z=p_z, p_a=p_a, beta=beta, confidence=confidence,
+                                 safeguard=safeguard, rho=rho, clip=clip, ki=ki, kd=kd)
     i32 = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
     return RolloutParams(mode=i32(mode), delay=i32(delay), execution=i32(execution), schedule=i32(code),
                          encoder_stride=i32(encoder_stride), guidance=g)

@@ -13,6 +13,12 @@ enters the same way through `fbfm_jax.world.replay_world`.
 
 Samplers work on one sample; `vmap` them over a batch. Static arguments
 (number of steps, solver, window) are Python values; everything else is traced.
+
+Beyond the paper's proportional field, `GuidanceParams` may carry a PID law
+(`fbfm_jax.pid`, its state in the scan carry, fresh for every flow) and
+safeguards (`fbfm_jax.safeguard`, applied before the non-finite fallback).
+Each is either None, compiled out (the paper's program), or traced arrays:
+then one program runs every value and selection.
 """
 
 from __future__ import annotations
@@ -26,6 +32,8 @@ import jax.numpy as jnp
 
 from fbfm_jax import feedback as fb
 from fbfm_jax import guidance, masks, validation
+from fbfm_jax import pid as pid_law
+from fbfm_jax import safeguard as guards
 from fbfm_jax.masks import JointChunk
 from fbfm_jax.solvers import Euler
 from fbfm_jax.world import ExecState, Run, World
@@ -60,18 +68,34 @@ class GuidanceParams:
     p_a: jax.Array  # []: action modality balance
     beta: jax.Array  # []: clip of the guidance weight
     confidence: jax.Array  # [n_slots] or []: state-slot confidence weights in [0, 1]
+    # None: compiled out (the paper's field); else traced (rows of one vmap must all have it or all not)
+    safeguard: guards.SafeguardParams | None = None  # code, rho, clip: each []
+    pid: pid_law.PIDGains | None = None  # ki, kd: each []
 
 
-def guidance_params(mode=masks.Mode.FBFM, kp=1.0, p_z=1.0, p_a=1.0, beta=10.0, confidence=1.0) -> GuidanceParams:
-    """GuidanceParams from Python or array values, validated where concrete."""
+def guidance_params(mode=masks.Mode.FBFM, kp=1.0, p_z=1.0, p_a=1.0, beta=10.0, confidence=1.0, *,
+                    safeguard=None, rho=None, clip=None, ki=None, kd=None) -> GuidanceParams:
+    """GuidanceParams from Python or array values, validated where concrete.
+
+    Args (beyond the gains of App. E):
+      safeguard, rho, clip: a `fbfm_jax.safeguard.SAFEGUARDS` name (or code), the trust-region
+        ratio (> 0, default 1) and the guided endpoint's token-norm bound (> 0, required with
+        "clip"); all None leaves the safeguards out of the program.
+      ki, kd: integral and derivative gains (>= 0, the other defaults to 0) of `fbfm_jax.pid`;
+        both None leaves the law proportional, compiled out.
+    """
     for name, value in (("kp", kp), ("p_z", p_z), ("p_a", p_a), ("beta", beta)):
         validation.check_positive(name, value)
     validation.check_unit_interval("confidence", confidence)
     masks.mode_gates(mode)  # validates the mode
+    guard = None
+    if not (safeguard is None and rho is None and clip is None):
+        guard = guards.safeguard_params("none" if safeguard is None else safeguard, 1.0 if rho is None else rho, clip)
+    gains = None if ki is None and kd is None else pid_law.pid_gains(0.0 if ki is None else ki, 0.0 if kd is None else kd)
     f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
     return GuidanceParams(
         mode=jnp.asarray(mode, jnp.int32), kp=f32(kp), p_z=f32(p_z), p_a=f32(p_a), beta=f32(beta),
-        confidence=f32(confidence),
+        confidence=f32(confidence), safeguard=guard, pid=gains,
     )
 
 
@@ -123,6 +147,7 @@ class StepDiagnostics(NamedTuple):
     released: jax.Array  # [] int32: transitions executed before the evaluation
     refreshed: jax.Array  # [] bool: native velocity and Jacobian freshly evaluated
     rejected: jax.Array  # [] bool: non-finite guided update replaced by the native one
+    guarded: jax.Array  # [] bool: a selected safeguard changed the guided update (fbfm_jax.safeguard)
 
 
 class SampleResult(NamedTuple):
@@ -148,6 +173,7 @@ class _Carry(NamedTuple):
     v: PyTree  # latest native velocity
     jac: tuple  # flattened residuals of the latest endpoint pullback (reuse only)
     exec: ExecState
+    pid: pid_law.PIDState | None  # integral, x1_prev like x; tau_prev, started []; None: proportional law
 
 
 def _norm(tree) -> jax.Array:
@@ -168,8 +194,14 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(l)) for l in jax.tree.leaves(tree)]))
 
 
-def _guided_scan(stage: _Stage, solver, x0, schedule: Schedule, beta, reuse: bool, run: Run, ex0: ExecState):
-    """Runs one flow: release transitions, snapshot, (re)linearize, guide, reject, update."""
+def _guided_scan(stage: _Stage, solver, x0, schedule: Schedule, params: GuidanceParams, reuse: bool, run: Run,
+                 ex0: ExecState):
+    """Runs one flow: release transitions, snapshot, (re)linearize, guide, safeguard, reject, update."""
+    if params.safeguard is not None:  # GuidanceParams built by hand: the factories' checks, where concrete
+        guards.check_safeguard(params.safeguard.code, params.safeguard.rho, params.safeguard.clip)
+    if params.pid is not None:
+        pid_law.check_gain("ki", params.pid.ki)
+        pid_law.check_gain("kd", params.pid.kd)
     treedef_box: list = []
 
     def linearize(x, tau, snap):
@@ -199,17 +231,21 @@ def _guided_scan(stage: _Stage, solver, x0, schedule: Schedule, beta, reuse: boo
             v, _, pullback = guidance.linearize_endpoint(lambda x_, t_: stage.field(x_, t_, snap), carry.x, tau)
             jac, fresh = (), jnp.ones((), bool)
         target, weight, precond = stage.constraint(snap)
+        law = None if params.pid is None else (params.pid, carry.pid, h)
         v_guided, aux = guidance.guide_from_linearization(
-            v, pullback, carry.x, tau, target, weight, precond=precond, beta=beta
+            v, pullback, carry.x, tau, target, weight, precond=precond, beta=params.beta, pid=law,
+            safeguard=params.safeguard,
         )
         # Safeguard (App. C): a non-finite guided update falls back to the native one.
         finite = _all_finite(v_guided)
         v_used = jax.tree.map(lambda a, b: jnp.where(finite, a, b), v_guided, v)
+        # A rejected evaluation leaves no trace in the law's memory either.
+        pid_next = None if law is None else jax.tree.map(lambda a, b: jnp.where(finite, a, b), aux.pid, carry.pid)
         x_next, solver_state = solver.update(carry.solver, carry.x, v_used, v, h)
         diag = _diagnostics(stage, aux, tau, target, weight, snap, ex.done, fresh, ~finite)
-        return _Carry(x_next, solver_state, v, jac, ex), diag
+        return _Carry(x_next, solver_state, v, jac, ex, pid_next), diag
 
-    carry0 = _Carry(x0, solver.init(x0), v_init, jac_init, ex0)
+    carry0 = _Carry(x0, solver.init(x0), v_init, jac_init, ex0, None if params.pid is None else pid_law.pid_init(x0))
     carry, diags = jax.lax.scan(step, carry0, jnp.arange(schedule.taus.shape[0] - 1))
     return carry.x, carry.exec, diags
 
@@ -238,6 +274,7 @@ def _diagnostics(stage, aux, tau, target, weight, snap, done, refreshed, rejecte
         released=jnp.asarray(done, jnp.int32),
         refreshed=jnp.asarray(refreshed, bool),
         rejected=jnp.asarray(rejected, bool),
+        guarded=jnp.asarray(aux.guarded, bool) & ~jnp.asarray(rejected, bool),
     )
 
 
@@ -309,7 +346,7 @@ def sample_joint(
 
     stage = _Stage(field=lambda x, tau, snap: field(x, tau), constraint=constraint, split=lambda t: (t.z, t.a))
     run, ex0 = _start(constraints, world, world_state, overlap_actions, window)
-    x, ex, diags = _guided_scan(stage, solver, x0, schedule, params.beta, reuse, run, ex0)
+    x, ex, diags = _guided_scan(stage, solver, x0, schedule, params, reuse, run, ex0)
     if release_all:
         ex = run.release(ex, schedule.released[-1])
     return SampleResult(x=x, exec=ex, diagnostics=diags, context=None)
@@ -363,7 +400,7 @@ def sample_stagewise(
     gates = masks.mode_gates(params.mode)
     state_stage = _state_stage(state_field, params, gates.state)
     run, ex0 = _start(constraints, world, world_state, overlap_actions, window)
-    z_hat, ex, diag_z = _guided_scan(state_stage, solver, z0, state_schedule, params.beta, reuse, run, ex0)
+    z_hat, ex, diag_z = _guided_scan(state_stage, solver, z0, state_schedule, params, reuse, run, ex0)
 
     context = lambda snap: refreshed_context(z_hat, snap, params.confidence, gates.state)  # noqa: E731
     action_stage = _Stage(
@@ -373,7 +410,7 @@ def sample_stagewise(
         ),
         split=lambda t: (None, t),
     )
-    a_hat, ex, diag_a = _guided_scan(action_stage, solver, a0, action_schedule, params.beta, reuse, run, ex)
+    a_hat, ex, diag_a = _guided_scan(action_stage, solver, a0, action_schedule, params, reuse, run, ex)
     if release_all:
         ex = run.release(ex, action_schedule.released[-1])
     diags = jax.tree.map(lambda p, q: jnp.concatenate([p, q]), diag_z, diag_a)
@@ -425,7 +462,7 @@ def sample_states(
     # No actions: the world ignores the (empty) action it is handed.
     run = Run(world, jnp.zeros((1, 0), z0.dtype), offsets, window)
     ex0 = ExecState(world_state, feedback, jnp.zeros((), jnp.int32))
-    z, ex, diags = _guided_scan(stage, solver, z0, schedule, params.beta, reuse, run, ex0)
+    z, ex, diags = _guided_scan(stage, solver, z0, schedule, params, reuse, run, ex0)
     ex = run.release(ex, schedule.released[-1])
     return SampleResult(x=z, exec=ex, diagnostics=diags, context=None)
 
