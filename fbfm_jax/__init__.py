@@ -11,8 +11,10 @@ The top level holds what a notebook calls: the guided field and its weight
 samplers and the closed-loop `evaluate`, and two statistics. Everything else
 lives in its module: `fbfm_jax.clock` (release clocks), `fbfm_jax.feedback`
 (the versioned feedback state), `fbfm_jax.world` (the environment inside the
-solver scan), `fbfm_jax.precondition`, `fbfm_jax.history`, and the rest of
-each module named here.
+solver scan), `fbfm_jax.precondition`, `fbfm_jax.history`, `fbfm_jax.safeguard`
+(trust region and endpoint clip against large gains), `fbfm_jax.pid` (integral
+and derivative terms of the feedback inside the flow), and the rest of each
+module named here.
 """
 
 from fbfm_jax import (
@@ -21,8 +23,10 @@ from fbfm_jax import (
     guidance,
     history,
     masks,
+    pid,
     precondition,
     rollout,
+    safeguard,
     samplers,
     solvers,
     stats,
@@ -40,8 +44,8 @@ __version__ = "0.1.0"
 
 __all__ = [
     # modules: the rest of the API
-    "clock", "feedback", "guidance", "history", "masks", "precondition", "rollout", "samplers", "solvers",
-    "stats", "validation", "world",
+    "clock", "feedback", "guidance", "history", "masks", "pid", "precondition", "rollout", "safeguard",
+    "samplers", "solvers", "stats", "validation", "world",
     # the guided field and its weight lam(tau) (eq. fbfm-guided-field, App. B)
     "guided_velocity", "guidance_weight",
     # the joint chunk, modes and masks (eq. joint-feedback-target)

@@ -8,7 +8,7 @@ import pytest
 from fbfm_jax import clock, masks, rollout, samplers
 from fbfm_jax import feedback as fb
 from fbfm_jax.masks import JointChunk
-from tests.helpers import mlp_field
+from tests.helpers import count_traces, mlp_field, tree_equal
 
 H, STRIDE, DZ, DA, T = 16, 4, 4, 2, 48
 N = H // STRIDE
@@ -338,3 +338,46 @@ def test_stagewise_clock_over_the_state_flow_only():
         _spec("stagewise", clock_stages="action")
     with pytest.raises(ValueError, match="clock_stages='state' needs arch='stagewise'"):
         _spec("joint", clock_stages="state")
+
+
+def test_zero_gains_and_safeguard_none_are_the_proportional_loop():
+    """Rows that carry the PID law at ki = kd = 0 and the safeguard "none" are the default rows: bitwise
+    under op-by-op execution (their arithmetic is a selection of the proportional values); two waves,
+    so that the second solves under committed actions and arriving feedback."""
+    spec = rollout.RolloutSpec(arch="joint", horizon=H, state_stride=STRIDE, n_hist=3, hist_stride=4,
+                               episode_length=16, min_execution=8, num_steps=4)
+    default = rollout.rollout_params(H, kp=2.0)
+    zero = rollout.rollout_params(H, kp=2.0, ki=0.0, kd=0.0, safeguard="none", rho=0.5, clip=0.1)
+    with jax.disable_jit():
+        a, b = (rollout.episode(_joint_policy(), _env(), spec, p, jax.random.PRNGKey(3)) for p in (default, zero))
+    assert float(jnp.abs(a.waves.diagnostics.correction_z[1]).max()) > 0  # the second wave is guided by states
+    assert tree_equal(a, b)
+
+
+def test_a_sweep_over_gains_and_safeguards_is_one_program():
+    """ki, kd, rho, clip and the safeguard selection are rows of one batch: one trace for two sweeps."""
+    f = jax.jit(lambda p, k: rollout.evaluate(_joint_policy(), _env(), _spec(), p, k))
+
+    def sweep(rows):
+        ps = [rollout.rollout_params(H, kp=50.0, **r) for r in rows]
+        return jax.tree.map(lambda *x: jnp.stack(x), *ps)
+
+    first = [dict(safeguard="none", clip=4.0, ki=0.0, kd=0.0), dict(safeguard="trust_region", rho=0.5, clip=4.0,
+             ki=0.0, kd=0.0), dict(safeguard="clip", clip=4.0, ki=0.0, kd=0.0), dict(safeguard="clip", clip=4.0,
+             ki=1.0, kd=0.02)]
+    second = [dict(r, rho=2.0, ki=0.5) for r in first]
+    keys = jnp.stack([jax.random.PRNGKey(7)] * 4)
+    inputs = [sweep(rows) for rows in (first, second)]  # built first: only the program's traces are counted
+    with count_traces() as traces:
+        res = [f(p, keys) for p in inputs]
+        jax.block_until_ready(res)
+    assert traces["n"] == 1
+    for r in res:
+        d = r.waves.diagnostics
+        assert not bool(d.guarded[0].any()) and bool(d.guarded[1:].any(axis=(1, 2)).all())
+        # The clip bounds each generated token by max(clip, its native norm; below 4 for this field): Euler
+        # lands on the last clipped endpoint. Unguarded, the gain drives the actions far beyond.
+        norm = lambda x: float(jnp.linalg.norm(x, axis=-1).max())  # noqa: E731
+        assert norm(r.waves.a_hat[2:]) <= 4.0 * (1 + 1e-6) and norm(r.waves.z_hat[2:]) <= 4.0 * (1 + 1e-6)
+        assert norm(r.waves.z_hat[0]) > 100.0
+    assert not tree_equal(res[0].waves.a_hat[3], res[1].waves.a_hat[3])  # ki reached the sampler
