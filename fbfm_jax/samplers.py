@@ -91,7 +91,9 @@ def guidance_params(mode=masks.Mode.FBFM, kp=1.0, p_z=1.0, p_a=1.0, beta=10.0, c
     guard = None
     if not (safeguard is None and rho is None and clip is None):
         guard = guards.safeguard_params("none" if safeguard is None else safeguard, 1.0 if rho is None else rho, clip)
-    gains = None if ki is None and kd is None else pid_law.pid_gains(0.0 if ki is None else ki, 0.0 if kd is None else kd)
+    gains = None
+    if not (ki is None and kd is None):
+        gains = pid_law.pid_gains(0.0 if ki is None else ki, 0.0 if kd is None else kd)
     f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
     return GuidanceParams(
         mode=jnp.asarray(mode, jnp.int32), kp=f32(kp), p_z=f32(p_z), p_a=f32(p_a), beta=f32(beta),
@@ -139,8 +141,8 @@ class StepDiagnostics(NamedTuple):
     lam: jax.Array  # []: guidance weight
     endpoint_error_z: jax.Array  # []: RMS of Y - x1_hat over active state coordinates
     endpoint_error_a: jax.Array  # []: RMS of Y - x1_hat over active action coordinates
-    correction_z: jax.Array  # []: norm of lam * g over state coordinates
-    correction_a: jax.Array  # []: norm of lam * g over action coordinates
+    correction_z: jax.Array  # []: norm of lam * g over state coordinates (proposed: before any safeguard)
+    correction_a: jax.Array  # []: norm of lam * g over action coordinates (proposed: before any safeguard)
     active_z: jax.Array  # []: active state coordinates
     active_a: jax.Array  # []: active action coordinates
     version: jax.Array  # [] int32: feedback version read by the evaluation

@@ -9,7 +9,7 @@ import pytest
 from fbfm_jax import clock, feedback, guidance, masks, samplers, solvers, world
 from fbfm_jax import safeguard as sg
 from fbfm_jax.masks import JointChunk
-from tests.helpers import count_traces, joint_field, tree_equal
+from tests.helpers import count_traces, joint_field, mlp_field, tree_equal
 
 N, DZ, H, DA, K = 3, 2, 4, 2, 10
 NZ, NA = N * DZ, H * DA
@@ -123,8 +123,8 @@ def _problem():
     k1, k2, k3, k4 = jax.random.split(jax.random.PRNGKey(1), 4)
     x0 = JointChunk(jax.random.normal(k1, (4, 3)), jax.random.normal(k2, (16, 2)))
     committed, latents = jax.random.normal(k3, (16, 2)), jax.random.normal(k4, (16, 3))
-    cons = samplers.Constraints(committed, masks.action_weights(8, 8, 16), feedback.feedback_init(jnp.zeros(3), 4, 3, 16),
-                                clock.slot_offsets(4, 4))
+    cons = samplers.Constraints(committed, masks.action_weights(8, 8, 16),
+                                feedback.feedback_init(jnp.zeros(3), 4, 3, 16), clock.slot_offsets(4, 4))
     sched = samplers.make_schedule(solvers.flow_times(K), clock.lockstep_clock(K, 8))
 
     def run(params, cons=cons):
@@ -210,3 +210,31 @@ def test_bad_safeguard_values_raise(kwargs, match):
         samplers.guidance_params(**kwargs)
     with pytest.raises(ValueError, match=match):
         sg.safeguard_params(**kwargs)
+
+
+def test_every_sampler_takes_the_safeguards():
+    """Stage-wise and state-only samplers: the clip bounds every generated token at a gain that diverges
+    unguarded, the trust region keeps them at the native scale (joint: the test above)."""
+    fz = mlp_field(jax.random.PRNGKey(7), 4 * 3)
+    fa = mlp_field(jax.random.PRNGKey(8), 16 * 2, cond_dim=4 * 3)
+    state_field = lambda z, tau: fz(z.ravel(), tau).reshape(z.shape)  # noqa: E731
+    action_field = lambda a, tau, ctx: fa(a.ravel(), tau, ctx.ravel()).reshape(a.shape)  # noqa: E731
+    k1, k2, k3, k4 = jax.random.split(jax.random.PRNGKey(3), 4)
+    z0, a0 = jax.random.normal(k1, (4, 3)), jax.random.normal(k2, (16, 2))
+    fb = feedback.feedback_init(jnp.zeros(3), 4, 3, 16)
+    for i, z in enumerate(5.0 * jax.random.normal(k4, (2, 3))):
+        fb = feedback.install(fb, i, z)
+    cons = samplers.Constraints(3.0 * jax.random.normal(k3, (16, 2)), masks.action_weights(8, 8, 16), fb,
+                                clock.slot_offsets(4, 4))
+    sched = samplers.make_schedule(solvers.flow_times(K))
+    runs = {
+        "stagewise": jax.jit(lambda p: samplers.sample_stagewise(state_field, action_field, z0, a0, cons, p,
+                                                                 sched, sched).x),
+        "states": jax.jit(lambda p: samplers.sample_states(state_field, z0, fb, clock.slot_offsets(4, 4), p,
+                                                           sched).x),
+    }
+    token = lambda x: max(float(jnp.linalg.norm(t, axis=-1).max()) for t in jax.tree.leaves(x))  # noqa: E731
+    for name, run in runs.items():
+        assert token(run(samplers.guidance_params(kp=1e3, p_a=1e3))) > 100.0, name
+        assert token(run(samplers.guidance_params(kp=1e3, p_a=1e3, safeguard="clip", clip=4.0))) <= 4.0 * (1 + 1e-6)
+        assert token(run(samplers.guidance_params(kp=1e3, p_a=1e3, safeguard="trust_region", rho=1.0))) < 10.0
