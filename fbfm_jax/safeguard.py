@@ -145,7 +145,6 @@ def trust_region(correction: PyTree, v: PyTree, rho) -> tuple[PyTree, jax.Array]
     Returns:
       (scaled correction, [] bool: some block was scaled).
     """
-
     scaled, flags = _per_leaf(lambda c, vb: _trust_block(c, vb, rho), correction, v)
     return scaled, _any(flags)
 
