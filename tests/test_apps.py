@@ -266,3 +266,28 @@ def test_clipped_fraction_counts_coordinates_outside_the_action_range_within_the
     # 3 executed steps x 2 coordinates; outside [-1, 1]: 1.5, -2.0, -1.0001 (1.0 exactly is in range).
     assert float(wiring.clipped_fraction(jnp.asarray(actions), 3)) == pytest.approx(3 / 6)
     assert float(wiring.clipped_fraction(jnp.zeros((5, 2)), 5)) == 0.0
+
+
+def test_pid_and_safeguard_flags_sweep_in_one_compile_and_match_eval(ckpts, tmp_path):
+    """`--param ki` sweeps the integral gain in one compile (a traced field); the row at ki = 0.5 is `fbfm eval
+    --ki 0.5`; a trust-region eval records its safeguard in the config and only then keys its store by it."""
+    from fbfm_jax.apps import store
+
+    cfg = sweep.SweepConfig(task="push", arch="joint", param="ki", values=("0", "0.5"), episodes=3, num_steps=4,
+                            checkpoints=str(ckpts), out=str(tmp_path), progress=False)
+    record = sweep.run(cfg)
+    assert record["compiles"] == 1 and [r["label"] for r in record["rows"]] == ["0", "0.5"]
+    single = ev.run(_cfg(ckpts, tmp_path / "ki", methods=("fbfm",), ki=0.5, num_steps=4))
+    (row,) = single["rows"]
+    for field in ("successes", "max_action_norm", "correction_z", "correction_a", "state_error"):
+        np.testing.assert_allclose(record["rows"][1][field], row[field], rtol=1e-4, atol=1e-6)
+    guarded = _cfg(ckpts, tmp_path / "tr", methods=("fbfm",), safeguard="trust_region", rho=0.5)
+    key = store.resume_key(guarded)
+    assert key["safeguard"] == "trust_region" and key["rho"] == 0.5
+    assert "safeguard" not in store.resume_key(_cfg(ckpts, tmp_path / "plain"))  # older stores resume
+    with pytest.raises(ValueError, match="--clip: a finite number > 0 with --safeguard clip; got 0.0"):
+        _cfg(ckpts, tmp_path / "c", safeguard="clip")
+    with pytest.raises(ValueError, match="--param: rho only with a --safeguard that includes trust_region"):
+        sweep.SweepConfig(task="push", arch="joint", param="rho", values=("1",), checkpoints=str(ckpts))
+    with pytest.raises(ValueError, match="--values: finite numbers >= 0 for ki; got -1"):
+        sweep.SweepConfig(task="push", arch="joint", param="ki", values=("-1",), checkpoints=str(ckpts))

@@ -48,6 +48,19 @@ class RunFlags:
     """action balance P_A of the preconditioner: a finite number > 0"""
     beta: float = 10.0
     """cap of the guidance weight lambda(tau) (App. B): a finite number > 0"""
+    safeguard: Literal["none", "trust_region", "clip", "trust_region+clip"] = "none"
+    """guard of the guided field at large gains (fbfm_jax.safeguard): none; trust_region (the correction's
+    norm at most --rho times the native velocity's, per sample and modality block); clip (the guided
+    endpoint's token norms at most --clip); or both"""
+    rho: float = 1.0
+    """trust-region radius, relative to the native velocity's norm: a finite number > 0"""
+    clip: float = 0.0
+    """endpoint token-norm bound of the clip safeguard, in model units: a finite number > 0 with
+    --safeguard clip (0: none)"""
+    ki: float = 0.0
+    """integral gain of the PID feedback across solver steps (fbfm_jax.pid): a finite number >= 0"""
+    kd: float = 0.0
+    """derivative gain of the PID feedback across solver steps (fbfm_jax.pid): a finite number >= 0"""
     num_steps: int = 10
     """solver steps (stage-wise: of the state flow): an integer in [1, 1000]"""
     action_steps: int = 10
@@ -84,7 +97,8 @@ class RunFlags:
         flags.numbers(self, {
             "delay": (0, None, {"integer": True}), "execution": (0, None, {"integer": True}),
             "kp": (0, None, {"lo_open": True}), "p_a": (0, None, {"lo_open": True}),
-            "beta": (0, None, {"lo_open": True}),
+            "beta": (0, None, {"lo_open": True}), "rho": (0, None, {"lo_open": True}),
+            "clip": (0, None, {}), "ki": (0, None, {}), "kd": (0, None, {}),
             "num_steps": (1, 1000, {"integer": True}), "action_steps": (1, 1000, {"integer": True}),
             "encoder_stride": (0, None, {"integer": True}),
             "native_every": (1, 1000, {"integer": True}),
@@ -94,6 +108,9 @@ class RunFlags:
         flags.choice("clock", self.clock, ("lockstep", "uniform", "block"))
         flags.choice("clock_stages", self.clock_stages, ("both", "state"))
         flags.choice("dtype", self.dtype, ("float32", "bfloat16"))
+        flags.choice("safeguard", self.safeguard, ("none", "trust_region", "clip", "trust_region+clip"))
+        if "clip" in self.safeguard and not self.clip > 0 and getattr(self, "param", None) != "clip":
+            raise flags.FlagError("clip", f"a finite number > 0 with --safeguard {self.safeguard}", self.clip)
         M.parse_p_z(self.p_z)
         env_overrides(self.disturb)
         flags.plain_name("name", self.name)
@@ -101,6 +118,17 @@ class RunFlags:
     @property
     def s(self) -> int:
         return self.execution or max(self.delay, 1)
+
+    def guard(self, pid: bool = False, safeguard: bool = False) -> dict:
+        """The safeguard and PID arguments of `methods.method_params`: compiled out at their defaults (the
+        program, hence every stored result, is then the one before them), carried when set or when `pid` /
+        `safeguard` asks (the rows of one sweep over ki, kd, rho or clip must all carry them)."""
+        kw = {}
+        if safeguard or self.safeguard != "none":
+            kw.update(safeguard=self.safeguard, rho=self.rho, clip=self.clip or None)
+        if pid or self.ki or self.kd:
+            kw.update(ki=self.ki, kd=self.kd)
+        return kw
 
 
 @dataclasses.dataclass(frozen=True)

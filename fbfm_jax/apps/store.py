@@ -59,9 +59,10 @@ def resume_key(cfg) -> dict:
     location (the store's own place), with the checkpoints named by content (so a clone elsewhere
     resumes, and a retrained model never does)."""
     key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("progress", "out")}
-    for flag, before in (("clock_stages", "both"), ("encoder_stride", 0)):  # flags added later: at their
-        if key[flag] == before:  # defaults the program is the one before them, so older stores resume
-            del key[flag]
+    for flag, before in (("clock_stages", "both"), ("encoder_stride", 0), ("safeguard", "none"), ("rho", 1.0),
+                         ("clip", 0.0), ("ki", 0.0), ("kd", 0.0)):  # flags added later: at their
+        if key.get(flag, before) == before:  # defaults the program is the one before them, so older stores resume
+            key.pop(flag, None)
     from models.layers import attention_layout
 
     # Keyed by the attention layout the models trace on this backend: "tokens" has no key (stores made before

@@ -25,9 +25,10 @@ from fbfm_jax.apps import eval as ev
 from fbfm_jax.apps import flags, provenance, reporting, sharding
 from fbfm_jax.apps import methods as M
 
-PARAMS = ("kp", "p_z", "beta", "delay", "encoder_stride")
+PARAMS = ("kp", "p_z", "beta", "delay", "encoder_stride", "rho", "clip", "ki", "kd")
 INT_AXES = ("delay", "encoder_stride")
-LOG_AXES = ("kp", "p_z", "beta")
+LOG_AXES = ("kp", "p_z", "beta", "rho", "clip")
+NONNEG_AXES = ("ki", "kd")  # PID gains: 0 is the proportional law
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,11 +41,11 @@ class SweepConfig(ev.RunFlags):
     """model architecture"""
     method: ev.config.Method = "fbfm"
     """the method whose parameter is swept (see fbfm eval --help)"""
-    param: Literal["kp", "p_z", "beta", "delay", "encoder_stride"] = "kp"
+    param: Literal["kp", "p_z", "beta", "delay", "encoder_stride", "rho", "clip", "ki", "kd"] = "kp"
     """the swept parameter"""
     values: tuple[str, ...] = ("0.01", "0.1", "1", "10")
-    """grid values, one or more: finite numbers > 0 for kp, p_z and beta (p_z also takes 1 / rms / l1),
-    integers >= 0 for delay and encoder_stride"""
+    """grid values, one or more: finite numbers > 0 for kp, p_z, beta, rho and clip (p_z also takes 1 / rms /
+    l1), numbers >= 0 for ki and kd, integers >= 0 for delay and encoder_stride"""
     bisect: int = 0
     """0: the grid of --values; N in [1, 50]: the paper's log bisection of a log axis over [lo, hi] in N rounds"""
     lo: float = 1e-3
@@ -63,6 +64,10 @@ class SweepConfig(ev.RunFlags):
         flags.choice("arch", self.arch, ev.config.Arch.__args__)
         M.check_methods((self.method,), "method")
         flags.choice("param", self.param, PARAMS)
+        needs = {"rho": "trust_region", "clip": "clip"}.get(self.param)
+        if needs and needs not in self.safeguard:
+            raise flags.FlagError("param", f"{self.param} only with a --safeguard that includes {needs}; "
+                                  f"--safeguard is {self.safeguard}", self.param)
         if self.clock_stages != "both" and self.arch != "stagewise":
             raise flags.FlagError("clock_stages", f"'both' unless --arch is stagewise (a stage-wise cell's option); "
                                   f"--arch is {self.arch}", self.clock_stages)
@@ -88,13 +93,16 @@ def parse_values(param: str, values) -> list[tuple[str, float | str]]:
             continue
         if param in INT_AXES:
             allowed = f"integers >= 0 for {param}"
+        elif param in NONNEG_AXES:
+            allowed = f"finite numbers >= 0 for {param}"
         else:
             allowed = f"finite numbers > 0 for {param} (a log axis)" + (", or 1 / rms / l1" if param == "p_z" else "")
         try:
             x = float(v)
         except ValueError:
             raise flags.FlagError("values", allowed, v) from None
-        if not math.isfinite(x) or (param in LOG_AXES and not x > 0) or (param in INT_AXES and (x != int(x) or x < 0)):
+        if not math.isfinite(x) or (param in LOG_AXES and not x > 0) or (param in NONNEG_AXES and x < 0) or (
+                param in INT_AXES and (x != int(x) or x < 0)):
             raise flags.FlagError("values", allowed, v)
         out.append((v, x))
     return out
@@ -119,9 +127,12 @@ def _row_params(cfg: SweepConfig, cell, value) -> tuple:
     p_z = M.resolve_p_z(str(p_z) if not isinstance(p_z, float) else repr(p_z), delay, ck.horizon,
                         ck.state_stride, ck.d_z, ck.d_a)
     kw = dict(delay=delay, execution=_execution(cfg, delay), kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta,
-              encoder_stride=int(value) if cfg.param == "encoder_stride" else cfg.encoder_stride)
-    if cfg.param in ("kp", "beta"):
+              encoder_stride=int(value) if cfg.param == "encoder_stride" else cfg.encoder_stride,
+              **cfg.guard(pid=cfg.param in ("ki", "kd"), safeguard=cfg.param in ("rho", "clip")))
+    if cfg.param in ("kp", "beta", "rho", "ki", "kd"):
         kw[cfg.param] = float(value)
+    if cfg.param == "clip":
+        kw["clip"] = float(value)
     return M.method_params(cfg.method, ck.horizon, **kw), kw
 
 
