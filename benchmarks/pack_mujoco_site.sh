@@ -4,8 +4,8 @@
 #   bash benchmarks/pack_mujoco_site.sh WHEELDIR OUT.tar.xz      (WHEELDIR: mujoco, mujoco_mjx, trimesh wheels)
 #   there: mkdir -p /tmp/site && tar xJf OUT.tar.xz -C /tmp/site && export PYTHONPATH=/tmp/site:$PWD
 # Unpacks the wheels and leaves out what MJX on the GPU never imports here (mujoco.experimental, the C
-# headers, the Filament renderer and the viewer, MJX's test data and tests): about 5 MB compressed. First packed
-# 2026-12-17; importing it on a GPU machine has not been tried yet (no machine could be had after packing).
+# headers, the Filament renderer and the viewer, MJX's test data and tests): about 5 MB compressed. MJX on an
+# H200 imports it (benchmarks.retrain ran from it).
 set -eu
 wheels=$1; out=$2
 tmp=$(mktemp -d); trap 'rm -rf "$tmp"' EXIT

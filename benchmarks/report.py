@@ -277,8 +277,10 @@ def _fused_section(gpu: pathlib.Path, cpu: pathlib.Path, breakdowns: list) -> li
                 f"(`python -m benchmarks.fused_blocks`). {_prov(r)}", ""]
         out += _block_table(r["rows"]) + [""]
     for g in guided:
-        which = ("with XLA's blocks (`--kernels xla`), the baseline for the fused ones" if g["kernels"] == "xla"
-                 else f"with the fused blocks (`--kernels {g['kernels']}`)")
+        # Records from before the fused path was removed name their blocks by `kernels`; later ones by `attention`.
+        kernels = g.get("kernels", "xla")
+        which = ("with XLA's blocks (`--kernels xla`), the baseline for the fused ones" if kernels == "xla"
+                 else f"with the fused blocks (`--kernels {kernels}`)")
         out += [f"The guidance benchmark {which}. " + _prov(g), ""]
         if g["overhead"]:
             out += overhead_table(g) + [""]

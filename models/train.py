@@ -121,7 +121,7 @@ def _fit_budget(cfg: TrainConfig, step: int, timed_steps: int, timed_s: float, e
 
     Re-fitted after every call from the mean rate since the first (compiled) call, and free to grow back: a
     slow early call (the first validation batch compiles its loss) must not shorten the whole run, as it did
-    when the fit could only shrink (GPU runs of 2026-12-15 stopped after ~250 s of a 470 s budget). The
+    when the fit could only shrink (a run then stopped after about half of its budget). The
     cosine schedule takes the total as a traced value, so a new length costs no recompilation.
     """
     if timed_steps <= 0 or timed_s <= 0:
