@@ -213,6 +213,18 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "between (App. C); to be read against the same episodes in `grid_cpu` with `fbfm compare`."),
     ("attention_layouts", "Attention layouts decide the same episodes",
      "The same evaluation with attention tokens-first and heads-first; pair them with `fbfm compare`."),
+    ("coupling", "Coupling: do the fresh actions read their chunk's states?",
+     "`fbfm coupling`: the endpoint-Jacobian blocks of the fresh actions (those that execute after the delay) "
+     "with respect to the observed state slots and the committed prefix, and each method's distance from the "
+     "delay-free replan over launch states of disturbed rollouts. A model whose fresh actions ignore their "
+     "chunk's states gives FBFM nothing to act through (eq. fbfm-guided-field)."),
+    ("models_listen", "Self-consistent chunks: the shipped joint models fine-tuned",
+     "The shipped joint checkpoints, warm-started and trained further on self-consistent chunks (`fbfm data`'s "
+     "default recipe: forks of the simulator at visited states, stale-prefix forks), against the shipped ones on "
+     "the same paired episodes; the checkpoints are in `results/models_listen/checkpoints/`."),
+    ("retrain_scratch", "Self-consistent chunks from scratch at a tenth of the samples",
+     "Models trained from scratch on self-consistent chunks (slot tokens) with a tenth of the shipped models' "
+     "training samples: what such a budget buys in the closed loop."),
 ]
 
 

@@ -108,6 +108,8 @@ def campaigns(root: pathlib.Path) -> list[str]:
 
 
 def kind(record: dict) -> str:
+    if record.get("cells") and "oracle_distance" in record["cells"][0]:
+        return "coupling"
     if "methods" in record and "rows" in record:
         return "eval"
     if "order" in record and "rows" in record:
@@ -245,9 +247,28 @@ def mechanism_table(camp: Campaign, run: str) -> list[str]:
     return out + [f"Record {link(camp.rel(run))}; plot {link(camp.rel(run, '.png'))}; {provenance(record)}.", ""]
 
 
+def coupling_table(camp: Campaign, run: str) -> list[str]:
+    """`fbfm coupling`: the oracle distance per method, its floor, and the Jacobian blocks at tau = 0.5."""
+    record = camp.runs[run]
+    out = ["| cell | launches | NONE | RTC | FBFM | FBFM / RTC | seed spread | J fresh<-slots | J fresh<-prefix | "
+           "FBFM max abs a |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for c in record["cells"]:
+        o = c["oracle_distance"]
+        out.append(f"| {c['task']}/{c['arch']} | {c['launches']} | {num(o['none'])} | {num(o['rtc'])} | "
+                   f"{num(o['fbfm'])} | {num(c['fbfm_over_rtc'])} | {num(c['oracle_seed_spread'])} | "
+                   f"{num(c['fresh_from_observed_slots_at_tau_0.5'])} | {num(c['fresh_from_prefix_at_tau_0.5'])} | "
+                   f"{num(c['fbfm_max_abs_action'])} |")
+    cfg = record["config"]
+    return out + ["", f"Oracle distance: RMS of each method's fresh actions from the delay-free replan, action units, "
+                  f"delay {cfg['delay']}, kp {cfg['kp']}; J: endpoint-Jacobian spectral norms at tau = 0.5 "
+                  f"(model units). Record {link(camp.rel(run))}; plot {link(camp.rel(run, '.png'))}; "
+                  f"{provenance(record)}.", ""]
+
+
 def run_section(camp: Campaign, run: str) -> list[str]:
     record = camp.runs[run]
-    render = {"eval": eval_table, "sweep": sweep_table, "predict": predict_table, "mechanism": mechanism_table}
+    render = {"eval": eval_table, "sweep": sweep_table, "predict": predict_table, "mechanism": mechanism_table,
+              "coupling": coupling_table}
     k = kind(record)
     if k in render:
         return [f"### {camp.name}/{run}", ""] + render[k](camp, run)

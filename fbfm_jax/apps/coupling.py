@@ -75,7 +75,7 @@ class CouplingConfig:
     seed: int = 0
     """seed of the rollouts and the chunk noise: an integer in [0, 2^31 - 8]"""
     name: str = "coupling"
-    """run name: results go to OUT/NAME/coupling.json and .png; a plain name (letters, digits, '-', '_', '.')"""
+    """run name: results go to OUT/NAME.json and .png; a plain name (letters, digits, '-', '_', '.')"""
     out: str = "results"
     """directory of the results"""
     checkpoints: str = str(wiring.DEFAULT_CHECKPOINTS)
@@ -295,8 +295,8 @@ def command(cfg: CouplingConfig) -> str:
 
 
 def run(cfg: CouplingConfig) -> dict:
-    """Every cell of the config; writes OUT/NAME/coupling.json and the Jacobian plot beside it."""
-    out = pathlib.Path(cfg.out) / cfg.name
+    """Every cell of the config; writes OUT/NAME.json and the Jacobian plot OUT/NAME.png."""
+    out = pathlib.Path(cfg.out)
     cells = []
     for task in cfg.tasks:
         for arch in cfg.archs:
@@ -304,8 +304,8 @@ def run(cfg: CouplingConfig) -> dict:
             cells.append(analyse_cell(cfg, task, arch))
     record = {"config": dataclasses.asdict(cfg), "provenance": provenance.record(command(cfg)), "cells": cells}
     out.mkdir(parents=True, exist_ok=True)
-    reporting.write_json(out / "coupling.json", record)
-    plot(out / "coupling.png", record)
+    reporting.write_json(out / f"{cfg.name}.json", record)
+    plot(out / f"{cfg.name}.png", record)
     return record
 
 
@@ -340,5 +340,5 @@ def main(cfg: CouplingConfig) -> int:
               f"{c['fresh_from_prefix_at_tau_0.5']:8.3f}")
     print("oracle distance: RMS of each method's fresh actions from the delay-free replan (action units); "
           "spread: the replan's own seed-to-seed RMS; J: endpoint-Jacobian spectral norms at tau = 0.5")
-    print(f"wrote {pathlib.Path(cfg.out) / cfg.name / 'coupling.json'} and coupling.png")
+    print(f"wrote {pathlib.Path(cfg.out) / cfg.name}.json and .png")
     return 0
