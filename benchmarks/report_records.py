@@ -108,7 +108,8 @@ def campaigns(root: pathlib.Path) -> list[str]:
 
 
 def kind(record: dict) -> str:
-    if record.get("cells") and "oracle_distance" in record["cells"][0]:
+    cells = record.get("cells")
+    if isinstance(cells, list) and cells and "oracle_distance" in cells[0]:
         return "coupling"
     if "methods" in record and "rows" in record:
         return "eval"
