@@ -15,7 +15,7 @@ Two recipes cut the training chunks (``DataConfig.recipe``):
   inside the fork fires there, at the task's rate), so the expert's reaction
   to a kick and the states that reveal it sit in the same chunk: the coupling
   that FBFM's state feedback needs the model to have learned (eq.
-  joint-generation-model). A fraction ``stale_fraction`` of the forks begins
+  direct-state-to-action-correction). A fraction ``stale_fraction`` of the forks begins
   with a committed prefix of d ~ U{1..stale_max} actions taken from the
   previous fork's plan at the same env steps (what RTC commits, App. C) plus
   Gaussian noise, then the expert's correction: the model sees what a stale

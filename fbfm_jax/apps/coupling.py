@@ -6,8 +6,9 @@ actions only as far as d A_hat^1[fresh] / d Z[observed] lets it. A model whose
 fresh actions ignore their chunk's states cannot be helped by state feedback,
 whatever the gain. Two cheap screens, run before any closed-loop success:
 
-* (a) Endpoint-Jacobian block norms. Along the native flow of a launch, at
-  flow times tau, the spectral norm of the blocks of d X_hat^1 / d X^tau:
+* (a) Endpoint-Jacobian block norms. On the straight path from a launch's
+  noise to its native (NONE) chunk (eq. linear-flow-path), at flow times tau,
+  the spectral norm of the blocks of d X_hat^1 / d X^tau:
   fresh actions (indices d .. d + s - 1) <- observed state slots (those
   realized within the delay, (i + 1) stride <= d), fresh <- committed prefix
   (indices 0 .. d - 1), and prefix <- prefix for scale. For a stage-wise model
@@ -162,7 +163,7 @@ class _Model:
 
                 def endpoint(z, a):
                     v = self.pol.field(JointChunk(z, a), tau, cond)
-                    return a + (1 - tau) * v.a  # the action part of X_hat^1 (eq. fbfm-endpoint)
+                    return a + (1 - tau) * v.a  # the action part of X_hat^1 (eq. clean-endpoint-estimate)
 
                 j_z, j_a = jax.jacrev(endpoint, argnums=(0, 1))(x.z, x.a)
             else:
