@@ -31,6 +31,12 @@ def _env():
     return dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
 
 
+def _as_from_a_terminal():
+    # A user's Ctrl-C reaches a process whose SIGINT is at its default; pytest-xdist's workers ignore SIGINT,
+    # and an ignored SIGINT is inherited (Python then installs no KeyboardInterrupt handler at all).
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupt(proc, when, timeout=600):
     """Waits until `when()` holds, sends SIGINT; returns (seconds to exit, exit code, stderr)."""
     t0 = time.time()
@@ -50,22 +56,23 @@ def test_ctrl_c_saves_finished_chunks_and_the_same_command_resumes(tmp_path):
     save_random_checkpoint(ckpts, "push", "joint")
     out = tmp_path / "out"
     store = out / "cc"
-    argv = _command(ckpts, out)
-    proc = subprocess.Popen(argv, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    argv = _command(ckpts, out, episodes=30)  # 60 runs of one chunk each: the interrupt lands mid-run
+    proc = subprocess.Popen(argv, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_as_from_a_terminal)
     took, rc, err = _interrupt(proc, lambda: len(list(store.glob("*.npz"))) >= 2)
     assert rc == 130 and took < 3.0, (rc, took, err)
     assert "Traceback" not in err
     (line,) = [ln for ln in err.splitlines() if ln.startswith("interrupted")]
     saved, total, where = LINE.fullmatch(line).groups()
-    assert int(total) == 24 and where == str(store)
+    assert int(total) == 60 and where == str(store)
     chunks = list(store.glob("*.npz"))
     assert 2 * 2 <= int(saved) <= 2 * len(chunks)  # two methods per chunk; none half-written
     done = subprocess.run(argv, env=_env(), capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr
-    assert f"resuming: {2 * len(chunks)} of 24 episode runs read back" in done.stderr
+    assert f"resuming: {2 * len(chunks)} of 60 episode runs read back" in done.stderr
     record = json.loads((out / "cc.json").read_text())
     assert sum(c["reused_episodes"] for c in record["cells"].values()) == 2 * len(chunks)
-    assert [r["episodes"] for r in record["rows"]] == [12, 12]
+    assert [r["episodes"] for r in record["rows"]] == [30, 30]
     assert record["runs"][-1]["reused_episode_runs"] == 2 * len(chunks)
 
 
@@ -77,7 +84,7 @@ def test_ctrl_c_during_a_compile_is_honoured_within_two_seconds(tmp_path):
     # A program no other test compiles (3 solver steps), with the cache off: the compile is really running.
     env = _env() | {"FBFM_JAX_CACHE": "off", "JAX_COMPILATION_CACHE_DIR": ""}
     proc = subprocess.Popen(_command(ckpts, out, num_steps=3), env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_as_from_a_terminal)
     seen = []
 
     def compiling():
