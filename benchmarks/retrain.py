@@ -19,12 +19,12 @@ import argparse
 import json
 import os
 import pathlib
-import shutil
 import subprocess
 import sys
 import time
 
 from benchmarks.common import ROOT
+from fbfm_jax.io import atomic_write_bytes, atomic_write_text
 
 TRAIN_FLAGS = ("steps", "batch_size", "lr", "warmup", "width", "depth", "token_layout", "time_budget_s", "seed")
 
@@ -128,13 +128,9 @@ def install(out: pathlib.Path, tasks, archs) -> None:
         for arch in archs:
             run = out / f"{task}_{arch}"
             name = f"{task}_{arch}.ckpt"
-            shutil.copyfile(run / "model.ckpt", ROOT / "checkpoints" / (name + ".tmp"))
-            os.replace(ROOT / "checkpoints" / (name + ".tmp"), ROOT / "checkpoints" / name)
-            train = json.loads((run / "train.json").read_text())
-            manifest["checkpoints"][name] = train
-    tmp = manifest_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(manifest, indent=1))
-    os.replace(tmp, manifest_path)
+            atomic_write_bytes(ROOT / "checkpoints" / name, (run / "model.ckpt").read_bytes())
+            manifest["checkpoints"][name] = json.loads((run / "train.json").read_text())
+    atomic_write_text(manifest_path, json.dumps(manifest, indent=1))
 
 
 if __name__ == "__main__":
