@@ -23,7 +23,7 @@ import numpy as np
 import optax
 from flax import nnx, serialization
 
-from fbfm_jax.io import atomic_write_bytes
+from fbfm_jax.io import atomic_write_bytes, atomic_write_text
 from models import checkpoint, condition_map, dataset, objective, wam
 from models.config import ARCHS, GPU_SCALE, TOKEN_LAYOUTS, WAMConfig
 from models.normalize import fit
@@ -313,7 +313,7 @@ def train(cfg: TrainConfig, load_source=latent_source) -> dict:
         "device": jax.devices()[0].device_kind, "jax": jax.__version__,
     }
     checkpoint.save(out / "model.ckpt", mcfg, state[1], norm, record)
-    (out / "train.json").write_text(json.dumps(record, indent=2, default=str))
+    atomic_write_text(out / "train.json", json.dumps(record, indent=2, default=str))
     return record
 
 
