@@ -29,22 +29,28 @@ from fbfm_jax.io import atomic_write_bytes, atomic_write_text
 TRAIN_FLAGS = ("steps", "batch_size", "lr", "warmup", "width", "depth", "token_layout", "time_budget_s", "seed")
 
 
-def make_data(task: str, out: pathlib.Path, episodes: int, seed: int, recipe: str, shard_size: int) -> dict:
+def make_data(task: str, out: pathlib.Path, episodes: int, seed: int, recipe: str, shard_size: int,
+              fork_kick_prob: float = 0.0) -> dict:
     """The task's demonstrations (resumed if present) and their latent file; returns a record."""
     from fbfm_jax.apps import demos
     from sim import data as sim_data
 
-    root = out / "data" / f"{task}_{recipe}"
+    name = f"{task}_{recipe}" + (f"_kick{fork_kick_prob:g}" if fork_kick_prob else "")
+    root = out / "data" / name
     t0 = time.time()
     summary = sim_data.generate(sim_data.DataConfig(task=task, episodes=episodes, out=str(root), seed=seed,
-                                                    recipe=recipe, shard_size=shard_size), progress=False)
-    latents = out / f"{task}_{recipe}.latents.npz"
+                                                    recipe=recipe, shard_size=shard_size,
+                                                    fork_kick_prob=fork_kick_prob), progress=False)
+    latents = out / f"{name}.latents.npz"
+    kick_flag = f" --fork-kick-prob {fork_kick_prob:g}" if fork_kick_prob else ""
     if not latents.is_file():
         demos.export_latents(task, str(root), str(latents))
     return {"task": task, "recipe": recipe, "episodes": episodes, "seed": seed, "data": str(root),
             "latents": str(latents), "latents_bytes": latents.stat().st_size, "data_s": time.time() - t0,
             "expert_success": summary["success_rate"],
-            "command": f"fbfm data --task {task} --episodes {episodes} --seed {seed} --recipe {recipe} --out {root}"}
+            "fork_kick_prob": fork_kick_prob,
+            "command": f"fbfm data --task {task} --episodes {episodes} --seed {seed} --recipe {recipe} "
+                       f"--shard-size {shard_size}" + kick_flag + f" --out {root}"}
 
 
 def train_command(task: str, arch: str, latents: str, run: pathlib.Path, args) -> list[str]:
@@ -67,6 +73,8 @@ def main(argv=None) -> None:
     p.add_argument("--episodes", type=int, default=2000)
     p.add_argument("--recipe", default="chunks", choices=["chunks", "trajectory"])
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fork-kick-prob", type=float, default=0.0,
+                   help="forks given a kick of their own in their first steps (sim.data.DataConfig)")
     p.add_argument("--shard-size", type=int, default=256, help="episodes simulated per compiled call")
     p.add_argument("--steps", type=int, default=10000)
     p.add_argument("--batch-size", type=int, default=256)
@@ -88,7 +96,8 @@ def main(argv=None) -> None:
     command = "python -m benchmarks.retrain " + " ".join(argv if argv is not None else sys.argv[1:])
     record = {"provenance": provenance.record(command), "data": [], "runs": []}
     for task in args.tasks:
-        record["data"].append(make_data(task, out, args.episodes, args.seed, args.recipe, args.shard_size))
+        record["data"].append(make_data(task, out, args.episodes, args.seed, args.recipe, args.shard_size,
+                                        args.fork_kick_prob))
         print(json.dumps(record["data"][-1]), flush=True)
     env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
     procs = []

@@ -20,6 +20,13 @@ Two recipes cut the training chunks (``DataConfig.recipe``):
   previous fork's plan at the same env steps (what RTC commits, App. C) plus
   Gaussian noise, then the expert's correction: the model sees what a stale
   prefix implies. Noise injection stays in the history (the main trajectory).
+  A fraction ``fork_kick_prob`` of the forks (default 0) gets a kick of its
+  own at fork step k ~ U{0..fork_kick_within-1}, of the task's magnitude in a
+  uniform direction, in place of the episode's schedule: at the task's rate a
+  kick lands in the first d steps of a chunk (the states FBFM observes while
+  the next chunk is generated) in a few percent of windows, too few for the
+  fresh actions to learn to read those states; the evaluation's disturbances
+  stay the task's.
 * ``"trajectory"``: windows of the noisy main trajectory, labelled with the
   clean expert actions at its states (the states of a window are then not the
   consequences of its labels); kept for the A/B.
@@ -86,6 +93,8 @@ class DataConfig:
     stale_fraction: float = 0.3  # forks that begin with a stale committed prefix
     stale_max: int = 8  # longest stale prefix d (at most fork_horizon - fork_every)
     stale_noise: float = 0.1  # std of the Gaussian perturbation added to the stale prefix
+    fork_kick_prob: float = 0.0  # forks given a kick of their own (replacing the episode's schedule)
+    fork_kick_within: int = 8  # the fork's kick fires at fork step k ~ U{0..fork_kick_within - 1}
 
     def __post_init__(self):
         if self.task not in registry.ALL:
@@ -106,6 +115,11 @@ class DataConfig:
                              f"[1, {self.fork_horizon - self.fork_every}] (the previous fork's plan covers "
                              f"that much of this one); got {self.stale_max}")
         validation.check_nonnegative("stale_noise", self.stale_noise)
+        validation.check_range("fork_kick_prob", self.fork_kick_prob, 0.0, 1.0)
+        validation.check_int("fork_kick_within", self.fork_kick_within, 1)
+        if self.fork_kick_within > self.fork_horizon:
+            raise ValueError(f"fork_kick_within must lie in [1, fork_horizon] = [1, {self.fork_horizon}]; "
+                             f"got {self.fork_kick_within}")
 
 
 def make_env(cfg: DataConfig) -> MjxTask:
@@ -163,9 +177,27 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
     [H, d_a] and stale prefix length [].
     """
     horizon, every = cfg.fork_horizon, cfg.fork_every
+    if cfg.fork_kick_prob > 0 and not hasattr(env.config, "disturb_magnitude"):
+        raise ValueError(f"fork_kick_prob > 0 needs a task with disturbances; {cfg.task} has none")
+
+    def own_kick(state, key):
+        """The fork's state with, at probability fork_kick_prob, a kick of its own in its first steps."""
+        if cfg.fork_kick_prob == 0:
+            return state
+        active_key, time_key, angle_key = jax.random.split(key, 3)
+        active = jax.random.bernoulli(active_key, cfg.fork_kick_prob)
+        time = state.info["step"] + jax.random.randint(time_key, (), 0, cfg.fork_kick_within)
+        angle = jax.random.uniform(angle_key, (), minval=-jnp.pi, maxval=jnp.pi)
+        velocity = env.config.disturb_magnitude * jnp.stack([jnp.cos(angle), jnp.sin(angle)])
+        info = dict(state.info)
+        info["disturb_time"] = jnp.where(active, time, info["disturb_time"]).astype(info["disturb_time"].dtype)
+        info["disturb_velocity"] = jnp.where(active, velocity, info["disturb_velocity"]).astype(
+            info["disturb_velocity"].dtype)
+        return state.replace(info=info)
 
     def run(state, plan, key):
         stale_key, length_key, noise_key = jax.random.split(key, 3)
+        state = own_kick(state, jax.random.fold_in(key, 7))
         # The first fork has no earlier plan to be stale against.
         stale = jax.random.bernoulli(stale_key, cfg.stale_fraction) & (state.info["step"] > 0)
         prefix_length = jnp.where(stale, jax.random.randint(length_key, (), 1, cfg.stale_max + 1), 0)

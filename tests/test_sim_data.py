@@ -170,3 +170,35 @@ def test_forked_chunks_are_one_trajectory_and_leave_the_main_one_unchanged(push_
         data.DataConfig(task="push", episodes=1, out=cfg.out, stale_max=21)
     with pytest.raises(ValueError, match="recipe must be one of"):
         data.DataConfig(task="push", episodes=1, out=cfg.out, recipe="windows")
+
+
+@pytest.mark.slow
+def test_fork_kicks_fire_in_the_first_steps_of_a_fork_and_leave_the_rest_unchanged(tmp_path):
+    """fork_kick_prob: with the episode's own disturbances off, a fork with a kick of its own departs from the
+    kick-free fork (same key) first at observation k + 1 for its kick step k < fork_kick_within; forks without
+    one, the main trajectory and every fork's start are bitwise unchanged; about fork_kick_prob of the forks
+    are kicked."""
+    short = {"episode_length": 24, "disturb_window": (5, 20)}
+
+    def make(p, name):
+        cfg = data.DataConfig(task="push", episodes=8, out=str(tmp_path / name), shard_size=8, seed=1,
+                              task_overrides=short, disturb=False, fork_horizon=16, fork_kick_prob=p,
+                              fork_kick_within=5, stale_fraction=0.0)
+        data.generate(cfg, progress=False)
+        return data.load(cfg.out)
+
+    calm, half = make(0.0, "calm"), make(0.5, "half")
+    for key in data.ARRAY_KEYS:
+        np.testing.assert_array_equal(calm[key], half[key])
+    np.testing.assert_array_equal(calm["fork_obs"][:, :, 0], half["fork_obs"][:, :, 0])
+    # The first observation index where a fork departs from its calm twin (H + 1: never).
+    differs = np.any(calm["fork_obs"] != half["fork_obs"], axis=-1)
+    first = np.where(differs.any(-1), differs.argmax(-1), calm["fork_obs"].shape[2])
+    own = first <= calm["fork_obs"].shape[2] - 1
+    assert np.all((first[own] >= 1) & (first[own] <= 5)), first
+    assert len(set(np.unique(first[own]))) >= 3  # kick steps spread over 0..4
+    assert 0.25 < own.mean() < 0.75  # fork_kick_prob 0.5 of 48 forks
+    with pytest.raises(ValueError, match=r"fork_kick_within must lie in \[1, fork_horizon\] = \[1, 24\]"):
+        data.DataConfig(task="push", episodes=1, out=str(tmp_path), fork_kick_within=25)
+    with pytest.raises(ValueError, match="fork_kick_prob"):
+        data.DataConfig(task="push", episodes=1, out=str(tmp_path), fork_kick_prob=1.5)

@@ -35,7 +35,7 @@ class RunFlags:
 
     delay: int = 8
     """committed actions executed while the next chunk is generated: an integer in [0, H/2] (H: the
-    checkpoint's chunk length, 16 for the shipped ones)"""
+    checkpoint's chunk length, 24 for the shipped ones)"""
     execution: int = 0
     """execution horizon s: 0 (s = delay, as in the paper) or an integer in [max(delay, 1), H - delay]"""
     disturb: str = "default"
