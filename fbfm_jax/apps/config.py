@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Literal
+from typing import ClassVar, Literal
 
 from fbfm_jax.apps import flags, wiring
 from fbfm_jax.apps import methods as M
@@ -27,6 +27,7 @@ DEFAULT_TASKS: tuple[Task, ...] = ("push",)
 FULL_GRID = ("fbfm eval --tasks push ball_stop push_sequence --archs joint stagewise "
              "--methods sync none rtc rtc_exp bid fbfm --episodes 1000 --batch 500 --name full")
 MAX_EPISODES = 10**7  # far above any run; keeps a typo from allocating the keys of 10^12 episodes
+MAX_STEPS = 1000  # solver steps per chunk (the solver's scan length): far above any use
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,6 +93,9 @@ class RunFlags:
     progress: bool = True
     """print progress lines (compiling, episode runs done, rate and ETA) to stderr"""
 
+    # `fbfm sweep` also takes --action-steps 0: the action flow follows the swept num_steps.
+    MIN_ACTION_STEPS: ClassVar[int] = 1
+
     def __post_init__(self):
         flags.finite_floats(self)
         flags.numbers(self, {
@@ -99,7 +103,8 @@ class RunFlags:
             "kp": (0, None, {"lo_open": True}), "p_a": (0, None, {"lo_open": True}),
             "beta": (0, None, {"lo_open": True}), "rho": (0, None, {"lo_open": True}),
             "clip": (0, None, {}), "ki": (0, None, {}), "kd": (0, None, {}),
-            "num_steps": (1, 1000, {"integer": True}), "action_steps": (1, 1000, {"integer": True}),
+            "num_steps": (1, MAX_STEPS, {"integer": True}),
+            "action_steps": (self.MIN_ACTION_STEPS, MAX_STEPS, {"integer": True}),
             "encoder_stride": (0, None, {"integer": True}),
             "native_every": (1, 1000, {"integer": True}),
             "seed": (0, 2**31 - 1, {"integer": True}),
