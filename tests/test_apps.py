@@ -128,7 +128,15 @@ def test_eval_records_the_attention_layout(push_eval):
         (["sweep", "--param", "kp", "--values", "0.1", "-1"],
          "--values: finite numbers > 0 for kp (a log axis); got -1"),
         (["sweep", "--param", "gamma"],
-         "--param: one of kp, p_z, beta, delay, encoder_stride, rho, clip, ki, kd; got gamma"),
+         "--param: one of kp, p_z, beta, delay, encoder_stride, rho, clip, ki, kd, num_steps; got gamma"),
+        (["sweep", "--param", "num_steps", "--values", "2", "0"],
+         "--values: integers in [1, 1000] for num_steps (solver steps per chunk); got 0"),
+        (["sweep", "--param", "num_steps", "--values", "2.5"], "--values: integers in [1, 1000] for num_steps"),
+        (["sweep", "--param", "num_steps", "--values", "1001"], "--values: integers in [1, 1000] for num_steps"),
+        (["sweep", "--param", "num_steps", "--bisect", "3"],
+         "--bisect: 0 with --param num_steps (a static shape, each value its own compile: list the values in "
+         "--values); got 3"),
+        (["sweep", "--action-steps", "-1"], "--action-steps: an integer in [0, 1000]; got -1"),
         (["sweep", "--bisect", "3", "--lo", "1", "--hi", "0.1"], "--hi: a finite number > 1.0 (above --lo); got 0.1"),
         (["predict", "--coverage", "-2"], "--coverage: an integer >= 0; got -2"),
         (["eval", "--clock", "async"], "--clock: one of lockstep, uniform, block; got async"),
@@ -292,3 +300,83 @@ def test_pid_and_safeguard_flags_sweep_in_one_compile_and_match_eval(ckpts, tmp_
         sweep.SweepConfig(task="push", arch="joint", param="rho", values=("1",), checkpoints=str(ckpts))
     with pytest.raises(ValueError, match="--values: finite numbers >= 0 for ki; got -1"):
         sweep.SweepConfig(task="push", arch="joint", param="ki", values=("-1",), checkpoints=str(ckpts))
+
+
+def _stored(directory: pathlib.Path, pattern: str, prefix: str = "") -> dict:
+    """The per-episode arrays of the one stored `.npz` matching `pattern` under `directory`, `prefix` taken off."""
+    (path,) = directory.glob(pattern)
+    with np.load(path) as loaded:
+        return {k[len(prefix):]: loaded[k] for k in loaded.files}
+
+
+def test_num_steps_sweep_is_one_compile_per_k_and_each_row_is_the_eval_at_k(ckpts, tmp_path, monkeypatch):
+    """`--param num_steps` compiles one program per distinct K (a static shape; values of one K share it), and
+    the row at K is `fbfm eval --num-steps K` on the same episodes: the same program on the same keys, so every
+    per-episode metric is bitwise the same. A rerun reads every row back from the store."""
+    cfg = sweep.SweepConfig(task="push", arch="joint", param="num_steps", values=("4", "2"), episodes=3,
+                            checkpoints=str(ckpts), out=str(tmp_path), progress=False)
+    record = sweep.run(cfg)
+    assert record["compiles"] == 2
+    assert [(r["param"], r["label"], r["value"]) for r in record["rows"]] == [("num_steps", "4", 4),
+                                                                             ("num_steps", "2", 2)]
+    assert all(type(r["value"]) is int for r in record["rows"]) and "action_steps" not in record["rows"][0]
+    assert (tmp_path / "sweep.png").is_file() and (tmp_path / "sweep.csv").is_file()
+    # The second row, K = 2 (its batch follows the K = 4 one in the same run; one eval keeps the test fast).
+    single = ev.run(_cfg(ckpts, tmp_path / "eval2", methods=("fbfm",), num_steps=2))
+    ours, theirs = _stored(tmp_path / "sweep", "v_2.npz"), _stored(tmp_path / "eval2" / "eval", "*_fbfm_*.npz", "fbfm/")
+    assert ours.keys() == theirs.keys()
+    for field in ours:
+        np.testing.assert_array_equal(ours[field], theirs[field], err_msg=field)
+    assert record["rows"][1]["successes"] == single["rows"][0]["successes"]
+    # The two step counts are different solves (else the sweep would show nothing).
+    assert record["rows"][0]["correction_z"] != record["rows"][1]["correction_z"]
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a stored row was recomputed")
+
+    monkeypatch.setattr(ev.Runner, "__call__", refuse)
+    again = sweep.run(cfg)
+    assert again["rows"] == record["rows"] and again["compiles"] == 0
+
+
+def test_num_steps_sets_both_stagewise_flows_unless_action_steps_is_fixed(ckpts):
+    """The rule of `sweep.steps`: a swept K is the state flow's and, at --action-steps 0 (the sweep's default),
+    the action flow's too; a fixed --action-steps keeps the action flow's; the other params run fbfm eval's
+    steps (--action-steps 0 is its 10), and their stores are keyed as before 0 existed."""
+    from fbfm_jax.apps import store
+
+    base = dict(task="push", arch="stagewise", param="num_steps", values=("2", "6", "6.0"), checkpoints=str(ckpts))
+    follow = sweep.SweepConfig(**base)
+    fixed = sweep.SweepConfig(**base, action_steps=3)
+    grid = sweep.parse_values("num_steps", follow.values)
+    # "6" and "6.0" are one shape: one group, one batch, one compile.
+    assert sweep.by_steps(follow, grid) == [((2, 2), [("2", 2.0)]), ((6, 6), [("6", 6.0), ("6.0", 6.0)])]
+    assert [k for k, _ in sweep.by_steps(fixed, grid)] == [(2, 3), (6, 3)]
+    cell = wiring.load_cell("push", "stagewise", checkpoints=ckpts)
+    assert {"num_steps": 6, "action_steps": 3}.items() <= sweep._row_params(fixed, cell, 6.0)[1].items()
+    kp = sweep.SweepConfig(task="push", arch="stagewise", param="kp", values=("1",), num_steps=4,
+                           checkpoints=str(ckpts))
+    assert sweep.steps(kp, 1.0) == (4, 10) and sweep.steps(dataclasses.replace(kp, action_steps=5)) == (4, 5)
+    assert store.resume_key(kp) == store.resume_key(dataclasses.replace(kp, action_steps=10))
+    assert store.resume_key(follow) != store.resume_key(dataclasses.replace(follow, action_steps=10))
+    with pytest.raises(ValueError, match=r"^--action-steps: an integer in \[1, 1000\]; got 0$"):
+        _cfg(ckpts, "unused", action_steps=0)  # 0 is the sweep's alone: fbfm eval always names its steps
+
+
+@pytest.mark.slow
+def test_stagewise_num_steps_sweep_rows_are_evals_with_both_or_fixed_action_steps(ckpts, tmp_path):
+    """Stage-wise, the row at K is `fbfm eval --num-steps K --action-steps K` at the sweep's default, and `fbfm
+    eval --num-steps K --action-steps A` with --action-steps A: bitwise, the same programs on the same keys."""
+    common = dict(task="push", arch="stagewise", param="num_steps", values=("2",), episodes=2,
+                  checkpoints=str(ckpts), progress=False)
+    for name, action_steps, expect in (("follow", 0, 2), ("fixed", 4, 4)):
+        record = sweep.run(sweep.SweepConfig(**common, action_steps=action_steps, out=str(tmp_path / name)))
+        (row,) = record["rows"]
+        assert (row["value"], row["action_steps"]) == (2, expect)
+        single = ev.run(_cfg(ckpts, tmp_path / f"eval_{name}", archs=("stagewise",), methods=("fbfm",), episodes=2,
+                             num_steps=2, action_steps=expect))
+        ours = _stored(tmp_path / name / "sweep", "v_2.npz")
+        theirs = _stored(tmp_path / f"eval_{name}" / "eval", "*_fbfm_*.npz", "fbfm/")
+        for field in ours:
+            np.testing.assert_array_equal(ours[field], theirs[field], err_msg=f"{name}: {field}")
+        assert row["successes"] == single["rows"][0]["successes"]

@@ -12,8 +12,8 @@ import hashlib
 import json
 import pathlib
 
+from fbfm_jax.apps import config, sharding, wiring
 from fbfm_jax.apps import methods as M
-from fbfm_jax.apps import sharding, wiring
 from fbfm_jax.apps.reporting import write_npz  # noqa: F401  (the store's chunk writer)
 from fbfm_jax.io import atomic_write
 
@@ -63,6 +63,10 @@ def resume_key(cfg) -> dict:
                          ("clip", 0.0), ("ki", 0.0), ("kd", 0.0)):  # flags added later: at their
         if key.get(flag, before) == before:  # defaults the program is the one before them, so older stores resume
             key.pop(flag, None)
+    if key.get("action_steps") == 0 and key.get("param") != "num_steps":
+        # A sweep's --action-steps 0 off num_steps runs fbfm eval's 10 (`sweep.steps`): keyed as the 10 it runs,
+        # so stores made before 0 was its default resume.
+        key["action_steps"] = config.RunFlags.action_steps
     from models.layers import attention_layout
 
     # Keyed by the attention layout the models trace on this backend: "tokens" has no key (stores made before

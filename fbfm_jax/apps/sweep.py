@@ -4,6 +4,10 @@ A grid sweep stacks (values x episodes) rollout parameters into one batch, so
 the whole sweep is one `vmap`ped program: no Python loop over values, one
 compile. Every value runs the same episode keys, so values are paired.
 
+`--param num_steps` sweeps the solver steps K per chunk, the length of the
+solver's scan: a static shape, so each distinct K is its own program (one
+compile per K, the values of one K in one batch), on the same episode keys.
+
 `--bisect N` reproduces the paper's kp search (App. E): the log-range
 endpoints and the unit gain first (one call), then N rounds that
 each evaluate the geometric midpoint between the best point and its better
@@ -16,19 +20,21 @@ import dataclasses
 import json
 import math
 import pathlib
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 
 from fbfm_jax import stats
 from fbfm_jax.apps import eval as ev
-from fbfm_jax.apps import flags, provenance, reporting, sharding
+from fbfm_jax.apps import flags, provenance, reporting, sharding, wiring
 from fbfm_jax.apps import methods as M
 
-PARAMS = ("kp", "p_z", "beta", "delay", "encoder_stride", "rho", "clip", "ki", "kd")
+PARAMS = ("kp", "p_z", "beta", "delay", "encoder_stride", "rho", "clip", "ki", "kd", "num_steps")
 INT_AXES = ("delay", "encoder_stride")
 LOG_AXES = ("kp", "p_z", "beta", "rho", "clip")
 NONNEG_AXES = ("ki", "kd")  # PID gains: 0 is the proportional law
+STATIC_AXES = ("num_steps",)  # shapes of the program: one compile per distinct value
+_EVAL_ACTION_STEPS = ev.RunFlags.action_steps  # fbfm eval's default, which --action-steps 0 stands for off num_steps
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,13 +47,19 @@ class SweepConfig(ev.RunFlags):
     """model architecture"""
     method: ev.config.Method = "fbfm"
     """the method whose parameter is swept (see fbfm eval --help)"""
-    param: Literal["kp", "p_z", "beta", "delay", "encoder_stride", "rho", "clip", "ki", "kd"] = "kp"
-    """the swept parameter"""
+    param: Literal["kp", "p_z", "beta", "delay", "encoder_stride", "rho", "clip", "ki", "kd", "num_steps"] = "kp"
+    """the swept parameter (num_steps: solver steps K per chunk, a static shape: one compile per distinct K)"""
     values: tuple[str, ...] = ("0.01", "0.1", "1", "10")
     """grid values, one or more: finite numbers > 0 for kp, p_z, beta, rho and clip (p_z also takes 1 / rms /
-    l1), numbers >= 0 for ki and kd, integers >= 0 for delay and encoder_stride"""
+    l1), numbers >= 0 for ki and kd, integers >= 0 for delay and encoder_stride, integers in [1, 1000] for
+    num_steps"""
+    action_steps: int = 0
+    """solver steps of the stage-wise action flow: 0 (follow the state flow: with --param num_steps both flows
+    take each swept K; with another --param, 10 as in fbfm eval) or an integer in [1, 1000], fixed (with
+    --param num_steps only the state flow's K is then swept)"""
     bisect: int = 0
-    """0: the grid of --values; N in [1, 50]: the paper's log bisection of a log axis over [lo, hi] in N rounds"""
+    """0: the grid of --values; N in [1, 50]: the paper's log bisection of a log axis over [lo, hi] in N rounds
+    (not num_steps)"""
     lo: float = 1e-3
     """lower end of the bisection range: a finite number > 0, below --hi"""
     hi: float = 1e2
@@ -57,6 +69,8 @@ class SweepConfig(ev.RunFlags):
     name: str = "sweep"
     """run name: results go to OUT/NAME.json, .csv, .png and the store OUT/NAME/; a plain name (letters,
     digits, '-', '_', '.'; no '/')"""
+
+    MIN_ACTION_STEPS: ClassVar[int] = 0  # --action-steps 0: the action flow follows (see `steps`)
 
     def __post_init__(self):
         super().__post_init__()
@@ -73,6 +87,9 @@ class SweepConfig(ev.RunFlags):
                                   f"--arch is {self.arch}", self.clock_stages)
         flags.numbers(self, {"episodes": (1, ev.config.MAX_EPISODES, {"integer": True}),
                              "bisect": (0, 50, {"integer": True})})
+        if self.bisect and self.param in STATIC_AXES:
+            raise flags.FlagError("bisect", f"0 with --param {self.param} (a static shape, each value its own "
+                                  "compile: list the values in --values)", self.bisect)
         if self.bisect:
             if self.param not in LOG_AXES:
                 raise flags.FlagError("param", f"one of the log axes {', '.join(LOG_AXES)} with --bisect", self.param)
@@ -93,6 +110,8 @@ def parse_values(param: str, values) -> list[tuple[str, float | str]]:
             continue
         if param in INT_AXES:
             allowed = f"integers >= 0 for {param}"
+        elif param == "num_steps":
+            allowed = f"integers in [1, {ev.config.MAX_STEPS}] for num_steps (solver steps per chunk)"
         elif param in NONNEG_AXES:
             allowed = f"finite numbers >= 0 for {param}"
         else:
@@ -102,10 +121,32 @@ def parse_values(param: str, values) -> list[tuple[str, float | str]]:
         except ValueError:
             raise flags.FlagError("values", allowed, v) from None
         if not math.isfinite(x) or (param in LOG_AXES and not x > 0) or (param in NONNEG_AXES and x < 0) or (
-                param in INT_AXES and (x != int(x) or x < 0)):
+                param in INT_AXES and (x != int(x) or x < 0)) or (
+                param == "num_steps" and (x != int(x) or not 1 <= x <= ev.config.MAX_STEPS)):
             raise flags.FlagError("values", allowed, v)
         out.append((v, x))
     return out
+
+
+def steps(cfg: SweepConfig, value=None) -> tuple[int, int]:
+    """(num_steps, action_steps) of the row of `value`: the spec's static solver lengths.
+
+    With --param num_steps the value is the state flow's K and, unless --action-steps fixes it, the stage-wise
+    action flow's too (a sweep of "the solver's steps" then changes the whole solve, as `fbfm eval --num-steps K
+    --action-steps K`); otherwise --num-steps, and --action-steps with 0 as fbfm eval's default (so the other
+    sweeps run, and resume, exactly as before 0 existed).
+    """
+    k = int(value) if cfg.param == "num_steps" and value is not None else cfg.num_steps
+    return k, cfg.action_steps or (k if cfg.param == "num_steps" else _EVAL_ACTION_STEPS)
+
+
+def by_steps(cfg: SweepConfig, points) -> list[tuple[tuple[int, int], list]]:
+    """`points` [(label, value)] grouped by their `steps`, in first-seen order: one compiled program, one batch
+    each (every point in one group unless num_steps is swept)."""
+    groups: dict[tuple[int, int], list] = {}
+    for lab, v in points:
+        groups.setdefault(steps(cfg, v), []).append((lab, v))
+    return list(groups.items())
 
 
 def _execution(cfg: SweepConfig, delay: int) -> int:
@@ -133,7 +174,10 @@ def _row_params(cfg: SweepConfig, cell, value) -> tuple:
         kw[cfg.param] = float(value)
     if cfg.param == "clip":
         kw["clip"] = float(value)
-    return M.method_params(cfg.method, ck.horizon, **kw), kw
+    # The solver lengths are the spec's, not a rollout parameter: recorded beside kw for the row.
+    shown = kw | dict(zip(("num_steps", "action_steps"), steps(cfg, value), strict=True)) \
+        if cfg.param == "num_steps" else kw
+    return M.method_params(cfg.method, ck.horizon, **kw), shown
 
 
 def run(cfg: SweepConfig) -> dict:
@@ -144,10 +188,18 @@ def run(cfg: SweepConfig) -> dict:
     # The cell and the swept delays and strides are checked before the store exists: a bad value leaves nothing
     # behind that would refuse the corrected rerun of the same --name.
     strides = [int(v) for _, v in grid] if cfg.param == "encoder_stride" else [cfg.encoder_stride]
-    cell = ev.load_checked_cell(cfg, cfg.task, cfg.arch, protocols(cfg, grid), min_s, strides)
+    base = steps(cfg)
+    cell = ev.load_checked_cell(dataclasses.replace(cfg, num_steps=base[0], action_steps=base[1]), cfg.task,
+                                cfg.arch, protocols(cfg, grid), min_s, strides)
     store.mkdir(parents=True, exist_ok=True)
     ev.store.check_resume(store, cfg)
-    runner = ev.Runner(cell)
+    # One runner per static (num_steps, action_steps): each compiles its program once.
+    runners = {base: ev.Runner(cell)}
+
+    def runner_of(k: tuple[int, int]) -> ev.Runner:
+        if k not in runners:
+            runners[k] = ev.Runner(wiring.with_spec(cell, num_steps=k[0], action_steps=k[1]))
+        return runners[k]
     keys = ev.episode_keys(cfg.seed, cfg.task, cfg.episodes)
     done: dict[str, dict] = {}
 
@@ -156,9 +208,9 @@ def run(cfg: SweepConfig) -> dict:
     def evaluate(points: list[tuple[str, float | str]]) -> None:
         stored = sharding.agree(np.array([(store / f"{_safe(lab)}.npz").is_file() for lab, _ in points], bool))
         todo = [(lab, v) for (lab, v), have in zip(points, stored, strict=True) if lab not in done and not have]
-        if todo:
-            rows = [_row_params(cfg, cell, v)[0] for _, v in todo]
-            for (lab, _), res in zip(todo, runner(rows, keys), strict=True):
+        for k, group in by_steps(cfg, todo):  # each shape's rows are stored as soon as its call returns
+            rows = [_row_params(cfg, cell, v)[0] for _, v in group]
+            for (lab, _), res in zip(group, runner_of(k)(rows, keys), strict=True):
                 if main:
                     reporting.write_npz(store / f"{_safe(lab)}.npz", res)
         for lab, v in points:
@@ -180,7 +232,8 @@ def run(cfg: SweepConfig) -> dict:
 
     record = {"config": dataclasses.asdict(cfg), "provenance": provenance.record(),
               "attention": attention_layout("auto"), "rows": rows,  # the layout the models traced here
-              "compiles": runner.compiles, "compile_s": runner.compile_s, "run_s": runner.run_s,
+              "compiles": sum(r.compiles for r in runners.values()),
+              "compile_s": sum(r.compile_s for r in runners.values()), "run_s": sum(r.run_s for r in runners.values()),
               "order": list(done)}
     if main:
         reporting.write_json(out / f"{cfg.name}.json", record)
@@ -229,8 +282,11 @@ def summarize(cfg: SweepConfig, done: dict) -> list[dict]:
     for lab, d in done.items():
         rs = stats.rate_summary(d["success"])
         ps = stats.paired_summary(done[best]["success"], d["success"])
+        # A stage-wise num_steps row says which K its action flow took (the swept K, or --action-steps).
+        action = {"action_steps": d["kw"]["action_steps"]} if cfg.param == "num_steps" and cfg.arch == "stagewise" \
+            else {}
         rows.append({"param": cfg.param, "label": lab, "value": d["kw"].get(cfg.param, d["value"])
-                     if cfg.param != "p_z" else d["kw"]["p_z"], "successes": rs.successes, "episodes": rs.n,
+                     if cfg.param != "p_z" else d["kw"]["p_z"], **action, "successes": rs.successes, "episodes": rs.n,
                      "success": rs.rate, "ci_low": rs.low, "ci_high": rs.high,
                      "max_action_norm": float(np.max(d["max_action_norm"])),
                      "clipped_fraction": float(np.mean(d["clipped_fraction"])),
@@ -265,6 +321,8 @@ def plot(path: pathlib.Path, cfg: SweepConfig, rows: list[dict]) -> None:
         ax.set_xlabel(cfg.param)
         if cfg.param in LOG_AXES:
             ax.set_xscale("log")
+        if cfg.param in STATIC_AXES:  # step counts: ticks at the swept integers
+            ax.set_xticks(sorted(set(x)))
     fig.suptitle(f"{cfg.task}/{cfg.arch} {cfg.method}: sweep of {cfg.param} ({rows[0]['episodes']} paired episodes "
                  "per point)", fontsize=9)
     fig.tight_layout()
