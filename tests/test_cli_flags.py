@@ -82,6 +82,20 @@ def test_named_fields_list_their_choices_in_the_help():
     assert hints["tasks"] == tuple[C.Task, ...] and hints["solver"] == C.Solver and hints["dtype"] == C.DType
 
 
+def test_sweep_lists_its_params_in_the_help():
+    """--param is a Literal of sweep.PARAMS, num_steps (the one static axis) included; each sweep flag names
+    num_steps where it treats it apart."""
+    from fbfm_jax.apps import sweep
+
+    assert typing.get_type_hints(sweep.SweepConfig)["param"].__args__ == sweep.PARAMS
+    assert "num_steps" in sweep.PARAMS and set(sweep.STATIC_AXES) <= set(sweep.PARAMS)
+    text = " ".join(_help("sweep").split())
+    assert "{" + ",".join(sweep.PARAMS) + "}" in text
+    entries = _entries(_help("sweep"))
+    for flag in ("--values", "--action-steps", "--bisect"):
+        assert "num_steps" in entries[flag], flag
+
+
 def test_number_checks_bounds_and_finiteness():
     flags.number("x", 0.5, 0, 1)
     flags.number("x", 0, 0, None, integer=True)
@@ -137,7 +151,8 @@ BAD = [
     ["eval", "--tasks", "juggle"], ["eval", "--beta", "-1"], ["eval", "--p-z", "inf"], ["eval", "--seed", "-1"],
     ["eval", "--disturb", "disturb_prob=inf"], ["eval", "--bogus", "1"],
     ["sweep", "--lo", "nan", "--bisect", "2"], ["sweep", "--episodes", "0"], ["sweep", "--hi", "inf", "--bisect", "2"],
-    ["sweep", "--name", ".."],
+    ["sweep", "--name", ".."], ["sweep", "--param", "num_steps", "--values", "0"],
+    ["sweep", "--param", "num_steps", "--bisect", "2"], ["sweep", "--action-steps", "-1"],
     ["predict", "--episodes", "0"], ["predict", "--kp", "inf"], ["predict", "--name", "../x"],
     ["mechanism", "--windows", "0"], ["mechanism", "--beta", "nan"], ["mechanism", "--name", "a/b"],
     ["compare", "--a", "x", "--b", "y", "--cell", "push"],
