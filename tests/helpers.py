@@ -115,3 +115,21 @@ def randomize_heads(params: dict, seed: int = 0, scale: float = 0.2) -> dict:
     return jax.tree_util.tree_unflatten(treedef, new)
 
 
+
+
+def app_checkpoints(directory):
+    """The tiny untrained checkpoints the command tests (test_apps*.py) run on: push joint and stage-wise, and
+    a ball_collision world model."""
+    save_random_checkpoint(directory, "push", "joint")
+    save_random_checkpoint(directory, "push", "stagewise")
+    save_random_checkpoint(directory, "ball_collision", "world", horizon=40, state_stride=4)
+    return directory
+
+
+def eval_config(ckpts, out, **kw):
+    """A small `fbfm eval` config on `app_checkpoints` (NONE, RTC, FBFM on push / joint, 3 episodes, K = 4)."""
+    from fbfm_jax.apps import eval as ev
+
+    base = dict(tasks=("push",), archs=("joint",), methods=("none", "rtc", "fbfm"), episodes=3, num_steps=4,
+                action_steps=4, checkpoints=str(ckpts), out=str(out), progress=False)
+    return ev.EvalConfig(**(base | kw))
