@@ -222,6 +222,11 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "The shipped joint checkpoints, warm-started and trained further on self-consistent chunks (`fbfm data`'s "
      "default recipe: forks of the simulator at visited states, stale-prefix forks), against the shipped ones on "
      "the same paired episodes; the checkpoints are in `results/models_listen/checkpoints/`."),
+    ("fork_kicks", "Self-consistent chunks with kicks inside the forks",
+     "The shipped joint checkpoints fine-tuned with `models_listen`'s command and time budget on chunks in which a "
+     "quarter of the forks get a kick of their own in their first 8 steps (`fbfm data --fork-kick-prob 0.25`): "
+     "the states FBFM observes during the delay then carry what the history cannot tell. The paired rows under "
+     "'Paired checks across stores' set them against `models_listen` on the same episodes."),
     ("retrain_scratch", "Self-consistent chunks from scratch at a tenth of the samples",
      "Models trained from scratch on self-consistent chunks (slot tokens) with a tenth of the shipped models' "
      "training samples: what such a budget buys in the closed loop."),
@@ -245,7 +250,8 @@ def findings_page(root: pathlib.Path) -> str:
         for run in camp.runs:
             out += run_section(camp, run)
     out += [f"## {len(number) + 1}. Paired checks across stores", "",
-            "Jacobian reuse and the attention layouts against the default program, on the same episodes:", ""]
+            "Fork kicks against the fine-tune without them, Jacobian reuse and the attention layouts against the "
+            "default program, on the same episodes:", ""]
     out += paired_rows(root, FINDINGS_PAIRS)
     sources = ", ".join(str(number[n]) for n in ("gain_search", "prediction", "mechanism") if n in number)
     out += [f"## {len(number) + 2}. Beside the paper's figures", "",
@@ -377,6 +383,8 @@ def with_headline(readme: str, root: pathlib.Path) -> str:
 # Paired comparisons of two stores on the same episodes, as `fbfm compare --a A --b B --cell C --method M`
 # computes them: (A, B, cell, method, what B changes against A); A and B are campaign/run.
 FINDINGS_PAIRS = [
+    *(("models_listen/finetuned_joint", "fork_kicks/kicked_joint", f"{task}/joint", method, "fork kicks")
+      for task in ("push", "ball_stop") for method in ("sync", "none", "rtc", "fbfm")),
     ("grid_cpu/push_ball_stop", "jacobian_reuse/push", "push/joint", "rtc", "Jacobian reuse, RTC"),
     ("grid_cpu/push_ball_stop", "jacobian_reuse/push", "push/joint", "fbfm", "Jacobian reuse, FBFM"),
     ("grid_cpu/push_kp31.6", "jacobian_reuse/push_kp31.6", "push/joint", "fbfm", "Jacobian reuse, FBFM at kp 31.6"),
