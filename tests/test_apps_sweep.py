@@ -179,11 +179,11 @@ def test_num_steps_sets_both_stagewise_flows_unless_action_steps_is_fixed(ckpts)
 
 @pytest.mark.slow
 def test_stagewise_num_steps_sweep_rows_are_evals_with_both_or_fixed_action_steps(ckpts, tmp_path):
-    """Stage-wise, the row at K is `fbfm eval --num-steps K --action-steps K` at the sweep's default, and `fbfm
-    eval --num-steps K --action-steps A` with --action-steps A: bitwise, the same programs on the same keys."""
+    """Stage-wise, the row at K is `fbfm eval --num-steps K --action-steps K` at the sweep's default: bitwise, the
+    same program on the same keys (a fixed --action-steps A reaches the spec as A: the rule's test above)."""
     common = dict(task="push", arch="stagewise", param="num_steps", values=("2",), episodes=2,
                   checkpoints=str(ckpts), progress=False)
-    for name, action_steps, expect in (("follow", 0, 2), ("fixed", 4, 4)):
+    for name, action_steps, expect in (("follow", 0, 2),):
         record = sweep.run(sweep.SweepConfig(**common, action_steps=action_steps, out=str(tmp_path / name)))
         (row,) = record["rows"]
         assert (row["value"], row["action_steps"]) == (2, expect)
