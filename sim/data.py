@@ -63,7 +63,7 @@ import numpy as np
 from tqdm import tqdm
 
 from fbfm_jax.io import atomic_write, atomic_write_bytes
-from sim import registry, validation
+from sim import disturbance, registry, validation
 from sim.env import MjxTask
 from sim.rollout import ActionNoise, Forks, rollout
 
@@ -187,8 +187,7 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
         active_key, time_key, angle_key = jax.random.split(key, 3)
         active = jax.random.bernoulli(active_key, cfg.fork_kick_prob)
         time = state.info["step"] + jax.random.randint(time_key, (), 0, cfg.fork_kick_within)
-        angle = jax.random.uniform(angle_key, (), minval=-jnp.pi, maxval=jnp.pi)
-        velocity = env.config.disturb_magnitude * jnp.stack([jnp.cos(angle), jnp.sin(angle)])
+        velocity = disturbance.kick_velocity(angle_key, env.config.disturb_magnitude)
         info = dict(state.info)
         info["disturb_time"] = jnp.where(active, time, info["disturb_time"]).astype(info["disturb_time"].dtype)
         info["disturb_velocity"] = jnp.where(active, velocity, info["disturb_velocity"]).astype(

@@ -47,12 +47,16 @@ def sample(key: jax.Array, config) -> dict[str, jax.Array]:
     active = jax.random.bernoulli(active_key, config.disturb_prob)
     start, end = config.disturb_window
     time = jax.random.randint(time_key, (), start, end, dtype=jnp.int32)
-    angle = jax.random.uniform(angle_key, (), minval=-jnp.pi, maxval=jnp.pi)
-    velocity = config.disturb_magnitude * jnp.stack([jnp.cos(angle), jnp.sin(angle)])
     return {
         "disturb_time": jnp.where(active, time, NO_DISTURBANCE).astype(jnp.int32),
-        "disturb_velocity": velocity.astype(jnp.float32),
+        "disturb_velocity": kick_velocity(angle_key, config.disturb_magnitude),
     }
+
+
+def kick_velocity(key: jax.Array, magnitude: float) -> jax.Array:
+    """A velocity change of `magnitude` in a uniformly drawn planar direction: float32 [2]."""
+    angle = jax.random.uniform(key, (), minval=-jnp.pi, maxval=jnp.pi)
+    return (magnitude * jnp.stack([jnp.cos(angle), jnp.sin(angle)])).astype(jnp.float32)
 
 
 def apply(data: mjx.Data, info: dict, dofs: tuple[int, int]) -> mjx.Data:

@@ -115,8 +115,6 @@ def randomize_heads(params: dict, seed: int = 0, scale: float = 0.2) -> dict:
     return jax.tree_util.tree_unflatten(treedef, new)
 
 
-
-
 def app_checkpoints(directory):
     """The tiny untrained checkpoints the command tests (test_apps*.py) run on: push joint and stage-wise, and
     a ball_collision world model."""
