@@ -161,17 +161,32 @@ BAD = [
 ]
 
 
-@pytest.mark.slow
-def test_bad_values_are_refused_in_one_line_as_subprocesses_and_write_nothing(tmp_path):
-    """Each command run as a user runs it: exit 2, one line naming the flag, no traceback, nothing written."""
-    env = dict(os.environ, PYTHONPATH=str(REPO), FBFM_JAX_CACHE=str(tmp_path / "cache"))
+def _refusal(argv, rc, stderr, tmp_path):
+    """Exit 2, one line naming the flag and the value it got, no traceback, nothing written."""
+    assert rc == 2, (argv, stderr)
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"fbfm {argv[0]}: error: --"), (argv, stderr)
+    assert "; got " in lines[0] and "Traceback" not in stderr, (argv, stderr)
+    assert not (tmp_path / "out").exists() and not (tmp_path / "escape").exists(), argv
+    assert sorted(p.name for p in tmp_path.iterdir()) in ([], ["cache"]), (argv, list(tmp_path.iterdir()))
+
+
+def test_bad_values_are_refused_in_one_line_and_write_nothing(tmp_path, monkeypatch):
+    """Every bad value through `cli.main`, the function the `fbfm` entry point calls, in an empty folder."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("FBFM_JAX_CACHE", str(tmp_path / "cache"))
     for argv in BAD:
         out = ["--out", str(tmp_path / "out")] if argv[0] in ("eval", "sweep", "predict", "mechanism") else []
-        run = subprocess.run([sys.executable, "-m", "fbfm_jax.apps.cli", *argv, *out], cwd=tmp_path, env=env,
-                             capture_output=True, text=True, timeout=120)
-        assert run.returncode == 2, (argv, run.stderr)
-        lines = run.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith(f"fbfm {argv[0]}: error: --"), (argv, run.stderr)
-        assert "; got " in lines[0] and "Traceback" not in run.stderr, (argv, run.stderr)
-        assert not (tmp_path / "out").exists() and not (tmp_path / "escape").exists(), argv
-        assert sorted(p.name for p in tmp_path.iterdir()) in ([], ["cache"]), (argv, list(tmp_path.iterdir()))
+        stderr = io.StringIO()
+        with contextlib.redirect_stderr(stderr), contextlib.redirect_stdout(io.StringIO()):
+            rc = cli.main([*argv, *out])
+        _refusal(argv, rc, stderr.getvalue(), tmp_path)
+
+
+def test_a_bad_value_is_refused_in_one_line_by_the_module_entry_point(tmp_path):
+    """The same refusal as a user runs it, once: a fresh process, its exit status and its stderr."""
+    env = dict(os.environ, PYTHONPATH=str(REPO), FBFM_JAX_CACHE=str(tmp_path / "cache"))
+    argv = ["eval", "--kp", "inf"]
+    run = subprocess.run([sys.executable, "-m", "fbfm_jax.apps.cli", *argv, "--out", str(tmp_path / "out")],
+                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    _refusal(argv, run.returncode, run.stderr, tmp_path)
