@@ -26,7 +26,8 @@ import time
 from benchmarks.common import ROOT
 from fbfm_jax.io import atomic_write_bytes, atomic_write_text
 
-TRAIN_FLAGS = ("steps", "batch_size", "lr", "warmup", "width", "depth", "token_layout", "time_budget_s", "seed")
+TRAIN_FLAGS = ("steps", "batch_size", "lr", "warmup", "width", "depth", "mlp_ratio", "token_layout", "time_budget_s",
+               "seed")
 
 
 def make_data(task: str, out: pathlib.Path, episodes: int, seed: int, recipe: str, shard_size: int,
@@ -82,7 +83,8 @@ def main(argv=None) -> None:
     p.add_argument("--warmup", type=int, default=500)
     p.add_argument("--width", type=int, default=0)
     p.add_argument("--depth", type=int, default=0)
-    p.add_argument("--token-layout", default="slot", choices=["slot", "step"])
+    p.add_argument("--mlp-ratio", type=float, default=0.0, help="0: the model's default")
+    p.add_argument("--token-layout", default="slot", choices=["slot", "step", "flat"])
     p.add_argument("--time-budget-s", type=float, default=0.0)
     p.add_argument("--init", default="", help="warm start from DIR/<task>_<arch>.ckpt (same architecture)")
     p.add_argument("--steps-per-call", type=int, default=100)

@@ -10,7 +10,10 @@ ARCHS = ("joint", "stagewise", "world")
 # "step": one token per action and per state slot. "slot": one token per state slot holding the slot's state
 # and the `state_stride` actions that lead to it (fewer, wider tokens: 10 instead of 34 for H = 24, which is
 # what makes training on a 2-core CPU practical, and a state sits in the same token as its causes).
-TOKEN_LAYOUTS = ("step", "slot")
+# "flat": the whole chunk, its history and its task in one vector, read by residual MLP blocks instead of
+# attention (models.layers.MLPBackbone): two GEMMs per block, the CPU-trainable model (RTC's flow policies
+# are MLP-based too); its time conditioning is `cond_width` wide.
+TOKEN_LAYOUTS = ("step", "slot", "flat")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,7 +40,7 @@ class WAMConfig:
     action_depth: int = 3  # stage-wise action network depth (the state network uses `depth`)
     dtype: str = "float32"  # compute dtype ("bfloat16" for the precision benchmark); params stay float32
     condition_map: str = "identity"  # how the task condition is read (models.condition_map)
-    token_layout: str = "step"  # step | slot (TOKEN_LAYOUTS)
+    token_layout: str = "step"  # step | slot | flat (TOKEN_LAYOUTS)
 
     def __post_init__(self):
         if self.arch not in ARCHS:
@@ -59,6 +62,11 @@ class WAMConfig:
         condition_map.check(self.condition_map, self.d_z, self.d_c)
         if self.token_layout not in TOKEN_LAYOUTS:
             raise ValueError(f"token_layout must be one of {TOKEN_LAYOUTS}; got {self.token_layout!r}")
+
+    @property
+    def cond_width(self) -> int:
+        """Width of the flow-time vector that modulates the flat layout's MLP blocks."""
+        return max(32, self.width // 4)
 
     @property
     def n_slots(self) -> int:

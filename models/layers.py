@@ -221,3 +221,51 @@ class Backbone(nnx.Module):
         out = jax.nn.silu(c) @ kernel + bias
         sizes = [l.kernel.shape[-1] for l in layers]
         return jnp.split(out, list(itertools.accumulate(sizes))[:-1], axis=-1)
+
+
+class MLPBlock(nnx.Module):
+    """Pre-norm residual MLP block with adaLN-Zero conditioning: the DiT block without attention.
+
+    Conditioning reads a narrow time vector (`cond_width`), so that the modulation costs
+    `cond_width x 3 width` per block instead of the transformer's `width x 6 width`; with one vector per
+    sample (the "flat" layout) the block is two GEMMs, the shape a 2-core CPU runs fastest.
+    """
+
+    def __init__(self, width: int, mlp_ratio: float, cond_width: int, *, rngs: nnx.Rngs, dtype=jnp.float32):
+        self.dtype = dtype
+        self.norm = nnx.LayerNorm(width, use_bias=False, use_scale=False, rngs=rngs)
+        hidden = int(width * mlp_ratio)
+        self.fc1 = nnx.Linear(width, hidden, rngs=rngs, dtype=dtype)
+        self.fc2 = nnx.Linear(hidden, width, rngs=rngs, dtype=dtype)
+        self.ada = nnx.Linear(cond_width, 3 * width, rngs=rngs, kernel_init=nnx.initializers.zeros_init())
+
+    def __call__(self, x: jax.Array, c: jax.Array) -> jax.Array:
+        """x [..., width], c [..., cond_width]."""
+        shift, scale, gate = jnp.split(self.ada(jax.nn.silu(c)), 3, axis=-1)
+        h = (self.norm(x) * (1.0 + scale) + shift).astype(self.dtype)
+        return x + gate * self.fc2(gelu(self.fc1(h))).astype(x.dtype)
+
+
+class MLPBackbone(nnx.Module):
+    """`depth` adaLN-Zero MLP blocks over one vector per sample and a modulated final norm.
+
+    The backbone of the "flat" token layout (models.config): the whole chunk, its history and its task
+    in one vector, so every output reads every input through dense layers; a freshly initialised
+    backbone is the identity followed by a norm, as the transformer's.
+    """
+
+    def __init__(self, width: int, depth: int, mlp_ratio: float, cond_width: int, *, rngs: nnx.Rngs,
+                 dtype=jnp.float32):
+        self.time = TimeEmbedding(cond_width, rngs=rngs)
+        self.blocks = nnx.List([MLPBlock(width, mlp_ratio, cond_width, rngs=rngs, dtype=dtype)
+                                for _ in range(depth)])
+        self.norm = nnx.LayerNorm(width, use_bias=False, use_scale=False, rngs=rngs)
+        self.final = nnx.Linear(cond_width, 2 * width, rngs=rngs, kernel_init=nnx.initializers.zeros_init())
+
+    def __call__(self, x: jax.Array, tau: jax.Array) -> jax.Array:
+        """x [..., width], tau [...] -> [..., width]."""
+        c = self.time(jnp.broadcast_to(tau, x.shape[:-1]))
+        for block in self.blocks:
+            x = block(x, c)
+        shift, scale = jnp.split(self.final(jax.nn.silu(c)), 2, axis=-1)
+        return self.norm(x) * (1.0 + scale) + shift

@@ -58,8 +58,9 @@ class TrainConfig:
     scale: str = "cpu"  # cpu (default sizes) | gpu (models.config.GPU_SCALE)
     horizon: int = 0  # 0: the architecture's default (24 actions; world model 120)
     width: int = 0  # 0: the scale's default
-    depth: int = 0  # transformer blocks (0: the scale's default)
-    token_layout: str = "slot"  # slot (one token per state slot and its actions) | step (models.config)
+    depth: int = 0  # transformer (or MLP) blocks (0: the scale's default)
+    mlp_ratio: float = 0.0  # hidden width / width of each block's MLP (0: the model's default, 4)
+    token_layout: str = "slot"  # slot (one token per state slot and its actions) | step | flat (models.config)
     condition_map: str = ""  # "" = the init checkpoint's (identity from scratch) | identity | goal_queue
     progress: bool = True  # show a progress bar
 
@@ -71,6 +72,8 @@ class TrainConfig:
         for name in ("steps", "batch_size", "val_every", "steps_per_call", "episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
+        if self.mlp_ratio < 0:
+            raise ValueError(f"mlp_ratio must be 0 (the model's default) or > 0; got {self.mlp_ratio}")
         if self.scale not in ("cpu", "gpu"):
             raise ValueError(f"scale must be 'cpu' or 'gpu'; got {self.scale!r}")
         if not (self.lr > 0 and 0 <= self.ema_decay < 1 and self.grad_clip > 0):
@@ -90,6 +93,8 @@ def model_config(cfg: TrainConfig, d_z: int, d_a: int, d_c: int) -> WAMConfig:
         size["width"] = cfg.width
     if cfg.depth:
         size["depth"] = cfg.depth
+    if cfg.mlp_ratio:
+        size["mlp_ratio"] = cfg.mlp_ratio
     horizon = cfg.horizon or (120 if cfg.arch == "world" else 24)
     return WAMConfig(arch=cfg.arch, d_z=d_z, d_a=0 if cfg.arch == "world" else d_a, d_c=d_c, horizon=horizon,
                      condition_map=cfg.condition_map or "identity", token_layout=cfg.token_layout, **size)

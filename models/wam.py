@@ -18,6 +18,10 @@ With `token_layout="slot"` the chunk part is one token per state slot i,
 holding z_i (or its context Phi_Z) and the `state_stride` actions that lead
 to it, a_{i s} .. a_{(i + 1) s - 1}: fewer, wider tokens for the same chunk.
 
+With `token_layout="flat"` there are no tokens: history, task and chunk are
+flattened into one vector per sample and read by residual MLP blocks
+(`models.layers.MLPBackbone`), so every output reads every input densely.
+
 All models work in normalised coordinates and accept any leading batch shape.
 """
 
@@ -28,7 +32,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from models.config import WAMConfig
-from models.layers import Backbone
+from models.layers import Backbone, MLPBackbone
 
 
 def _dtype(cfg: WAMConfig):
@@ -60,6 +64,35 @@ def _broadcast(tokens: list[jax.Array]) -> jax.Array:
     return jnp.concatenate([jnp.broadcast_to(t, lead + t.shape[-2:]) for t in tokens], axis=-2)
 
 
+def _flat(*parts: tuple[jax.Array, int]) -> jax.Array:
+    """Concatenates (array, number of trailing feature axes) pairs into one vector per sample [..., sum]."""
+    parts = [(x, k) for x, k in parts if x is not None]
+    lead = jnp.broadcast_shapes(*(x.shape[: x.ndim - k] for x, k in parts))
+    flat = [jnp.broadcast_to(x, lead + x.shape[x.ndim - k :]).reshape(*lead, -1) for x, k in parts]
+    return jnp.concatenate(flat, axis=-1)
+
+
+class _FlatNet(nnx.Module):
+    """in-projection, MLP backbone and zero-initialised head of the flat layout: [..., n_in] -> [..., n_out]."""
+
+    def __init__(self, cfg: WAMConfig, n_in: int, n_out: int, depth: int, *, rngs: nnx.Rngs):
+        self.flat_in = nnx.Linear(n_in, cfg.width, rngs=rngs)
+        self.backbone = MLPBackbone(cfg.width, depth, cfg.mlp_ratio, cfg.cond_width, rngs=rngs, dtype=_dtype(cfg))
+        self.flat_out = _head(cfg.width, n_out, rngs)
+
+    def __call__(self, x: jax.Array, tau: jax.Array) -> jax.Array:
+        return self.flat_out(self.backbone(self.flat_in(x), tau))
+
+
+def _n_prefix(cfg: WAMConfig) -> int:
+    """Size of the flattened history and task."""
+    return cfg.n_hist * cfg.d_z + cfg.d_c
+
+
+def _task_part(cfg: WAMConfig, task):
+    return (task, 1) if cfg.d_c else (None, 1)
+
+
 def _patch(z, a, stride: int):
     """z [..., n, d_z], a [..., n * stride, d_a] -> slot tokens' inputs [..., n, d_z + stride * d_a]."""
     lead = jnp.broadcast_shapes(z.shape[:-2], a.shape[:-2])
@@ -77,6 +110,10 @@ class JointWAM(nnx.Module):
 
     def __init__(self, cfg: WAMConfig, *, rngs: nnx.Rngs):
         self.cfg = cfg
+        if cfg.token_layout == "flat":
+            n_chunk = cfg.n_slots * cfg.d_z + cfg.horizon * cfg.d_a
+            self.net = _FlatNet(cfg, _n_prefix(cfg) + n_chunk, n_chunk, cfg.depth, rngs=rngs)
+            return
         self.prefix = _Prefix(cfg, rngs=rngs)
         if cfg.token_layout == "slot":
             wide = cfg.d_z + cfg.state_stride * cfg.d_a
@@ -92,7 +129,13 @@ class JointWAM(nnx.Module):
 
     def __call__(self, z, a, tau, history, task):
         """z [..., n_slots, d_z], a [..., H, d_a], tau [...] -> (v_z, v_a)."""
-        p, cfg = self.prefix.n_tokens, self.cfg
+        cfg = self.cfg
+        if cfg.token_layout == "flat":
+            y = self.net(_flat((history, 2), _task_part(cfg, task), (z, 2), (a, 2)), tau)
+            n = cfg.n_slots * cfg.d_z
+            return (y[..., :n].reshape(*y.shape[:-1], cfg.n_slots, cfg.d_z),
+                    y[..., n:].reshape(*y.shape[:-1], cfg.horizon, cfg.d_a))
+        p = self.prefix.n_tokens
         if cfg.token_layout == "slot":
             h = self.backbone(_broadcast(self.prefix(history, task) + [self.slot_in(_patch(z, a, cfg.state_stride))]),
                               tau)
@@ -107,6 +150,10 @@ class StateFlow(nnx.Module):
 
     def __init__(self, cfg: WAMConfig, *, rngs: nnx.Rngs):
         self.cfg = cfg
+        if cfg.token_layout == "flat":
+            n_z = cfg.n_slots * cfg.d_z
+            self.net = _FlatNet(cfg, _n_prefix(cfg) + n_z, n_z, cfg.depth, rngs=rngs)
+            return
         self.prefix = _Prefix(cfg, rngs=rngs)
         self.z_in = nnx.Linear(cfg.d_z, cfg.width, rngs=rngs)
         n = self.prefix.n_tokens + cfg.n_slots
@@ -115,6 +162,9 @@ class StateFlow(nnx.Module):
 
     def __call__(self, z, tau, history, task):
         """z [..., n_slots, d_z] -> v_z."""
+        if self.cfg.token_layout == "flat":
+            y = self.net(_flat((history, 2), _task_part(self.cfg, task), (z, 2)), tau)
+            return y.reshape(*y.shape[:-1], self.cfg.n_slots, self.cfg.d_z)
         h = self.backbone(_broadcast(self.prefix(history, task) + [self.z_in(z)]), tau)
         return self.z_out(h[..., self.prefix.n_tokens :, :])
 
@@ -124,6 +174,10 @@ class ActionFlow(nnx.Module):
 
     def __init__(self, cfg: WAMConfig, *, rngs: nnx.Rngs):
         self.cfg = cfg
+        if cfg.token_layout == "flat":  # the clean states enter the one vector directly (Phi_Z is its in-projection)
+            n_a = cfg.horizon * cfg.d_a
+            self.net = _FlatNet(cfg, _n_prefix(cfg) + cfg.n_slots * cfg.d_z + n_a, n_a, cfg.action_depth, rngs=rngs)
+            return
         self.prefix = _Prefix(cfg, rngs=rngs)
         if cfg.token_layout == "slot":  # Phi_Z and the actions leading to each slot in one token
             self.slot_in = nnx.Linear(cfg.d_z + cfg.state_stride * cfg.d_a, cfg.width, rngs=rngs)
@@ -140,6 +194,9 @@ class ActionFlow(nnx.Module):
     def __call__(self, a, tau, history, task, context):
         """a [..., H, d_a], context [..., n_slots, d_z] -> v_a."""
         cfg = self.cfg
+        if cfg.token_layout == "flat":
+            y = self.net(_flat((history, 2), _task_part(cfg, task), (context, 2), (a, 2)), tau)
+            return y.reshape(*y.shape[:-1], cfg.horizon, cfg.d_a)
         if cfg.token_layout == "slot":
             h = self.backbone(_broadcast(self.prefix(history, task) +
                                          [self.slot_in(_patch(context, a, cfg.state_stride))]), tau)
@@ -170,7 +227,10 @@ def build(cfg: WAMConfig, seed: int = 0) -> nnx.Module:
 
 
 def backbones(model: nnx.Module) -> list:
-    """The transformer backbones of a model (one for joint and world models, two for stage-wise)."""
+    """The transformer backbones of a model (one for joint and world models, two for stage-wise; none for
+    the flat layout, whose MLP blocks have no attention to lay out)."""
+    if model.cfg.token_layout == "flat":
+        return []
     if isinstance(model, StageWiseWAM):
         return [model.state.backbone, model.action.backbone]
     return [model.backbone]

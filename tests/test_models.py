@@ -38,11 +38,11 @@ def _randomize_heads(model, seed=0):
     return nnx.merge(graphdef, randomize_heads(nnx.to_pure_dict(params), seed, scale=0.3))
 
 
-@pytest.fixture(scope="module")
-def trained_joint():
+def _train_joint(**layout):
+    """300 steps of the joint model on the synthetic system: (cfg, graphdef, EMA params, normalizer, losses)."""
     z, a, c = _synthetic()
     norm = normalize.fit(z, a, c)
-    cfg = WAMConfig(arch="joint", **TINY)
+    cfg = WAMConfig(arch="joint", **TINY | layout)
     tcfg = train.TrainConfig(steps=300, batch_size=64, lr=2e-3, warmup=20, steps_per_call=50, ema_decay=0.9,
                              progress=False)
     graphdef, params = nnx.split(wam.build(cfg), nnx.Param)
@@ -55,6 +55,11 @@ def trained_joint():
         state, l = run(state, jax.random.PRNGKey(i), i * tcfg.steps_per_call, tcfg.steps)
         losses.append(np.asarray(l))
     return cfg, graphdef, state[1], norm, np.concatenate(losses)
+
+
+@pytest.fixture(scope="module")
+def trained_joint():
+    return _train_joint()
 
 
 def test_loss_decreases_within_a_few_hundred_steps(trained_joint):
@@ -143,7 +148,8 @@ def test_joint_jacobian_has_state_to_action_block(trained_joint):
     assert float(jnp.abs(j_za).max()) > 1e-4
 
 
-def test_models_accept_batches_and_single_samples():
+@pytest.mark.parametrize("layout", ["step", "flat"])
+def test_models_accept_batches_and_single_samples(layout):
     """Every row of a batched call equals the single-sample call on that row: distinct random inputs and
     flow times per row, every output of every flow. Batched and unbatched float32 matmuls may sum in another
     order: outputs are O(1), so rtol = atol = 1e-5 (~100 ulp) is far below a mix-up of rows (they differ by
@@ -154,7 +160,7 @@ def test_models_accept_batches_and_single_samples():
     a, task = jax.random.normal(ks[2], (b, h, 2)), jax.random.normal(ks[3], (b, 2))
     ctx, tau = jax.random.normal(ks[4], (b, n_slots, 4)), jnp.array([0.1, 0.5, 0.9])
     for arch in ("joint", "stagewise", "world"):
-        kw = dict(TINY) | ({"d_a": 0} if arch == "world" else {})
+        kw = dict(TINY, token_layout=layout) | ({"d_a": 0} if arch == "world" else {})
         model = _randomize_heads(wam.build(WAMConfig(arch=arch, **kw)))
         if arch == "joint":
             calls = {"joint": (model, (z, a, tau, hist, task))}
@@ -461,3 +467,61 @@ def test_slot_tokens_hold_a_slot_and_the_actions_that_lead_to_it(arch):
         v_a, w_a = model.action(a, tau, hist, task, z), model.action(swap_a, tau, hist, task, swap_z)
     np.testing.assert_allclose(w_a, np.concatenate([np.asarray(v_a)[4:], np.asarray(v_a)[:4]]), atol=1e-5)
     assert v_a.shape == (8, 2)
+
+
+def _np_flat_net(net, x, tau):
+    """The flat layout's network written out in numpy from its parameters (models.layers.MLPBackbone)."""
+    p = lambda layer: (np.asarray(layer.kernel[...], np.float64), np.asarray(layer.bias[...], np.float64))  # noqa: E731
+    silu = lambda u: u / (1.0 + np.exp(-u))  # noqa: E731
+    gelu = lambda u: 0.5 * u * (1.0 + np.tanh(np.sqrt(2.0 / np.pi) * (u + 0.044715 * u**3)))  # noqa: E731
+    norm = lambda u: (u - u.mean(-1, keepdims=True)) / np.sqrt(u.var(-1, keepdims=True) + 1e-6)  # noqa: E731
+    lin = lambda layer, u: u @ p(layer)[0] + p(layer)[1]  # noqa: E731
+    bb = net.backbone
+    half = bb.time.width // 2
+    angles = 1000.0 * tau * np.exp(-np.log(10000.0) * np.arange(half) / half)
+    c = lin(bb.time.fc2, silu(lin(bb.time.fc1, np.concatenate([np.sin(angles), np.cos(angles)]))))
+    h = lin(net.flat_in, x)
+    for blk in bb.blocks:
+        shift, scale, gate = np.split(lin(blk.ada, silu(c)), 3)
+        h = h + gate * lin(blk.fc2, gelu(lin(blk.fc1, norm(h) * (1.0 + scale) + shift)))
+    shift, scale = np.split(lin(bb.final, silu(c)), 2)
+    return lin(net.flat_out, norm(h) * (1.0 + scale) + shift)
+
+
+def test_flat_layout_is_one_vector_through_adaln_mlp_blocks():
+    """token_layout='flat': the joint field is [v_Z; v_A] = head(MLP blocks([history; task; Z; A])) with
+    adaLN-Zero modulation from the flow time, as written out in numpy (float64) from the parameters, to
+    float32 rounding; it has no attention (no backbones to lay out), and untrained it is v = 0."""
+    cfg = WAMConfig(arch="joint", **TINY | {"token_layout": "flat", "depth": 2, "mlp_ratio": 2.0})
+    assert wam.backbones(wam.build(cfg)) == []
+    z0, a0 = jnp.ones((2, 4)), jnp.ones((8, 2))
+    assert all(float(jnp.abs(v).max()) == 0.0 for v in wam.build(cfg)(z0, a0, 0.3, jnp.ones((2, 4)), jnp.ones(2)))
+    model = _randomize_heads(wam.build(cfg, seed=1))
+    rng = np.random.default_rng(0)
+    z, a = rng.normal(size=(2, 4)).astype(np.float32), rng.normal(size=(8, 2)).astype(np.float32)
+    hist, task, tau = rng.normal(size=(2, 4)).astype(np.float32), rng.normal(size=(2,)).astype(np.float32), 0.3
+    v_z, v_a = model(z, a, tau, hist, task)
+    y = _np_flat_net(model.net, np.concatenate([hist.ravel(), task, z.ravel(), a.ravel()]).astype(np.float64), tau)
+    np.testing.assert_allclose(np.asarray(v_z).ravel(), y[:8], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(v_a).ravel(), y[8:], rtol=1e-4, atol=1e-5)
+    # Stage-wise: the action flow reads [history; task; context; A], the state flow [history; task; Z].
+    sw = _randomize_heads(wam.build(WAMConfig(arch="stagewise", **TINY | {"token_layout": "flat"}), seed=2))
+    ctx = rng.normal(size=(2, 4)).astype(np.float32)
+    np.testing.assert_allclose(
+        np.asarray(sw.action(a, tau, hist, task, ctx)).ravel(),
+        _np_flat_net(sw.action.net, np.concatenate([hist.ravel(), task, ctx.ravel(), a.ravel()]), tau),
+        rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(sw.state(z, tau, hist, task)).ravel(),
+                               _np_flat_net(sw.state.net, np.concatenate([hist.ravel(), task, z.ravel()]), tau),
+                               rtol=1e-4, atol=1e-5)
+
+
+def test_flat_joint_model_learns_and_its_actions_read_its_states():
+    """The flat model trains on the synthetic system as the transformer does (loss halves in 300 steps) and
+    its action velocity depends on the state slots (a nonzero d v_A / d Z block)."""
+    cfg, graphdef, params, _, losses = _train_joint(token_layout="flat", width=64, mlp_ratio=2.0)
+    assert losses[-50:].mean() < 0.5 * losses[:50].mean()
+    model = nnx.merge(graphdef, params)
+    z, a = jax.random.normal(jax.random.PRNGKey(2), (2, 4)), jax.random.normal(jax.random.PRNGKey(3), (8, 2))
+    j_za = jax.jacrev(lambda z_: model(z_, a, 0.5, jnp.zeros((2, 4)), jnp.zeros(2))[1])(z)
+    assert float(jnp.abs(j_za).max()) > 1e-4
