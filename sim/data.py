@@ -184,15 +184,8 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
         """The fork's state with, at probability fork_kick_prob, a kick of its own in its first steps."""
         if cfg.fork_kick_prob == 0:
             return state
-        active_key, time_key, angle_key = jax.random.split(key, 3)
-        active = jax.random.bernoulli(active_key, cfg.fork_kick_prob)
-        time = state.info["step"] + jax.random.randint(time_key, (), 0, cfg.fork_kick_within)
-        velocity = disturbance.kick_velocity(angle_key, env.config.disturb_magnitude)
-        info = dict(state.info)
-        info["disturb_time"] = jnp.where(active, time, info["disturb_time"]).astype(info["disturb_time"].dtype)
-        info["disturb_velocity"] = jnp.where(active, velocity, info["disturb_velocity"]).astype(
-            info["disturb_velocity"].dtype)
-        return state.replace(info=info)
+        return state.replace(info=disturbance.rescheduled(state.info, key, cfg.fork_kick_within,
+                                                          env.config.disturb_magnitude, cfg.fork_kick_prob))
 
     def run(state, plan, key):
         stale_key, length_key, noise_key = jax.random.split(key, 3)

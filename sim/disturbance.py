@@ -59,6 +59,24 @@ def kick_velocity(key: jax.Array, magnitude: float) -> jax.Array:
     return (magnitude * jnp.stack([jnp.cos(angle), jnp.sin(angle)])).astype(jnp.float32)
 
 
+def rescheduled(info: dict, key: jax.Array, within: int, magnitude: float, prob: float | jax.Array = 1.0) -> dict:
+    """``info`` whose disturbance is, at probability ``prob``, replaced by a kick of its own.
+
+    The kick fires at control step ``info["step"] + k``, k ~ U{0..within-1}, with ``magnitude`` in a uniform
+    direction: a fork (sim.data) or a launch (fbfm coupling) whose first ``within`` steps hold a kick, which
+    the states realised in those steps reveal. Without the replacement, ``info`` is returned unchanged.
+    """
+    active_key, time_key, angle_key = jax.random.split(key, 3)
+    active = jax.random.bernoulli(active_key, prob)
+    time = info["step"] + jax.random.randint(time_key, (), 0, within)
+    velocity = kick_velocity(angle_key, magnitude)
+    info = dict(info)
+    info["disturb_time"] = jnp.where(active, time, info["disturb_time"]).astype(info["disturb_time"].dtype)
+    info["disturb_velocity"] = jnp.where(active, velocity, info["disturb_velocity"]).astype(
+        info["disturb_velocity"].dtype)
+    return info
+
+
 def apply(data: mjx.Data, info: dict, dofs: tuple[int, int]) -> mjx.Data:
     """Add the episode's velocity kick to ``qvel[dofs]`` if this is the disturbance step.
 

@@ -74,10 +74,12 @@ def test_jacobian_blocks_are_the_spectral_norms_of_the_full_jacobian(ckpts, arch
 @pytest.mark.slow
 def test_oracle_distance_of_fbfm_tends_to_rtc_as_the_gain_vanishes(ckpts):
     """FBFM is RTC plus a state term scaled by kp (eq. fbfm-guided-field): at kp = 1e-7 its fresh actions, hence
-    its oracle distance, are RTC's; every distance and the seed spread are finite and positive."""
+    its oracle distance, are RTC's; every distance and the seed spread are finite and positive. Run with a kick
+    inside every launch's delay (--kick-in-delay), where the observed states differ most from the prediction."""
     cfg = coupling.CouplingConfig(tasks=("push",), archs=("joint",), episodes=2, delay=4, kp=1e-7, num_steps=4,
-                                  checkpoints=str(ckpts))
+                                  checkpoints=str(ckpts), kick_in_delay=True)
     cell = coupling.analyse_cell(cfg, "push", "joint")
+    assert cell["kick_in_delay"] is True
     dist = cell["oracle_distance"]
     assert cell["launches"] == 2 * 9  # (150 - 4 - 4 - 4) // 16 + 1 launches per 150-step episode
     np.testing.assert_allclose(dist["fbfm"], dist["rtc"], rtol=1e-4)

@@ -235,3 +235,23 @@ def test_importing_the_tasks_prints_nothing():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert out.stdout == "", out.stdout
+
+
+def test_rescheduled_kick_fires_within_its_window_at_the_given_magnitude():
+    """disturbance.rescheduled: at prob 1 every kick lands in [step, step + within) with |v| = magnitude and the
+    direction kick_velocity draws from the same key's third part; at prob 0 the info is bitwise unchanged."""
+    from sim import disturbance
+
+    info = {"step": jnp.int32(17), "disturb_time": jnp.int32(NO_DISTURBANCE),
+            "disturb_velocity": jnp.zeros(2, jnp.float32)}
+    keys = jax.random.split(jax.random.PRNGKey(0), 256)
+    kicked = jax.vmap(lambda k: disturbance.rescheduled(info, k, 5, 0.35))(keys)
+    times = np.asarray(kicked["disturb_time"])
+    assert times.dtype == np.int32 and set(np.unique(times)) == set(range(17, 22))
+    np.testing.assert_allclose(np.linalg.norm(kicked["disturb_velocity"], axis=-1), 0.35, rtol=1e-6)
+    third = jax.vmap(lambda k: jax.random.split(k, 3)[2])(keys)
+    drawn = jax.vmap(lambda k: disturbance.kick_velocity(k, 0.35))(third)
+    np.testing.assert_array_equal(kicked["disturb_velocity"], drawn)
+    calm = jax.vmap(lambda k: disturbance.rescheduled(info, k, 5, 0.35, prob=0.0))(keys)
+    assert np.all(np.asarray(calm["disturb_time"]) == NO_DISTURBANCE)
+    assert not np.any(np.asarray(calm["disturb_velocity"]))

@@ -24,6 +24,11 @@ whatever the gain. Two cheap screens, run before any closed-loop success:
   compared (RMS, environment units) with the synchronous replan from the true
   state at t0 + d, the oracle a delay-free policy would execute. The same
   replan from a second noise draw gives the seed spread, the floor.
+  With `--kick-in-delay` every launch instead carries a kick of its own at a
+  step drawn uniformly within its delay (the task's magnitude, a uniform
+  direction; `sim.disturbance.rescheduled`): the case FBFM exists for, where
+  the observed states reveal what the history cannot, and which the task's
+  own rate puts in only a few percent of launches.
 
 All in model coordinates except (b)'s distances, which are in action units.
 """
@@ -73,6 +78,8 @@ class CouplingConfig:
     """solver steps of the stage-wise action flow: an integer in [1, 1000]"""
     action_noise: float = 0.1
     """std of the driving expert's AR(1) action noise (sim.data's default): a finite number in [0, 1]"""
+    kick_in_delay: bool = False
+    """give every launch a kick of the task's magnitude at a uniform step within its delay (d)"""
     seed: int = 0
     """seed of the rollouts and the chunk noise: an integer in [0, 2^31 - 8]"""
     name: str = "coupling"
@@ -187,10 +194,12 @@ class _Model:
 def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
     """Both screens for one (task, arch) checkpoint; per-launch means and their spread."""
     from models import checkpoint
-    from sim import registry
+    from sim import disturbance, registry
 
     ckpt = checkpoint.load(wiring.checkpoint_path(cfg.checkpoints, task, arch), task=task, arch=arch)
     env = registry.load(task)
+    if cfg.kick_in_delay and not hasattr(env.config, "disturb_magnitude"):
+        raise ValueError(f"--kick-in-delay needs a task with disturbances; {task} has none")
     expert = registry.get_expert(env)
     model = _Model(cfg, ckpt)
     mc, d, s = ckpt.config, cfg.delay, cfg.s
@@ -213,6 +222,9 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
 
     def launch(state, zbuf, t0, key):
         k_prev, k_noise, k_o1, k_o2 = jax.random.split(key, 4)
+        if cfg.kick_in_delay:  # this launch's own kick; the driving rollout goes on from the unkicked state
+            state = state.replace(info=disturbance.rescheduled(state.info, jax.random.fold_in(key, 7), d,
+                                                               env.config.disturb_magnitude))
         task_c = env.condition(state)
         prev = model.native(rollout.Condition(_history(zbuf, t0 - s, mc), task_c), k_prev)
         # RTC's aligned target: the previous chunk's actions from s on (App. C); its first d are committed.
@@ -269,7 +281,7 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
     at_half = int(np.argmin(np.abs(taus - 0.5)))
     return {
         "task": task, "arch": arch, "checkpoint": str(wiring.checkpoint_path(cfg.checkpoints, task, arch)),
-        "launches": int(n), "delay": d, "execution": s, "kp": cfg.kp,
+        "launches": int(n), "delay": d, "execution": s, "kp": cfg.kp, "kick_in_delay": cfg.kick_in_delay,
         "oracle_distance": {m: dist[m][0] for m in METHODS},
         "oracle_distance_se": {m: dist[m][1] for m in METHODS},
         "oracle_seed_spread": mean_se(flat["spread"])[0],
@@ -339,7 +351,8 @@ def main(cfg: CouplingConfig) -> int:
         print(f"{c['task'] + '/' + c['arch']:24s} {o['none']:7.3f} {o['rtc']:7.3f} {o['fbfm']:7.3f} "
               f"{c['oracle_seed_spread']:7.3f} {c['fresh_from_observed_slots_at_tau_0.5']:8.3f} "
               f"{c['fresh_from_prefix_at_tau_0.5']:8.3f}")
+    kicked = "; every launch with a kick inside its delay" if cfg.kick_in_delay else ""
     print("oracle distance: RMS of each method's fresh actions from the delay-free replan (action units); "
-          "spread: the replan's own seed-to-seed RMS; J: endpoint-Jacobian spectral norms at tau = 0.5")
+          "spread: the replan's own seed-to-seed RMS; J: endpoint-Jacobian spectral norms at tau = 0.5" + kicked)
     print(f"wrote {pathlib.Path(cfg.out) / cfg.name}.json and .png")
     return 0
