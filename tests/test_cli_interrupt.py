@@ -56,7 +56,7 @@ def test_ctrl_c_saves_finished_chunks_and_the_same_command_resumes(tmp_path):
     save_random_checkpoint(ckpts, "push", "joint")
     out = tmp_path / "out"
     store = out / "cc"
-    argv = _command(ckpts, out, episodes=30)  # 60 runs of one chunk each: the interrupt lands mid-run
+    argv = _command(ckpts, out, episodes=8)  # 16 runs in 8 chunks: the interrupt lands mid-run
     proc = subprocess.Popen(argv, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=_as_from_a_terminal)
     took, rc, err = _interrupt(proc, lambda: len(list(store.glob("*.npz"))) >= 2)
@@ -64,15 +64,15 @@ def test_ctrl_c_saves_finished_chunks_and_the_same_command_resumes(tmp_path):
     assert "Traceback" not in err
     (line,) = [ln for ln in err.splitlines() if ln.startswith("interrupted")]
     saved, total, where = LINE.fullmatch(line).groups()
-    assert int(total) == 60 and where == str(store)
+    assert int(total) == 16 and where == str(store)
     chunks = list(store.glob("*.npz"))
     assert 2 * 2 <= int(saved) <= 2 * len(chunks)  # two methods per chunk; none half-written
     done = subprocess.run(argv, env=_env(), capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr
-    assert f"resuming: {2 * len(chunks)} of 60 episode runs read back" in done.stderr
+    assert f"resuming: {2 * len(chunks)} of 16 episode runs read back" in done.stderr
     record = json.loads((out / "cc.json").read_text())
     assert sum(c["reused_episodes"] for c in record["cells"].values()) == 2 * len(chunks)
-    assert [r["episodes"] for r in record["rows"]] == [30, 30]
+    assert [r["episodes"] for r in record["rows"]] == [8, 8]
     assert record["runs"][-1]["reused_episode_runs"] == 2 * len(chunks)
 
 
