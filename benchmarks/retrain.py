@@ -57,13 +57,14 @@ def make_data(task: str, out: pathlib.Path, episodes: int, seed: int, recipe: st
 def train_command(task: str, arch: str, latents: str, run: pathlib.Path, args) -> list[str]:
     """One `models.train` process (the same run as `fbfm train` with these flags)."""
     flags = {name: getattr(args, name) for name in TRAIN_FLAGS}
-    code = ("import sys, json; from models import train; "
-            "cfg = train.TrainConfig(**json.loads(sys.argv[1])); train.train(cfg)")
+    code = ("import sys, json; from models import train; from fbfm_jax.apps import provenance; "
+            "cfg = train.TrainConfig(**json.loads(sys.argv[1])); "
+            "train.train(cfg, provenance=provenance.record(sys.argv[2]))")
     cfg = dict(task=task, arch=arch, data=latents, out=str(run), steps_per_call=args.steps_per_call,
                val_every=args.val_every, progress=False, **flags)
     if args.init:  # warm start: the checkpoint's own normalisation and config are kept (models.train)
         cfg["init"] = str(pathlib.Path(args.init) / f"{task}_{arch}.ckpt")
-    return [sys.executable, "-c", code, json.dumps(cfg)]
+    return [sys.executable, "-c", code, json.dumps(cfg), "models.train.train(TrainConfig(**" + json.dumps(cfg) + "))"]
 
 
 def main(argv=None) -> None:

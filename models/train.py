@@ -231,10 +231,12 @@ def _load_demos(cfg: TrainConfig, load_source=latent_source):
                                                            for s, p in zip(sources, parts, strict=True)]})
 
 
-def train(cfg: TrainConfig, load_source=latent_source) -> dict:
+def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None = None) -> dict:
     """Runs (or resumes) a training run; returns its record (also in out/train.json).
 
-    `load_source(cfg, source)` reads one data source (default: latent `.npz` files only).
+    `load_source(cfg, source)` reads one data source (default: latent `.npz` files only); `provenance`
+    (command, commit, date, versions: `fbfm_jax.apps.provenance.record`, which models cannot import) is
+    stored in the record as given.
     """
     out = pathlib.Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -316,7 +318,7 @@ def train(cfg: TrainConfig, load_source=latent_source) -> dict:
         "steps_per_s": (steps_done - warm_steps) / (time.time() - t_warm) if t_warm and steps_done > warm_steps
         else None,
         "device": jax.devices()[0].device_kind, "jax": jax.__version__,
-    }
+    } | ({"provenance": provenance} if provenance else {})
     checkpoint.save(out / "model.ckpt", mcfg, state[1], norm, record)
     atomic_write_text(out / "train.json", json.dumps(record, indent=2, default=str))
     return record

@@ -1,5 +1,7 @@
 """The goal-queue condition map: its closed form, and that training windows and the policy read the same condition."""
 
+import json
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -79,8 +81,12 @@ def test_warm_start_may_change_only_the_condition_map(tmp_path):
     dataset.save_latents(data, z, a, c, {"task": "push_sequence"})
     small = dict(task="push_sequence", data=str(data), steps=50, batch_size=16, steps_per_call=50, val_every=50,
                  horizon=8, width=16, depth=1, progress=False)
-    first = train.train(train.TrainConfig(out=str(tmp_path / "a"), **small))
+    origin = {"command": "fbfm train --task push_sequence", "commit": "abc1234"}
+    first = train.train(train.TrainConfig(out=str(tmp_path / "a"), **small), provenance=origin)
     assert first["model_config"]["condition_map"] == "identity"
+    # The run's record carries the provenance it was given, in train.json and inside the checkpoint.
+    assert json.loads((tmp_path / "a" / "train.json").read_text())["provenance"] == origin
+    assert checkpoint.load(tmp_path / "a" / "model.ckpt").meta["provenance"] == origin
     init = str(tmp_path / "a" / "model.ckpt")
     second = train.train(train.TrainConfig(out=str(tmp_path / "b"), init=init, condition_map="goal_queue", **small))
     assert second["model_config"]["condition_map"] == "goal_queue"

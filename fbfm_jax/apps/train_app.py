@@ -24,10 +24,10 @@ class TrainFlags(TrainConfig):
 
 
 def train_main(cfg) -> int:
-    from fbfm_jax.apps import demos
+    from fbfm_jax.apps import demos, provenance
     from models import train
 
-    record = train.train(cfg, load_source=demos.load_source)
+    record = train.train(cfg, load_source=demos.load_source, provenance=provenance.record())
     print(json.dumps({k: record[k] for k in ("task", "arch", "steps", "params", "final_train_loss",
                                              "final_val_loss", "steps_per_s", "device")}, indent=2))
     print(f"wrote {cfg.out}/model.ckpt, loss.csv, loss.png, train.json")
