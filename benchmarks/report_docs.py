@@ -217,7 +217,9 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "`fbfm coupling`: the endpoint-Jacobian blocks of the fresh actions (those that execute after the delay) "
      "with respect to the observed state slots and the committed prefix, and each method's distance from the "
      "delay-free replan over launch states of disturbed rollouts. A model whose fresh actions ignore their "
-     "chunk's states gives FBFM nothing to act through (eq. fbfm-guided-field)."),
+     "chunk's states gives FBFM nothing to act through (eq. fbfm-guided-field). Runs named `*_kicked` give every "
+     "launch a kick of its own inside the delay (`--kick-in-delay`): the case FBFM is for, where the observed "
+     "states tell what the history cannot, and where the oracle distance stands well above the seed spread."),
     ("models_listen", "Self-consistent chunks: the shipped joint models fine-tuned",
      "The shipped joint checkpoints, warm-started and trained further on self-consistent chunks (`fbfm data`'s "
      "default recipe: forks of the simulator at visited states, stale-prefix forks), against the shipped ones on "

@@ -260,8 +260,9 @@ def coupling_table(camp: Campaign, run: str) -> list[str]:
                    f"{num(c['fresh_from_observed_slots_at_tau_0.5'])} | {num(c['fresh_from_prefix_at_tau_0.5'])} | "
                    f"{num(c['fbfm_max_abs_action'])} |")
     cfg = record["config"]
+    kicked = ", every launch with a kick of its own inside the delay" if cfg.get("kick_in_delay") else ""
     return out + ["", f"Oracle distance: RMS of each method's fresh actions from the delay-free replan, action units, "
-                  f"delay {cfg['delay']}, kp {cfg['kp']}; J: endpoint-Jacobian spectral norms at tau = 0.5 "
+                  f"delay {cfg['delay']}, kp {cfg['kp']}{kicked}; J: endpoint-Jacobian spectral norms at tau = 0.5 "
                   f"(model units). Record {link(camp.rel(run))}; plot {link(camp.rel(run, '.png'))}; "
                   f"{provenance(record)}.", ""]
 

@@ -94,3 +94,14 @@ def test_config_refuses_bad_values():
         coupling.CouplingConfig(tasks=("ball_collision",))
     with pytest.raises(ValueError, match=r"--episodes: an integer in \[1, 100000\]; got 0"):
         coupling.CouplingConfig(episodes=0)
+
+
+def test_recorded_command_parses_back_to_the_config():
+    """The command a record stores is one `fbfm coupling` accepts, and it rebuilds the same config (booleans as
+    tyro's --flag / --no-flag)."""
+    from fbfm_jax.apps import cli
+
+    cfg = coupling.CouplingConfig(tasks=("push",), kp=10.0, kick_in_delay=True, name="k")
+    line = coupling.command(cfg)
+    assert "--kick-in-delay" in line.split() and "True" not in line.split()
+    assert cli.parse(coupling.CouplingConfig, line.split()[2:], "fbfm coupling") == cfg

@@ -302,8 +302,12 @@ def command(cfg: CouplingConfig) -> str:
     for field in dataclasses.fields(cfg):
         value = getattr(cfg, field.name)
         if value != getattr(default, field.name):
+            flag = f"--{field.name.replace('_', '-')}"
+            if isinstance(value, bool):  # tyro's boolean flags: --flag / --no-flag
+                flags.append(flag if value else f"--no-{flag[2:]}")
+                continue
             shown = " ".join(map(str, value)) if isinstance(value, tuple) else value
-            flags.append(f"--{field.name.replace('_', '-')} {shown}")
+            flags.append(f"{flag} {shown}")
     return " ".join(["fbfm coupling", *flags])
 
 
