@@ -229,6 +229,12 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "quarter of the forks get a kick of their own in their first 8 steps (`fbfm data --fork-kick-prob 0.25`): "
      "the states FBFM observes during the delay then carry what the history cannot tell. The paired rows under "
      "'Paired checks across stores' set them against `models_listen` on the same episodes."),
+    ("flat_cpu", "A model that trains on the CPU: the flat layout from scratch",
+     "Joint models of the flat layout (`fbfm train --token-layout flat`: the chunk, its history and goal as one "
+     "vector through adaLN-Zero MLP blocks, 3M parameters) trained from scratch on one core each of the 2-core "
+     "machine within 80 minutes, on self-consistent chunks of which half carry fork kicks (the `models_listen` and "
+     "`fork_kicks` data together: an eighth of the forks kicked); evaluated on the episodes of `fork_kicks`. "
+     "The training records hold each run's command, data and wall time."),
     ("retrain_scratch", "Self-consistent chunks from scratch at a tenth of the samples",
      "Models trained from scratch on self-consistent chunks (slot tokens) with a tenth of the shipped models' "
      "training samples: what such a budget buys in the closed loop."),
@@ -252,8 +258,8 @@ def findings_page(root: pathlib.Path) -> str:
         for run in camp.runs:
             out += run_section(camp, run)
     out += [f"## {len(number) + 1}. Paired checks across stores", "",
-            "Fork kicks against the fine-tune without them, Jacobian reuse and the attention layouts against the "
-            "default program, on the same episodes:", ""]
+            "Fork kicks and the CPU-trained flat models against the fine-tune without kicks, Jacobian reuse and the "
+            "attention layouts against the default program, on the same episodes:", ""]
     out += paired_rows(root, FINDINGS_PAIRS)
     sources = ", ".join(str(number[n]) for n in ("gain_search", "prediction", "mechanism") if n in number)
     out += [f"## {len(number) + 2}. Beside the paper's figures", "",
@@ -386,6 +392,8 @@ def with_headline(readme: str, root: pathlib.Path) -> str:
 # computes them: (A, B, cell, method, what B changes against A); A and B are campaign/run.
 FINDINGS_PAIRS = [
     *(("models_listen/finetuned_joint", "fork_kicks/kicked_joint", f"{task}/joint", method, "fork kicks")
+      for task in ("push", "ball_stop") for method in ("sync", "none", "rtc", "fbfm")),
+    *(("models_listen/finetuned_joint", "flat_cpu/flat_joint", f"{task}/joint", method, "flat, CPU-trained")
       for task in ("push", "ball_stop") for method in ("sync", "none", "rtc", "fbfm")),
     ("grid_cpu/push_ball_stop", "jacobian_reuse/push", "push/joint", "rtc", "Jacobian reuse, RTC"),
     ("grid_cpu/push_ball_stop", "jacobian_reuse/push", "push/joint", "fbfm", "Jacobian reuse, FBFM"),
