@@ -234,6 +234,7 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "vector through adaLN-Zero MLP blocks, 3M parameters) trained from scratch on one core each of the 2-core "
      "machine within 80 minutes, on self-consistent chunks of which half carry fork kicks (the `models_listen` and "
      "`fork_kicks` data together: an eighth of the forks kicked); evaluated on the episodes of `fork_kicks`. "
+     "A stage-wise push model of the same layout (2.3M parameters, 67 minutes on the 2 cores) beside them. "
      "The training records hold each run's command, data and wall time."),
     ("retrain_scratch", "Self-consistent chunks from scratch at a tenth of the samples",
      "Models trained from scratch on self-consistent chunks (slot tokens) with a tenth of the shipped models' "
