@@ -1,9 +1,10 @@
 """Test-session set-up: environment defaults and the persistent compilation cache.
 
 Sets MUJOCO_GL=egl, no GPU memory preallocation and small notebook sizes (unless
-already set), and points JAX's persistent compilation cache at `.jax_cache` (or
-$FBFM_JAX_CACHE), so that repeated CI runs and the notebook kernels reuse XLA
-programs compiled by earlier tests, which keeps the suite within its CPU budget.
+already set), XLA's cheap LLVM pipeline (XLA_FLAGS, appended), and points
+JAX's persistent compilation cache at `.jax_cache` (or $FBFM_JAX_CACHE), so
+that repeated CI runs and the notebook kernels reuse XLA programs compiled by
+earlier tests, which keeps the suite within its CPU budget.
 No numerics checks are switched on: NaN and Inf propagate as JAX does by
 default, and tests that care about them assert on them explicitly.
 
@@ -19,6 +20,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # Notebooks executed by nbmake inherit this environment: small sizes, the shared cache.
 os.environ.setdefault("FBFM_NOTEBOOK_SIZE", "small")
+# The suite's time is mostly XLA compiles of programs that then run for milliseconds, so it compiles them with
+# LLVM's cheap pipeline: about a fifth less compile time, programs about twice as slow to run. Set before any
+# backend starts; subprocesses and notebook kernels inherit it. FBFM_TEST_FULL_OPT=1 keeps XLA's defaults.
+FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if os.environ.get("FBFM_TEST_FULL_OPT") != "1" and FAST_COMPILE_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_FLAGS}".strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -41,10 +41,15 @@ SCRIPT = textwrap.dedent(
 )
 
 
+def _flags(devices: int) -> str:
+    """XLA_FLAGS of a subprocess with `devices` CPU devices, keeping the session's own (tests/conftest.py)."""
+    return f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
+
+
 @pytest.mark.slow
 def test_sharded_equals_unsharded_and_splits_the_batch():
     root = pathlib.Path(__file__).resolve().parents[1]
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
+    env = dict(os.environ, XLA_FLAGS=_flags(4), JAX_PLATFORMS="cpu",
                PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.run([sys.executable, "-c", SCRIPT], env=env, cwd=root, capture_output=True, text=True,
                           timeout=600)
@@ -73,7 +78,7 @@ def _eval_processes(root, argv, n, devices_each, logs, timeout=600):
     port = _free_port()
     procs, files = [], []
     for i in range(n):
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices_each}",
+        env = dict(os.environ, XLA_FLAGS=_flags(devices_each),
                    JAX_PLATFORMS="cpu", PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         if n > 1:
             env |= {"FBFM_COORDINATOR": f"localhost:{port}", "FBFM_NUM_PROCESSES": str(n), "FBFM_PROCESS_ID": str(i)}
