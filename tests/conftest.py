@@ -21,9 +21,11 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # Notebooks executed by nbmake inherit this environment: small sizes, the shared cache.
 os.environ.setdefault("FBFM_NOTEBOOK_SIZE", "small")
 # The suite's time is mostly XLA compiles of programs that then run for milliseconds, so it compiles them with
-# LLVM's cheap pipeline: about a fifth less compile time, programs about twice as slow to run. Set before any
+# LLVM's cheap pipeline and XLA's older elementwise emitters: about half the compile time of an evaluation program,
+# which then runs about twice as slowly. Set before any
 # backend starts; subprocesses and notebook kernels inherit it. FBFM_TEST_FULL_OPT=1 keeps XLA's defaults.
-FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true "
+                      "--xla_cpu_use_fusion_emitters=false")
 if os.environ.get("FBFM_TEST_FULL_OPT") != "1" and FAST_COMPILE_FLAGS not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_FLAGS}".strip()
 
