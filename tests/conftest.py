@@ -15,6 +15,8 @@ nbmake, are marked here).
 
 import os
 import pathlib
+import subprocess
+import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
@@ -22,12 +24,34 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 os.environ.setdefault("FBFM_NOTEBOOK_SIZE", "small")
 # The suite's time is mostly XLA compiles of programs that then run for milliseconds, so it compiles them with
 # LLVM's cheap pipeline and XLA's older elementwise emitters: about half the compile time of an evaluation program,
-# which then runs about twice as slowly. Set before any
-# backend starts; subprocesses and notebook kernels inherit it. FBFM_TEST_FULL_OPT=1 keeps XLA's defaults.
-FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true "
+# which then runs about twice as slowly. FBFM_TEST_FULL_OPT=1 keeps XLA's defaults.
+FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true",
                       "--xla_cpu_use_fusion_emitters=false")
-if os.environ.get("FBFM_TEST_FULL_OPT") != "1" and FAST_COMPILE_FLAGS not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_FLAGS}".strip()
+
+
+def _xla_accepts(flags: str) -> bool:
+    """Whether this jaxlib's XLA knows every flag in `flags`: an unknown one aborts the process that reads it, and
+    XLA drops flags between releases (the emitter switch is gone from newer ones)."""
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+    probe = [sys.executable, "-c", "import jax.numpy as jnp; jnp.ones(1).block_until_ready()"]
+    return subprocess.run(probe, env=env, capture_output=True, timeout=300).returncode == 0
+
+
+def _fast_compile_flags() -> None:
+    """Appends the accepted fast-compile flags to XLA_FLAGS once, before any backend starts: in pytest's main process,
+    whose environment the xdist workers, subprocesses and notebook kernels inherit."""
+    if os.environ.get("FBFM_TEST_FULL_OPT") == "1" or os.environ.get("FBFM_TEST_XLA_FLAGS_SET") == "1":
+        return
+    base = os.environ.get("XLA_FLAGS", "")
+    for n in range(len(FAST_COMPILE_FLAGS), 0, -1):  # the newest flag may be the one a release dropped
+        flags = f"{base} {' '.join(FAST_COMPILE_FLAGS[:n])}".strip()
+        if _xla_accepts(flags):
+            os.environ["XLA_FLAGS"] = flags
+            break
+    os.environ["FBFM_TEST_XLA_FLAGS_SET"] = "1"
+
+
+_fast_compile_flags()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
