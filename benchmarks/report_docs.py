@@ -236,6 +236,12 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "`fork_kicks` data together: an eighth of the forks kicked); evaluated on the episodes of `fork_kicks`. "
      "A stage-wise push model of the same layout (2.3M parameters, 67 minutes on the 2 cores) beside them. "
      "The training records hold each run's command, data and wall time."),
+    ("sw_kicks", "The stage-wise model fine-tuned on kicked forks",
+     "The shipped stage-wise push checkpoint, whose action flow reads the refreshed states most of all the models "
+     "here, warm-started on the `models_listen` and `fork_kicks` chunks together (one eighth of the forks kicked) "
+     "for 52 minutes on one core, against the shipped one on the same 300 paired episodes (disturbed, delay 8, "
+     "kp 1). The coupling screens of both are under 'Coupling' (`shipped_push_stagewise_kicked*`, "
+     "`kicked_push_stagewise*`); kp 3 and 10 there show that the shipped model's FBFM saturates by kp 1."),
     ("retrain_scratch", "Self-consistent chunks from scratch at a tenth of the samples",
      "Models trained from scratch on self-consistent chunks (slot tokens) with a tenth of the shipped models' "
      "training samples: what such a budget buys in the closed loop."),
@@ -396,6 +402,8 @@ FINDINGS_PAIRS = [
       for task in ("push", "ball_stop") for method in ("sync", "none", "rtc", "fbfm")),
     *(("models_listen/finetuned_joint", "flat_cpu/flat_joint", f"{task}/joint", method, "flat, CPU-trained")
       for task in ("push", "ball_stop") for method in ("sync", "none", "rtc", "fbfm")),
+    *(("sw_kicks/shipped_push_stagewise", "sw_kicks/kicked_push_stagewise", "push/stagewise", method,
+       "stage-wise, fork kicks") for method in ("sync", "none", "rtc", "fbfm")),
     ("grid_cpu/push_ball_stop", "jacobian_reuse/push", "push/joint", "rtc", "Jacobian reuse, RTC"),
     ("grid_cpu/push_ball_stop", "jacobian_reuse/push", "push/joint", "fbfm", "Jacobian reuse, FBFM"),
     ("grid_cpu/push_kp31.6", "jacobian_reuse/push_kp31.6", "push/joint", "fbfm", "Jacobian reuse, FBFM at kp 31.6"),
