@@ -130,7 +130,7 @@ def test_agent_free_task_records_empty_actions(tmp_path):
 def test_forked_chunks_are_one_trajectory_and_leave_the_main_one_unchanged(push_dataset, tmp_path):
     """Recipe "chunks": each fork starts at the visited state, its states are the simulator's consequences of
     its own recorded actions (re-simulated here from reset, kicks included), a fork without a stale prefix
-    executes the clean expert, and the main trajectory is bitwise the "trajectory" recipe's."""
+    executes the clean expert, and the main trajectory is the "trajectory" recipe's (to float rounding)."""
     import jax
     import jax.numpy as jnp
 
@@ -143,7 +143,14 @@ def test_forked_chunks_are_one_trajectory_and_leave_the_main_one_unchanged(push_
     plain = data.load(tmp_path)
     assert "fork_obs" not in plain
     for key in data.ARRAY_KEYS:
-        np.testing.assert_array_equal(loaded[key], plain[key])
+        # Two programs, with and without the forks: the same random stream and decisions, so integers and flags are
+        # equal and floats agree to rounding (XLA promises no bitwise agreement between programs; at its default
+        # compile they agree bitwise, under the suite's cheap flags to ~1e-6). A fork that drew from the main
+        # trajectory's keys or stepped its state would move it by far more.
+        if np.issubdtype(loaded[key].dtype, np.floating):
+            np.testing.assert_allclose(loaded[key], plain[key], rtol=1e-5, atol=1e-5, err_msg=key)
+        else:
+            np.testing.assert_array_equal(loaded[key], plain[key], err_msg=key)
     every, horizon = cfg.fork_every, cfg.fork_horizon
     assert loaded["fork_obs"].shape == (10, 10, horizon + 1, 8) and loaded["fork_action"].shape == (10, 10, horizon, 2)
     np.testing.assert_array_equal(loaded["fork_obs"][:, :, 0], loaded["obs"][:, :-1:every])
