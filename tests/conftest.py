@@ -79,8 +79,24 @@ settings.load_profile("fbfm")
 _NOTEBOOKS = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
 
 
+# The files that take longest cold, longest first. The two workers take whole files in collection order
+# (`--dist loadfile --no-loadscope-reorder`, pyproject.toml), so starting these first leaves the many short files
+# to even out the end, where xdist's default order (by number of tests) left the notebooks for last.
+LONGEST_FIRST = ("tests/test_apps_sweep.py", "tests/test_sharding.py", "tests/test_apps.py", "tests/test_sim_data.py",
+                 "notebooks/01_quickstart.ipynb", "tests/test_models.py", "notebooks/03_gain_sweep.ipynb",
+                 "tests/test_cli_interrupt.py", "tests/test_rollout.py", "tests/test_samplers.py",
+                 "notebooks/02_anatomy_of_the_guided_field.ipynb", "tests/test_coupling.py", "tests/test_sim_envs.py")
+
+
 def pytest_collection_modifyitems(config, items):
-    """Marks every notebook item (nbmake runs each notebook end to end) as slow."""
+    """Marks every notebook item (nbmake runs each notebook end to end) as slow; puts the longest files first."""
+    root = pathlib.Path(__file__).resolve().parents[1]
     for item in items:
         if _NOTEBOOKS in pathlib.Path(str(item.path)).resolve().parents:
             item.add_marker(pytest.mark.slow)
+
+    def rank(item):
+        rel = pathlib.Path(str(item.path)).resolve().relative_to(root).as_posix()
+        return LONGEST_FIRST.index(rel) if rel in LONGEST_FIRST else len(LONGEST_FIRST)
+
+    items.sort(key=rank)  # stable: each file's own order is kept

@@ -52,3 +52,12 @@ def test_the_check_sees_local_imports(tmp_path):
     probe = tmp_path / "probe.py"
     probe.write_text("def f():\n    from sim import registry\n    import models.wam\n")
     assert {"sim", "sim.registry", "models.wam"} <= _imports(probe)
+
+
+def test_the_longest_first_order_names_files_that_exist():
+    """tests/conftest.py starts the slowest files first; a renamed file would silently drop out of that order."""
+    from tests.conftest import LONGEST_FIRST
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    assert len(set(LONGEST_FIRST)) == len(LONGEST_FIRST)
+    assert [f for f in LONGEST_FIRST if not (root / f).is_file()] == []
