@@ -1,7 +1,7 @@
 """Test-session set-up: environment defaults and the persistent compilation cache.
 
 Sets MUJOCO_GL=egl, no GPU memory preallocation and small notebook sizes (unless
-already set), XLA's cheap LLVM pipeline (XLA_FLAGS, appended), and points
+already set), XLA's fast-compile flags (XLA_FLAGS, appended), and points
 JAX's persistent compilation cache at `.jax_cache` (or $FBFM_JAX_CACHE), so
 that repeated CI runs and the notebook kernels reuse XLA programs compiled by
 earlier tests, which keeps the suite within its CPU budget.
@@ -23,8 +23,8 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # Notebooks executed by nbmake inherit this environment: small sizes, the shared cache.
 os.environ.setdefault("FBFM_NOTEBOOK_SIZE", "small")
 # The suite's time is mostly XLA compiles of programs that then run for milliseconds, so it compiles them with
-# LLVM's cheap pipeline and XLA's older elementwise emitters: about half the compile time of an evaluation program,
-# which then runs about twice as slowly. FBFM_TEST_FULL_OPT=1 keeps XLA's defaults.
+# LLVM's cheap pipeline and XLA's older elementwise emitters: less than half the compile time of an evaluation
+# program, which then runs about twice as slowly. FBFM_TEST_FULL_OPT=1 keeps XLA's defaults.
 FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true",
                       "--xla_cpu_use_fusion_emitters=false")
 
@@ -96,7 +96,8 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.slow)
 
     def rank(item):
-        rel = pathlib.Path(str(item.path)).resolve().relative_to(root).as_posix()
+        path = pathlib.Path(str(item.path)).resolve()
+        rel = path.relative_to(root).as_posix() if path.is_relative_to(root) else ""
         return LONGEST_FIRST.index(rel) if rel in LONGEST_FIRST else len(LONGEST_FIRST)
 
     items.sort(key=rank)  # stable: each file's own order is kept
