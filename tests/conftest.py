@@ -57,7 +57,8 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 from hypothesis import settings  # noqa: E402
 
-_CACHE = pathlib.Path(os.environ.get("FBFM_JAX_CACHE", pathlib.Path(__file__).parents[1] / ".jax_cache"))
+_ROOT = pathlib.Path(__file__).resolve().parents[1]
+_CACHE = pathlib.Path(os.environ.get("FBFM_JAX_CACHE", _ROOT / ".jax_cache"))
 _CACHE.mkdir(parents=True, exist_ok=True)
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
@@ -76,7 +77,7 @@ jax.config.update("jax_numpy_rank_promotion", "allow")
 settings.register_profile("fbfm", max_examples=25, deadline=None, derandomize=True, database=None)
 settings.load_profile("fbfm")
 
-_NOTEBOOKS = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
+_NOTEBOOKS = _ROOT / "notebooks"
 
 
 # The files that take longest cold, longest first. The two workers take whole files in collection order
@@ -90,14 +91,13 @@ LONGEST_FIRST = ("tests/test_apps_sweep.py", "tests/test_sharding.py", "tests/te
 
 def pytest_collection_modifyitems(config, items):
     """Marks every notebook item (nbmake runs each notebook end to end) as slow; puts the longest files first."""
-    root = pathlib.Path(__file__).resolve().parents[1]
     for item in items:
         if _NOTEBOOKS in pathlib.Path(str(item.path)).resolve().parents:
             item.add_marker(pytest.mark.slow)
 
     def rank(item):
         path = pathlib.Path(str(item.path)).resolve()
-        rel = path.relative_to(root).as_posix() if path.is_relative_to(root) else ""
+        rel = path.relative_to(_ROOT).as_posix() if path.is_relative_to(_ROOT) else ""
         return LONGEST_FIRST.index(rel) if rel in LONGEST_FIRST else len(LONGEST_FIRST)
 
     items.sort(key=rank)  # stable: each file's own order is kept
