@@ -157,6 +157,14 @@ def num(x, digits=3) -> str:
     return text.rstrip("0").rstrip(".") if "." in text else text
 
 
+def clipped(row: dict) -> str:
+    """The executed action coordinates the environment clipped, in %; blank for records from before the column."""
+    try:
+        return f"{100 * float(row['clipped_fraction']):.1f}"
+    except (KeyError, TypeError, ValueError):
+        return ""
+
+
 def pct(row: dict) -> str:
     return (f"{100 * float(row['success']):.1f} [{100 * float(row['ci_low']):.1f}, "
             f"{100 * float(row['ci_high']):.1f}]")
@@ -186,12 +194,12 @@ def eval_table(camp: Campaign, run: str) -> list[str]:
     record = camp.runs[run]
     rows = camp.csv_rows(run) or record["rows"]
     out = ["| task | model | method | success % [95% CI] | vs RTC | vs NONE | state error | prefix error | "
-           "max action norm |", "|---|---|---|---|---|---|---|---|---|"]
+           "max action norm | clipped % |", "|---|---|---|---|---|---|---|---|---|---|"]
     for (task, arch), methods in cells_of(record, rows).items():
         for m, row in methods.items():
             out.append(f"| {task} | {arch} | {METHOD_NAMES.get(m, m)} | {pct(row)} | {paired(row, 'rtc')} | "
                        f"{paired(row, 'none')} | {num(row['state_error'])} | {num(row['prefix_error'])} | "
-                       f"{num(row['max_action_norm'], 2)} |")
+                       f"{num(row['max_action_norm'], 2)} | {clipped(row)} |")
     cfg = record.get("config", {})
     shown = {k: cfg[k] for k in ("delay", "execution", "disturb", "kp", "p_z", "num_steps", "solver", "clock",
                                  "native_every", "seed") if k in cfg}
@@ -251,18 +259,28 @@ def mechanism_table(camp: Campaign, run: str) -> list[str]:
 def coupling_table(camp: Campaign, run: str) -> list[str]:
     """`fbfm coupling`: the oracle distance per method, its floor, and the Jacobian blocks at tau = 0.5."""
     record = camp.runs[run]
-    out = ["| cell | launches | NONE | RTC | FBFM | FBFM / RTC | seed spread | J fresh<-slots | J fresh<-prefix | "
-           "FBFM max abs a |", "|---|---|---|---|---|---|---|---|---|---|"]
+    # Records before the clock's ceiling (fbfm_instant) was measured show a dash in its columns.
+    instant = any("oracle_distance_instant" in c for c in record["cells"])
+    head = "| cell | launches | NONE | RTC | FBFM | FBFM / RTC |"
+    head += " FBFM instant | instant / RTC | exact context |" if instant else ""
+    out = [head + " seed spread | J fresh<-slots | J fresh<-prefix | FBFM max abs a |",
+           "|---" * (10 + 3 * instant) + "|"]
     for c in record["cells"]:
         o = c["oracle_distance"]
+        ceiling = (f" {num(c.get('oracle_distance_instant', '-'))} | {num(c.get('fbfm_instant_over_rtc', '-'))} | "
+                   f"{num(c.get('oracle_distance_exact_context', '-'))} |" if instant else "")
         out.append(f"| {c['task']}/{c['arch']} | {c['launches']} | {num(o['none'])} | {num(o['rtc'])} | "
-                   f"{num(o['fbfm'])} | {num(c['fbfm_over_rtc'])} | {num(c['oracle_seed_spread'])} | "
+                   f"{num(o['fbfm'])} | {num(c['fbfm_over_rtc'])} |{ceiling} {num(c['oracle_seed_spread'])} | "
                    f"{num(c['fresh_from_observed_slots_at_tau_0.5'])} | {num(c['fresh_from_prefix_at_tau_0.5'])} | "
                    f"{num(c['fbfm_max_abs_action'])} |")
     cfg = record["config"]
     kicked = ", every launch with a kick of its own inside the delay" if cfg.get("kick_in_delay") else ""
+    ceiling = ("; FBFM instant: FBFM with every observation released before the first evaluation (the clock's "
+               "ceiling); exact context: the native action flow with a state context right in every slot (the "
+               "realised latents, then the replan's predicted states; stage-wise)" if instant else "")
     return out + ["", f"Oracle distance: RMS of each method's fresh actions from the delay-free replan, action units, "
-                  f"delay {cfg['delay']}, kp {cfg['kp']}{kicked}; J: endpoint-Jacobian spectral norms at tau = 0.5 "
+                  f"delay {cfg['delay']}, kp {cfg['kp']}{kicked}{ceiling}; J: endpoint-Jacobian spectral norms at "
+                  f"tau = 0.5 "
                   f"(model units). Record {link(camp.rel(run))}; plot {link(camp.rel(run, '.png'))}; "
                   f"{provenance(record)}.", ""]
 

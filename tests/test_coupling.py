@@ -71,6 +71,52 @@ def test_jacobian_blocks_are_the_spectral_norms_of_the_full_jacobian(ckpts, arch
     assert norms["fresh_from_observed_slots"].min() > 0  # the random field is coupled
 
 
+@pytest.mark.parametrize("arch", ["joint", "stagewise"])
+def test_instant_arm_is_fbfm_with_every_observation_before_the_first_evaluation(ckpts, arch):
+    """The clock's ceiling (fbfm_instant) releases all d transitions before evaluation 0. At d = 1 the lockstep
+    clock already does (released = [1, ..., 1]), so the two arms are the same computation: equal chunks. At d = 4
+    the lockstep clock shows slot 0 (offset 4) only to the last evaluations, the instant one to all of them: the
+    chunks differ, and the instant chunk's observed slot lies nearer the observed latent (more guided steps)."""
+    from models import checkpoint
+
+    ckpt = checkpoint.load(wiring.checkpoint_path(ckpts, "push", arch))
+    k = jax.random.split(jax.random.PRNGKey(1), 5)
+    for d in (1, 4):
+        cfg = coupling.CouplingConfig(tasks=("push",), archs=(arch,), delay=d, kp=3.0, checkpoints=str(ckpts))
+        model = coupling._Model(cfg, ckpt)
+        mc = ckpt.config
+        released = [np.asarray(r.released) for r in jax.tree.leaves(
+            model.schedules["instant"], is_leaf=lambda x: hasattr(x, "released"))]
+        assert all((r == d).all() for r in released)
+        cond = rollout.Condition(jax.random.normal(k[0], (mc.n_hist, mc.d_z)), jax.random.normal(k[1], (mc.d_c,)))
+        noise = model.noise(k[2])
+        target = jax.random.normal(k[3], (mc.horizon, mc.d_a))
+        future = 3.0 + jax.random.normal(k[4], (d, mc.d_z))  # far from the prediction: the feedback must act
+        lock, inst = (jax.device_get(model.sample(m, cond, noise, target, cond.history[-1], future).x)
+                      for m in ("fbfm", "fbfm_instant"))
+        if d == 1:
+            np.testing.assert_array_equal(inst.a, lock.a)
+            np.testing.assert_array_equal(inst.z, lock.z)
+        else:
+            assert np.abs(inst.a - lock.a).max() > 1e-3
+            seen = np.asarray(future[3])  # slot 0 is realised by transition 4
+            assert np.abs(inst.z[0] - seen).mean() < np.abs(lock.z[0] - seen).mean()
+
+
+def test_exact_context_aligns_the_replans_slots():
+    """Arm (d)'s context: slots realised within the delay take the realised latent of their transition, later
+    slots the delay-free replan's slot at the same env step (offset o from t0 is the replan's o - d)."""
+    offsets = np.array([4, 8, 12, 16, 20, 24])
+    realised = jnp.arange(8.0)[:, None] * jnp.ones((1, 2))  # realised[j]: the latent after transition j + 1
+    replan = 100.0 + jnp.arange(6.0)[:, None] * jnp.ones((1, 2))
+    ctx = np.asarray(coupling.exact_context(offsets, 8, 4, realised, replan))
+    np.testing.assert_array_equal(ctx[:, 0], [3.0, 7.0, 100.0, 101.0, 102.0, 103.0])
+    ctx = np.asarray(coupling.exact_context(offsets, 4, 4, realised[:4], replan))
+    np.testing.assert_array_equal(ctx[:, 0], [3.0, 100.0, 101.0, 102.0, 103.0, 104.0])
+    with pytest.raises(ValueError, match="multiple of the state stride 4"):
+        coupling.exact_context(offsets, 6, 4, realised[:6], replan)
+
+
 @pytest.mark.slow
 def test_oracle_distance_of_fbfm_tends_to_rtc_as_the_gain_vanishes(ckpts):
     """FBFM is RTC plus a state term scaled by kp (eq. fbfm-guided-field): at kp = 1e-7 its fresh actions, hence
@@ -83,6 +129,7 @@ def test_oracle_distance_of_fbfm_tends_to_rtc_as_the_gain_vanishes(ckpts):
     dist = cell["oracle_distance"]
     assert cell["launches"] == 2 * 9  # (150 - 4 - 4 - 4) // 16 + 1 launches per 150-step episode
     np.testing.assert_allclose(dist["fbfm"], dist["rtc"], rtol=1e-4)
+    np.testing.assert_allclose(cell["oracle_distance_instant"], dist["rtc"], rtol=1e-4)
     assert all(np.isfinite(v) and v > 0 for v in dist.values()) and cell["oracle_seed_spread"] > 0
     assert len(cell["jacobian"]["tau"]) == len(cell["jacobian"]["fresh_from_prefix"]) == 10
 

@@ -29,6 +29,23 @@ whatever the gain. Two cheap screens, run before any closed-loop success:
   direction; `sim.disturbance.rescheduled`): the case FBFM exists for, where
   the observed states reveal what the history cannot, and which the task's
   own rate puts in only a few percent of launches.
+* (c) The clock's share. FBFM's observations arrive during the solve on the
+  pseudo-asynchronous clock (lockstep: the state at t0 + d reaches only the
+  last evaluations). `fbfm_instant` is FBFM with every realised transition
+  released before the first evaluation (a custom clock of all d): not a
+  schedule a robot can run, but the ceiling of what this model's state
+  feedback can do with the same information. FBFM near `fbfm_instant` says the
+  model is the limit; `fbfm_instant` well below FBFM says the clock is.
+* (d) The action flow's share (stage-wise models, d a multiple of the state
+  stride). `exact_context` runs the native action flow from the launch's
+  history with a state context that is right in every slot: the realised
+  latents at the observed slots, and the delay-free replan's own predicted
+  states at the later ones (slot offset o from t0 is the replan's o - d). Its
+  distance is what is left when the state flow is perfect: near the seed
+  spread, the state flow (how it carries what the observed slots reveal to
+  the later slots) is the limit; far above it, the action flow does not turn
+  a chunk's states into the actions the replan takes from the same states
+  given as history.
 
 All in model coordinates except (b)'s distances, which are in action units.
 """
@@ -50,8 +67,10 @@ from fbfm_jax.masks import JointChunk
 from fbfm_jax.world import replay_world
 
 METHODS = ("none", "rtc", "fbfm")
+# The screen's arms: the methods, and FBFM with all observations released at once (the clock's ceiling, (c)).
+ARMS = (*METHODS, "fbfm_instant")
 TASKS = ("push", "ball_stop", "push_sequence")  # sim.registry.AGENT_TASKS
-_MODES = {"none": masks.Mode.NONE, "rtc": masks.Mode.RTC, "fbfm": masks.Mode.FBFM}
+_MODES = {"none": masks.Mode.NONE, "rtc": masks.Mode.RTC, "fbfm": masks.Mode.FBFM, "fbfm_instant": masks.Mode.FBFM}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,13 +141,17 @@ class _Model:
         d, h = cfg.delay, self.mc.horizon
         self.offsets = clock.slot_offsets(self.mc.n_slots, self.mc.state_stride)
         self.weight = masks.action_weights(d, cfg.s, h, "zeros")
+        n_evals = cfg.num_steps + (0 if self.mc.arch == "joint" else cfg.action_steps)
+        self.schedules = {"lockstep": self._schedule(clock.lockstep_clock(n_evals, d)),
+                          "instant": self._schedule(clock.custom_clock(jnp.full((n_evals + 1,), d), d))}
+
+    def _schedule(self, released):
+        """The sampler schedule(s) of one clock over all evaluations (stage-wise: split over the two flows)."""
         if self.mc.arch == "joint":
-            self.schedule = samplers.make_schedule(solvers.flow_times(cfg.num_steps),
-                                                   clock.lockstep_clock(cfg.num_steps, d))
-        else:
-            rz, ra = samplers.split_clock(clock.lockstep_clock(cfg.num_steps + cfg.action_steps, d), cfg.num_steps)
-            self.schedule = (samplers.make_schedule(solvers.flow_times(cfg.num_steps), rz),
-                             samplers.make_schedule(solvers.flow_times(cfg.action_steps), ra))
+            return samplers.make_schedule(solvers.flow_times(self.cfg.num_steps), released)
+        rz, ra = samplers.split_clock(released, self.cfg.num_steps)
+        return (samplers.make_schedule(solvers.flow_times(self.cfg.num_steps), rz),
+                samplers.make_schedule(solvers.flow_times(self.cfg.action_steps), ra))
 
     def noise(self, key):
         kz, ka = jax.random.split(key)
@@ -136,8 +159,10 @@ class _Model:
                 jax.random.normal(ka, (self.mc.horizon, self.mc.d_a)))
 
     def sample(self, method: str, cond, noise, target, launch, future):
-        """The chunk of `method` from `noise`: committed `target` [H, d_a], realised `future` [d, d_z]."""
+        """The chunk of `method` (an arm of ARMS) from `noise`: committed `target` [H, d_a], realised `future`
+        [d, d_z]."""
         gp = samplers.guidance_params(mode=_MODES[method], kp=self.cfg.kp, beta=self.cfg.beta)
+        schedule = self.schedules["instant" if method == "fbfm_instant" else "lockstep"]
         mc = self.mc
         cons = samplers.Constraints(target, self.weight, feedback.feedback_init(launch, mc.n_slots, mc.d_z,
                                                                                 mc.horizon), self.offsets)
@@ -145,10 +170,10 @@ class _Model:
                      overlap_actions=target)
         if mc.arch == "joint":
             field = lambda x, t: self.pol.field(x, t, cond)  # noqa: E731
-            return samplers.sample_joint(field, JointChunk(*noise), cons, gp, self.schedule, **world)
+            return samplers.sample_joint(field, JointChunk(*noise), cons, gp, schedule, **world)
         return samplers.sample_stagewise(
             lambda z, t: self.pol.state_field(z, t, cond), lambda a, t, ctx: self.pol.action_field(a, t, cond, ctx),
-            noise[0], noise[1], cons, gp, *self.schedule, **world)
+            noise[0], noise[1], cons, gp, *schedule, **world)
 
     def native(self, cond, key):
         """A synchronous (unconstrained) chunk."""
@@ -189,6 +214,18 @@ class _Model:
                     "prefix_from_prefix": top(prefix_rows)}
 
         return jax.vmap(blocks)(jnp.asarray(taus))
+
+
+def exact_context(offsets: np.ndarray, delay: int, stride: int, realised: jax.Array, replan_z: jax.Array):
+    """The state context of arm (d): slot i (realised by transition offsets[i] after t0) is the realised latent
+    realised[offsets[i] - 1] [d, d_z] when offsets[i] <= delay, else the delay-free replan's slot
+    (offsets[i] - delay) / stride - 1 of replan_z [n_slots, d_z] (that replan starts at t0 + delay)."""
+    if delay % stride:
+        raise ValueError(f"delay must be a multiple of the state stride {stride} to align the replan's slots; "
+                         f"got {delay}")
+    observed = offsets <= delay
+    later = np.clip((offsets - delay) // stride - 1, 0, replan_z.shape[0] - 1)
+    return jnp.where(jnp.asarray(observed)[:, None], realised[np.clip(offsets - 1, 0, delay - 1)], replan_z[later])
 
 
 def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
@@ -238,17 +275,23 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
         _, realised = jax.lax.scan(commit, state, executed)  # [d, d_z]: what FBFM observes during the delay
         cond = rollout.Condition(_history(zbuf, t0, mc), task_c)
         noise = model.noise(k_noise)
-        out = {m: model.sample(m, cond, noise, target, zbuf[t0], realised) for m in METHODS}
+        out = {m: model.sample(m, cond, noise, target, zbuf[t0], realised) for m in ARMS}
         true_buf = jax.lax.dynamic_update_slice_in_dim(zbuf, realised, t0 + 1, axis=0)
         cond_d = rollout.Condition(_history(true_buf, t0 + d, mc), task_c)
         oracle, oracle2 = model.native(cond_d, k_o1), model.native(cond_d, k_o2)
+        exact_arm = arch == "stagewise" and d % mc.state_stride == 0
+        if exact_arm:  # (d): the context right in every slot; see the module docstring
+            exact = exact_context(np.asarray(model.offsets), d, mc.state_stride, realised, oracle.z)
+            exact_a = samplers.sample_unguided(lambda a, t: model.pol.action_field(a, t, cond, exact), noise[1],
+                                               solvers.flow_times(cfg.action_steps))
         act = lambda a: ckpt.normalizer.a_inv(a)  # noqa: E731
         rms = lambda a, b: jnp.sqrt(jnp.mean(jnp.square(act(a) - act(b))))  # noqa: E731
         fresh = {m: r.x.a[d : d + s] for m, r in out.items()}
         fbfm_fresh = act(fresh["fbfm"])
         context = None if arch == "joint" else out["none"].context
         return {
-            "distance": {m: rms(fresh[m], oracle.a[:s]) for m in METHODS},
+            "distance": {m: rms(fresh[m], oracle.a[:s]) for m in ARMS}
+            | ({"exact_context": rms(exact_a[d : d + s], oracle.a[:s])} if exact_arm else {}),
             "spread": rms(oracle2.a[:s], oracle.a[:s]),
             "fbfm_max_abs_action": jnp.max(jnp.abs(fbfm_fresh)),
             "fbfm_out_of_range": jnp.mean(jnp.abs(fbfm_fresh) > 1.0),
@@ -276,7 +319,7 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
     flat = jax.tree.map(lambda x: np.asarray(x).reshape(-1, *np.shape(x)[2:]), out)
     n = flat["spread"].shape[0]
     mean_se = lambda x: (float(np.mean(x)), float(np.std(x, ddof=1) / np.sqrt(len(x))))  # noqa: E731
-    dist = {m: mean_se(flat["distance"][m]) for m in METHODS}
+    dist = {m: mean_se(flat["distance"][m]) for m in ARMS}
     jac = {k: np.mean(v, axis=0) for k, v in flat["jacobian"].items()}
     at_half = int(np.argmin(np.abs(taus - 0.5)))
     return {
@@ -284,8 +327,16 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
         "launches": int(n), "delay": d, "execution": s, "kp": cfg.kp, "kick_in_delay": cfg.kick_in_delay,
         "oracle_distance": {m: dist[m][0] for m in METHODS},
         "oracle_distance_se": {m: dist[m][1] for m in METHODS},
+        # (c): FBFM with every observation released before the first evaluation, and its ratio to RTC.
+        "oracle_distance_instant": dist["fbfm_instant"][0],
+        "oracle_distance_instant_se": dist["fbfm_instant"][1],
         "oracle_seed_spread": mean_se(flat["spread"])[0],
         "fbfm_over_rtc": dist["fbfm"][0] / dist["rtc"][0] if dist["rtc"][0] > 0 else float("inf"),
+        "fbfm_instant_over_rtc": dist["fbfm_instant"][0] / dist["rtc"][0] if dist["rtc"][0] > 0 else float("inf"),
+        # (d), stage-wise with d a multiple of the stride: the native action flow, its context right in every slot.
+        **({"oracle_distance_exact_context": mean_se(flat["distance"]["exact_context"])[0],
+            "oracle_distance_exact_context_se": mean_se(flat["distance"]["exact_context"])[1]}
+           if "exact_context" in flat["distance"] else {}),
         "fbfm_max_abs_action": float(np.max(flat["fbfm_max_abs_action"])),
         "fbfm_out_of_range_fraction": float(np.mean(flat["fbfm_out_of_range"])),
         "jacobian": {"tau": taus.tolist(), **{k: v.tolist() for k, v in jac.items()}},
@@ -349,14 +400,18 @@ def plot(path, record) -> None:
 
 def main(cfg: CouplingConfig) -> int:
     record = run(cfg)
-    print(f"{'cell':24s} {'none':>7s} {'rtc':>7s} {'fbfm':>7s} {'spread':>7s} {'J slots':>8s} {'J prefix':>8s}")
+    print(f"{'cell':24s} {'none':>7s} {'rtc':>7s} {'fbfm':>7s} {'instant':>7s} {'exact':>7s} {'spread':>7s} "
+          f"{'J slots':>8s} {'J prefix':>8s}")
     for c in record["cells"]:
         o = c["oracle_distance"]
         print(f"{c['task'] + '/' + c['arch']:24s} {o['none']:7.3f} {o['rtc']:7.3f} {o['fbfm']:7.3f} "
+              f"{c['oracle_distance_instant']:7.3f} {c.get('oracle_distance_exact_context', float('nan')):7.3f} "
               f"{c['oracle_seed_spread']:7.3f} {c['fresh_from_observed_slots_at_tau_0.5']:8.3f} "
               f"{c['fresh_from_prefix_at_tau_0.5']:8.3f}")
     kicked = "; every launch with a kick inside its delay" if cfg.kick_in_delay else ""
     print("oracle distance: RMS of each method's fresh actions from the delay-free replan (action units); "
+          "instant: FBFM with every observation released before the first evaluation; exact: the native action "
+          "flow with a context right in every slot (stage-wise); "
           "spread: the replan's own seed-to-seed RMS; J: endpoint-Jacobian spectral norms at tau = 0.5" + kicked)
     print(f"wrote {pathlib.Path(cfg.out) / cfg.name}.json and .png")
     return 0
