@@ -242,6 +242,15 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "`fork_kicks` data together: an eighth of the forks kicked); evaluated on the episodes of `fork_kicks`. "
      "A stage-wise push model of the same layout (2.3M parameters, 67 minutes on the 2 cores) beside them. "
      "The training records hold each run's command, data and wall time."),
+    ("flat_gpu", "The flat models trained on a GPU: the grid over delays",
+     "The four flat models of `flat_cpu`'s recipe (self-consistent chunks, half of them with fork kicks), trained "
+     "from scratch as four concurrent processes on one H100 within one 10-minute call "
+     "(`benchmarks/gpu_retrain_flat.sh`): about nine times the CPU runs' optimiser steps at twice their batch. "
+     "1000 paired episodes per cell, disturbed, at delays 1, 2, 4 and 8 (execution s = d), with kp 10 at delay 8, "
+     "and delay 4 again at kp 0.3 and on a second seed. At d = 1 and 2 no state slot is realised within the delay "
+     "(stride 4), so FBFM is RTC there; for a stage-wise model at d = 4 the slot is realised only after the "
+     "state flow, so FBFM acts through the action flow's refreshed context (eq. state-context-refresh) and kp "
+     "changes nothing. `sync` waits for every chunk and executes s = 8 of it."),
     ("sw_kicks", "The stage-wise model fine-tuned on kicked forks",
      "The shipped stage-wise push checkpoint, whose action flow reads the refreshed states most of all the models "
      "here, warm-started on the `models_listen` and `fork_kicks` chunks together (one eighth of the forks kicked) "

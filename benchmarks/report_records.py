@@ -111,6 +111,8 @@ def kind(record: dict) -> str:
     cells = record.get("cells")
     if isinstance(cells, list) and cells and "oracle_distance" in cells[0]:
         return "coupling"
+    if record.get("kind") == "delay_curve":
+        return "delay_curve"
     if "methods" in record and "rows" in record:
         return "eval"
     if "order" in record and "rows" in record:
@@ -285,10 +287,26 @@ def coupling_table(camp: Campaign, run: str) -> list[str]:
                   f"{provenance(record)}.", ""]
 
 
+def delay_table(camp: Campaign, run: str) -> list[str]:
+    """`benchmarks.delay_curve`: success % per delay, one row per cell and method."""
+    record = camp.runs[run]
+    delays = sorted({p["delay"] for cell in record["curves"].values() for pts in cell.values() for p in pts})
+    out = ["| cell | method | " + " | ".join(f"d = {d}" for d in delays) + " |", "|---" * (2 + len(delays)) + "|"]
+    for cell, methods in record["curves"].items():
+        for method, pts in methods.items():
+            at = {p["delay"]: p for p in pts}
+            out.append(f"| {cell} | {METHOD_NAMES.get(method, method)} | "
+                       + " | ".join(pct(at[d]) if d in at else "" for d in delays) + " |")
+    inputs = ", ".join(link(i["record"]) for i in record["inputs"])
+    paired = "the same seed and episodes at every delay" if record["paired_across_delays"] else "different seeds"
+    return out + ["", f"Success % [Wilson 95% CI], execution s = d; {paired}. Records {inputs}; plot "
+                  f"{link(camp.rel(run, '.png'))}; {provenance(record)}.", ""]
+
+
 def run_section(camp: Campaign, run: str) -> list[str]:
     record = camp.runs[run]
     render = {"eval": eval_table, "sweep": sweep_table, "predict": predict_table, "mechanism": mechanism_table,
-              "coupling": coupling_table}
+              "coupling": coupling_table, "delay_curve": delay_table}
     k = kind(record)
     if k in render:
         return [f"### {camp.name}/{run}", ""] + render[k](camp, run)

@@ -225,3 +225,20 @@ def test_program_outputs_compare_flags_every_kind_of_difference(tmp_path, capsys
     assert main(["--compare", str(tmp_path / "a.npz"), str(tmp_path / "a.npz")]) == 0
     assert main(["--compare", str(tmp_path / "a.npz"), str(tmp_path / "b.npz")]) == 1
     assert "2 arrays; 1 differ\n  x" in capsys.readouterr().out
+
+
+def test_delay_curve_groups_rows_by_cell_and_method_sorted_by_delay():
+    """benchmarks.delay_curve: one point per record's delay, sync (no delay of its own) left out, points sorted
+    by delay, and two records at the same delay refused."""
+    from benchmarks import delay_curve
+
+    def record(delay, success):
+        row = {"task": "push", "arch": "joint", "episodes": 10, "ci_low": 0.0, "ci_high": 1.0}
+        return {"config": {"delay": delay}, "rows": [dict(row, method="rtc", success=success),
+                                                     dict(row, method="sync", success=1.0)]}
+
+    data = delay_curve.curves([record(8, 0.3), record(2, 0.9), record(4, 0.6)])
+    assert list(data) == ["push/joint"] and list(data["push/joint"]) == ["rtc"]
+    assert [(p["delay"], p["success"]) for p in data["push/joint"]["rtc"]] == [(2, 0.9), (4, 0.6), (8, 0.3)]
+    with pytest.raises(ValueError, match="two records give push/joint/rtc at delay 4"):
+        delay_curve.curves([record(4, 0.6), record(4, 0.5)])
