@@ -223,9 +223,10 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "Runs named `ceiling_*` add two arms that split FBFM's shortfall: FBFM instant (every observation released "
      "before the first evaluation: what is left is the model's, not the clock's) and, for stage-wise models, "
      "exact context (the native action flow given a state context right in every slot: the realised latents, "
-     "then the delay-free replan's own predicted states). Exact context near the seed spread while FBFM instant "
-     "stays near RTC puts the shortfall in the state flow, which does not carry what the observed slots reveal "
-     "on to the later slots."),
+     "then the delay-free replan's own predicted states, so it may fall below the seed spread, which also "
+     "counts the replans' different states). Exact context at the seed spread while FBFM instant stays near RTC "
+     "puts the shortfall in the state flow, which does not carry what the observed slots reveal on to the later "
+     "slots."),
     ("models_listen", "Self-consistent chunks: the shipped joint models fine-tuned",
      "The shipped joint checkpoints, warm-started and trained further on self-consistent chunks (`fbfm data`'s "
      "default recipe: forks of the simulator at visited states, stale-prefix forks), against the shipped ones on "

@@ -45,7 +45,8 @@ whatever the gain. Two cheap screens, run before any closed-loop success:
   spread, the state flow (how it carries what the observed slots reveal to
   the later slots) is the limit; far above it, the action flow does not turn
   a chunk's states into the actions the replan takes from the same states
-  given as history.
+  given as history. It shares the replan's sampled states, so it can fall
+  below the seed spread (two replans that differ in their states too).
 
 All in model coordinates except (b)'s distances, which are in action units.
 """
