@@ -241,7 +241,8 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "vector through adaLN-Zero MLP blocks, 3M parameters) trained from scratch on one core each of the 2-core "
      "machine within 80 minutes, on self-consistent chunks of which half carry fork kicks (the `models_listen` and "
      "`fork_kicks` data together: an eighth of the forks kicked); evaluated on the episodes of `fork_kicks`. "
-     "A stage-wise push model of the same layout (2.3M parameters, 67 minutes on the 2 cores) beside them. "
+     "A stage-wise push model of the same layout (2.3M parameters, 67 minutes on the 2 cores) beside them, and a "
+     "stage-wise ball_stop model (71 minutes on one core while the other trained a world model). "
      "The training records hold each run's command, data and wall time."),
     ("flat_gpu", "The flat models trained on a GPU: the grid over delays",
      "The four flat models of `flat_cpu`'s recipe (self-consistent chunks, half of them with fork kicks), trained "
