@@ -4,7 +4,9 @@ FBFM corrects a chunk through the model's endpoint Jacobian (eq.
 fbfm-guided-field): a state residual on the observed slots moves the fresh
 actions only as far as d A_hat^1[fresh] / d Z[observed] lets it. A model whose
 fresh actions ignore their chunk's states cannot be helped by state feedback,
-whatever the gain. Two cheap screens, run before any closed-loop success:
+whatever the gain. Cheap screens, run before any closed-loop success (they
+judge the fresh actions alone, not their junction with the committed ones,
+which the closed loop rewards too):
 
 * (a) Endpoint-Jacobian block norms. On the straight path from a launch's
   noise to its native (NONE) chunk (eq. linear-flow-path), at flow times tau,
