@@ -256,9 +256,10 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
     ("world_cpu", "A world model that trains on the CPU",
      "The ball_collision world model in the flat layout (`fbfm train --arch world --token-layout flat`, 1.4M "
      "parameters) trained from scratch on one core of the 2-core machine in 47 minutes on the shipped model's "
-     "data command (2000 episodes), against the shipped world model (slot tokens, trained on an H100) in the same "
-     "`fbfm predict` protocol on the CPU: 256 episodes, launch at step 40, 20 solver steps, uniform clock, the "
-     "first 0, 10, 20 or 30 slots observed."),
+     "data command (2000 episodes), now the shipped `checkpoints/ball_collision_world.ckpt`, against the "
+     "slot-layout model it replaced (trained on an H100, kept in `results/world_cpu/slot_checkpoints/`) in the "
+     "same `fbfm predict` protocol on the CPU: 256 episodes, launch at step 40, 20 solver steps, uniform clock, "
+     "the first 0, 10, 20 or 30 slots observed."),
     ("sw_kicks", "The stage-wise model fine-tuned on kicked forks",
      "The shipped stage-wise push checkpoint, whose action flow reads the refreshed states most of all the models "
      "here, warm-started on the `models_listen` and `fork_kicks` chunks together (one eighth of the forks kicked) "
