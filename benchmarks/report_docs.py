@@ -226,7 +226,10 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "then the delay-free replan's own predicted states, so it may fall below the seed spread, which also "
      "counts the replans' different states). Exact context at the seed spread while FBFM instant stays near RTC "
      "puts the shortfall in the state flow, which does not carry what the observed slots reveal on to the later "
-     "slots."),
+     "slots. A third arm, inpaint, sets the observed slots on their straight path to the observation before every "
+     "state evaluation instead of guiding them: if it stays near FBFM instant, the state flow does not read "
+     "in-chunk states as conditions at all, and only a model trained to (or the history, as the replan does) "
+     "carries them."),
     ("models_listen", "Self-consistent chunks: the shipped joint models fine-tuned",
      "The shipped joint checkpoints, warm-started and trained further on self-consistent chunks (`fbfm data`'s "
      "default recipe: forks of the simulator at visited states, stale-prefix forks), against the shipped ones on "

@@ -264,13 +264,14 @@ def coupling_table(camp: Campaign, run: str) -> list[str]:
     # Records before the clock's ceiling (fbfm_instant) was measured show a dash in its columns.
     instant = any("oracle_distance_instant" in c for c in record["cells"])
     head = "| cell | launches | NONE | RTC | FBFM | FBFM / RTC |"
-    head += " FBFM instant | instant / RTC | exact context |" if instant else ""
+    head += " FBFM instant | instant / RTC | exact context | inpaint |" if instant else ""
     out = [head + " seed spread | J fresh<-slots | J fresh<-prefix | FBFM max abs a |",
-           "|---" * (10 + 3 * instant) + "|"]
+           "|---" * (10 + 4 * instant) + "|"]
     for c in record["cells"]:
         o = c["oracle_distance"]
         ceiling = (f" {num(c.get('oracle_distance_instant', '-'))} | {num(c.get('fbfm_instant_over_rtc', '-'))} | "
-                   f"{num(c.get('oracle_distance_exact_context', '-'))} |" if instant else "")
+                   f"{num(c.get('oracle_distance_exact_context', '-'))} | "
+                   f"{num(c.get('oracle_distance_inpaint', '-'))} |" if instant else "")
         out.append(f"| {c['task']}/{c['arch']} | {c['launches']} | {num(o['none'])} | {num(o['rtc'])} | "
                    f"{num(o['fbfm'])} | {num(c['fbfm_over_rtc'])} |{ceiling} {num(c['oracle_seed_spread'])} | "
                    f"{num(c['fresh_from_observed_slots_at_tau_0.5'])} | {num(c['fresh_from_prefix_at_tau_0.5'])} | "
@@ -279,7 +280,9 @@ def coupling_table(camp: Campaign, run: str) -> list[str]:
     kicked = ", every launch with a kick of its own inside the delay" if cfg.get("kick_in_delay") else ""
     ceiling = ("; FBFM instant: FBFM with every observation released before the first evaluation (the clock's "
                "ceiling); exact context: the native action flow with a state context right in every slot (the "
-               "realised latents, then the replan's predicted states; stage-wise)" if instant else "")
+               "realised latents, then the replan's predicted states; stage-wise); inpaint: the observed slots "
+               "inpainted into the state flow instead of guided, then the native action flow (stage-wise)"
+               if instant else "")
     return out + ["", f"Oracle distance: RMS of each method's fresh actions from the delay-free replan, action units, "
                   f"delay {cfg['delay']}, kp {cfg['kp']}{kicked}{ceiling}; J: endpoint-Jacobian spectral norms at "
                   f"tau = 0.5 "

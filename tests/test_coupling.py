@@ -117,6 +117,28 @@ def test_exact_context_aligns_the_replans_slots():
         coupling.exact_context(offsets, 6, 4, realised[:6], replan)
 
 
+def test_inpainted_state_flow_keeps_the_observed_slots_and_is_euler_elsewhere():
+    """Arm `inpaint`: no slot observed gives plain Euler (sample_unguided, bitwise); every slot observed gives y
+    exactly; a field that ignores the other slots leaves the unobserved ones as plain Euler."""
+    from fbfm_jax import samplers, solvers
+
+    taus = solvers.flow_times(6)
+    k = jax.random.split(jax.random.PRNGKey(3), 3)
+    z0, y = jax.random.normal(k[0], (4, 3)), jax.random.normal(k[1], (4, 3))
+    w = jax.random.normal(k[2], (3, 3))
+    coupled = lambda z, t: jnp.tanh(z @ w) + jnp.mean(z, axis=0) * t  # noqa: E731 - reads every slot
+    none, every = jnp.zeros(4, bool), jnp.ones(4, bool)
+    np.testing.assert_array_equal(np.asarray(coupling.inpaint_state_flow(coupled, z0, y, none, taus)),
+                                  np.asarray(samplers.sample_unguided(coupled, z0, taus)))
+    np.testing.assert_array_equal(np.asarray(coupling.inpaint_state_flow(coupled, z0, y, every, taus)), np.asarray(y))
+    local = lambda z, t: jnp.tanh(z @ w) * (1 + t)  # noqa: E731 - slot i's velocity reads slot i only
+    some = jnp.array([True, False, True, False])
+    out = np.asarray(coupling.inpaint_state_flow(local, z0, y, some, taus))
+    free = np.asarray(samplers.sample_unguided(local, z0, taus))
+    np.testing.assert_allclose(out[~np.asarray(some)], free[~np.asarray(some)], rtol=1e-6)
+    np.testing.assert_array_equal(out[np.asarray(some)], np.asarray(y)[np.asarray(some)])
+
+
 @pytest.mark.slow
 def test_oracle_distance_of_fbfm_tends_to_rtc_as_the_gain_vanishes(ckpts):
     """FBFM is RTC plus a state term scaled by kp (eq. fbfm-guided-field): at kp = 1e-7 its fresh actions, hence

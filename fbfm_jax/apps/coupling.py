@@ -49,6 +49,13 @@ which the closed loop rewards too):
   a chunk's states into the actions the replan takes from the same states
   given as history. It shares the replan's sampled states, so it can fall
   below the seed spread (two replans that differ in their states too).
+  `inpaint` (same models) replaces the guided state flow by inpainting: before
+  every state evaluation the observed slots are set to their point on the
+  straight path from the noise to the realised latent (tau y + (1 - tau) z0),
+  so the later slots' velocity is computed from the observations themselves
+  rather than reached by the correction J^T e; then the native action flow.
+  Near exact context, the state flow can carry the observations when it is
+  conditioned on them; near FBFM instant, it cannot.
 
 All in model coordinates except (b)'s distances, which are in action units.
 """
@@ -231,6 +238,20 @@ def exact_context(offsets: np.ndarray, delay: int, stride: int, realised: jax.Ar
     return jnp.where(jnp.asarray(observed)[:, None], realised[np.clip(offsets - 1, 0, delay - 1)], replan_z[later])
 
 
+def inpaint_state_flow(state_field, z0: jax.Array, y: jax.Array, observed: jax.Array, taus: jax.Array) -> jax.Array:
+    """Euler over `taus` of `state_field(z, tau)` from z0 [n_slots, d_z], the `observed` slots [n_slots] bool set to
+    tau y + (1 - tau) z0 before every evaluation and to y [n_slots, d_z] at the end (arm `inpaint`)."""
+    mask = observed[:, None]
+
+    def step(z, k):
+        tau = taus[k]
+        z = jnp.where(mask, tau * y + (1 - tau) * z0, z)
+        return z + (taus[k + 1] - tau) * state_field(z, tau), None
+
+    z, _ = jax.lax.scan(step, z0, jnp.arange(taus.shape[0] - 1))
+    return jnp.where(mask, y, z)
+
+
 def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
     """Both screens for one (task, arch) checkpoint; per-launch means and their spread."""
     from models import checkpoint
@@ -287,6 +308,11 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
             exact = exact_context(np.asarray(model.offsets), d, mc.state_stride, realised, oracle.z)
             exact_a = samplers.sample_unguided(lambda a, t: model.pol.action_field(a, t, cond, exact), noise[1],
                                                solvers.flow_times(cfg.action_steps))
+            observed = jnp.asarray(np.asarray(model.offsets) <= d)
+            painted = inpaint_state_flow(lambda z, t: model.pol.state_field(z, t, cond), noise[0], exact, observed,
+                                         solvers.flow_times(cfg.num_steps))
+            inpaint_a = samplers.sample_unguided(lambda a, t: model.pol.action_field(a, t, cond, painted), noise[1],
+                                                 solvers.flow_times(cfg.action_steps))
         act = lambda a: ckpt.normalizer.a_inv(a)  # noqa: E731
         rms = lambda a, b: jnp.sqrt(jnp.mean(jnp.square(act(a) - act(b))))  # noqa: E731
         fresh = {m: r.x.a[d : d + s] for m, r in out.items()}
@@ -294,7 +320,8 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
         context = None if arch == "joint" else out["none"].context
         return {
             "distance": {m: rms(fresh[m], oracle.a[:s]) for m in ARMS}
-            | ({"exact_context": rms(exact_a[d : d + s], oracle.a[:s])} if exact_arm else {}),
+            | ({"exact_context": rms(exact_a[d : d + s], oracle.a[:s]),
+                "inpaint": rms(inpaint_a[d : d + s], oracle.a[:s])} if exact_arm else {}),
             "spread": rms(oracle2.a[:s], oracle.a[:s]),
             "fbfm_max_abs_action": jnp.max(jnp.abs(fbfm_fresh)),
             "fbfm_out_of_range": jnp.mean(jnp.abs(fbfm_fresh) > 1.0),
@@ -340,6 +367,9 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
         **({"oracle_distance_exact_context": mean_se(flat["distance"]["exact_context"])[0],
             "oracle_distance_exact_context_se": mean_se(flat["distance"]["exact_context"])[1]}
            if "exact_context" in flat["distance"] else {}),
+        **({"oracle_distance_inpaint": mean_se(flat["distance"]["inpaint"])[0],
+            "oracle_distance_inpaint_se": mean_se(flat["distance"]["inpaint"])[1]}
+           if "inpaint" in flat["distance"] else {}),
         "fbfm_max_abs_action": float(np.max(flat["fbfm_max_abs_action"])),
         "fbfm_out_of_range_fraction": float(np.mean(flat["fbfm_out_of_range"])),
         "jacobian": {"tau": taus.tolist(), **{k: v.tolist() for k, v in jac.items()}},
@@ -403,18 +433,21 @@ def plot(path, record) -> None:
 
 def main(cfg: CouplingConfig) -> int:
     record = run(cfg)
-    print(f"{'cell':24s} {'none':>7s} {'rtc':>7s} {'fbfm':>7s} {'instant':>7s} {'exact':>7s} {'spread':>7s} "
+    print(f"{'cell':24s} {'none':>7s} {'rtc':>7s} {'fbfm':>7s} {'instant':>7s} {'exact':>7s} {'inpaint':>7s} "
+          f"{'spread':>7s} "
           f"{'J slots':>8s} {'J prefix':>8s}")
     for c in record["cells"]:
         o = c["oracle_distance"]
         print(f"{c['task'] + '/' + c['arch']:24s} {o['none']:7.3f} {o['rtc']:7.3f} {o['fbfm']:7.3f} "
               f"{c['oracle_distance_instant']:7.3f} {c.get('oracle_distance_exact_context', float('nan')):7.3f} "
+            f"{c.get('oracle_distance_inpaint', float('nan')):7.3f} "
               f"{c['oracle_seed_spread']:7.3f} {c['fresh_from_observed_slots_at_tau_0.5']:8.3f} "
               f"{c['fresh_from_prefix_at_tau_0.5']:8.3f}")
     kicked = "; every launch with a kick inside its delay" if cfg.kick_in_delay else ""
     print("oracle distance: RMS of each method's fresh actions from the delay-free replan (action units); "
           "instant: FBFM with every observation released before the first evaluation; exact: the native action "
-          "flow with a context right in every slot (stage-wise); "
+          "flow with a context right in every slot (stage-wise); inpaint: the observed slots inpainted into the "
+          "state flow, then the native action flow (stage-wise); "
           "spread: the replan's own seed-to-seed RMS; J: endpoint-Jacobian spectral norms at tau = 0.5" + kicked)
     print(f"wrote {pathlib.Path(cfg.out) / cfg.name}.json and .png")
     return 0
