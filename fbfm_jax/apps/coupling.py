@@ -80,6 +80,8 @@ METHODS = ("none", "rtc", "fbfm")
 # The screen's arms: the methods, and FBFM with all observations released at once (the clock's ceiling, (c)).
 ARMS = (*METHODS, "fbfm_instant")
 TASKS = ("push", "ball_stop", "push_sequence")  # sim.registry.AGENT_TASKS
+# The ceiling arms and their record names (oracle_distance_<name>).
+_CEILINGS = {"fbfm_instant": "instant", "exact_context": "exact_context", "inpaint": "inpaint"}
 _MODES = {"none": masks.Mode.NONE, "rtc": masks.Mode.RTC, "fbfm": masks.Mode.FBFM, "fbfm_instant": masks.Mode.FBFM}
 
 
@@ -239,17 +241,14 @@ def exact_context(offsets: np.ndarray, delay: int, stride: int, realised: jax.Ar
 
 
 def inpaint_state_flow(state_field, z0: jax.Array, y: jax.Array, observed: jax.Array, taus: jax.Array) -> jax.Array:
-    """Euler over `taus` of `state_field(z, tau)` from z0 [n_slots, d_z], the `observed` slots [n_slots] bool set to
-    tau y + (1 - tau) z0 before every evaluation and to y [n_slots, d_z] at the end (arm `inpaint`)."""
+    """The native state flow (samplers.sample_unguided) from z0 [n_slots, d_z] with the `observed` slots [n_slots]
+    bool set to tau y + (1 - tau) z0 before every evaluation and to y [n_slots, d_z] at the end (arm `inpaint`).
+
+    Replacing the slots inside the field is the same as replacing them in the sample: they are overwritten before
+    every evaluation, so only the unobserved slots carry the integration."""
     mask = observed[:, None]
-
-    def step(z, k):
-        tau = taus[k]
-        z = jnp.where(mask, tau * y + (1 - tau) * z0, z)
-        return z + (taus[k + 1] - tau) * state_field(z, tau), None
-
-    z, _ = jax.lax.scan(step, z0, jnp.arange(taus.shape[0] - 1))
-    return jnp.where(mask, y, z)
+    painted = lambda z, tau: state_field(jnp.where(mask, tau * y + (1 - tau) * z0, z), tau)  # noqa: E731
+    return jnp.where(mask, y, samplers.sample_unguided(painted, z0, taus))
 
 
 def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
@@ -349,7 +348,7 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
     flat = jax.tree.map(lambda x: np.asarray(x).reshape(-1, *np.shape(x)[2:]), out)
     n = flat["spread"].shape[0]
     mean_se = lambda x: (float(np.mean(x)), float(np.std(x, ddof=1) / np.sqrt(len(x))))  # noqa: E731
-    dist = {m: mean_se(flat["distance"][m]) for m in ARMS}
+    dist = {m: mean_se(v) for m, v in flat["distance"].items()}
     jac = {k: np.mean(v, axis=0) for k, v in flat["jacobian"].items()}
     at_half = int(np.argmin(np.abs(taus - 0.5)))
     return {
@@ -357,19 +356,12 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
         "launches": int(n), "delay": d, "execution": s, "kp": cfg.kp, "kick_in_delay": cfg.kick_in_delay,
         "oracle_distance": {m: dist[m][0] for m in METHODS},
         "oracle_distance_se": {m: dist[m][1] for m in METHODS},
-        # (c): FBFM with every observation released before the first evaluation, and its ratio to RTC.
-        "oracle_distance_instant": dist["fbfm_instant"][0],
-        "oracle_distance_instant_se": dist["fbfm_instant"][1],
         "oracle_seed_spread": mean_se(flat["spread"])[0],
         "fbfm_over_rtc": dist["fbfm"][0] / dist["rtc"][0] if dist["rtc"][0] > 0 else float("inf"),
         "fbfm_instant_over_rtc": dist["fbfm_instant"][0] / dist["rtc"][0] if dist["rtc"][0] > 0 else float("inf"),
-        # (d), stage-wise with d a multiple of the stride: the native action flow, its context right in every slot.
-        **({"oracle_distance_exact_context": mean_se(flat["distance"]["exact_context"])[0],
-            "oracle_distance_exact_context_se": mean_se(flat["distance"]["exact_context"])[1]}
-           if "exact_context" in flat["distance"] else {}),
-        **({"oracle_distance_inpaint": mean_se(flat["distance"]["inpaint"])[0],
-            "oracle_distance_inpaint_se": mean_se(flat["distance"]["inpaint"])[1]}
-           if "inpaint" in flat["distance"] else {}),
+        # The ceiling arms (c) and (d) (stage-wise with d a multiple of the stride only): oracle_distance_<name>(_se).
+        **{f"oracle_distance_{name}{suffix}": dist[arm][i] for arm, name in _CEILINGS.items() if arm in dist
+           for i, suffix in enumerate(("", "_se"))},
         "fbfm_max_abs_action": float(np.max(flat["fbfm_max_abs_action"])),
         "fbfm_out_of_range_fraction": float(np.mean(flat["fbfm_out_of_range"])),
         "jacobian": {"tau": taus.tolist(), **{k: v.tolist() for k, v in jac.items()}},
@@ -434,13 +426,11 @@ def plot(path, record) -> None:
 def main(cfg: CouplingConfig) -> int:
     record = run(cfg)
     print(f"{'cell':24s} {'none':>7s} {'rtc':>7s} {'fbfm':>7s} {'instant':>7s} {'exact':>7s} {'inpaint':>7s} "
-          f"{'spread':>7s} "
-          f"{'J slots':>8s} {'J prefix':>8s}")
+          f"{'spread':>7s} {'J slots':>8s} {'J prefix':>8s}")
     for c in record["cells"]:
         o = c["oracle_distance"]
-        print(f"{c['task'] + '/' + c['arch']:24s} {o['none']:7.3f} {o['rtc']:7.3f} {o['fbfm']:7.3f} "
-              f"{c['oracle_distance_instant']:7.3f} {c.get('oracle_distance_exact_context', float('nan')):7.3f} "
-            f"{c.get('oracle_distance_inpaint', float('nan')):7.3f} "
+        ceilings = " ".join(f"{c.get(f'oracle_distance_{name}', float('nan')):7.3f}" for name in _CEILINGS.values())
+        print(f"{c['task'] + '/' + c['arch']:24s} {o['none']:7.3f} {o['rtc']:7.3f} {o['fbfm']:7.3f} {ceilings} "
               f"{c['oracle_seed_spread']:7.3f} {c['fresh_from_observed_slots_at_tau_0.5']:8.3f} "
               f"{c['fresh_from_prefix_at_tau_0.5']:8.3f}")
     kicked = "; every launch with a kick inside its delay" if cfg.kick_in_delay else ""
