@@ -15,6 +15,12 @@
 #             benchmarks.hlo_counts: what each attention layout compiles into
 #   flags     XLA flag sets against the batch-1 latency (one process per set; FLAG_SETS="name|flags;..."
 #             replaces the list below); a flag this XLA does not know makes its step fail, its log says so
+#   gains     on push and ball_stop x joint and stage-wise: the paper's kp log bisection on seed 1 (apart from
+#             the evaluation's seed 0), and the kp grid 0.01 .. 1000 (2 points per decade) under each safeguard
+#             (none, trust_region at rho 1, clip at CLIP), as parallel processes
+#   followup  after `gains`: P against PI and PID at each cell's bisected kp (a ki sweep, then a kd sweep at the
+#             best ki), and the solver-steps study (num_steps K in STEPS for RTC and FBFM, Euler and AB2, and FBFM
+#             with the Jacobian reused every second step)
 # Every step runs in its own process under a time limit (LIMIT_SCALE multiplies them) with its log in
 # OUTDIR/log_STEP.txt and saves its rows as it measures them, so a stopped step keeps what it measured.
 # SIZE=tiny shrinks every step for a dry run on a CPU. Without mujoco on the machine: benchmarks/pack_mujoco_site.sh.
@@ -23,7 +29,7 @@
 set -u
 OUT=${1:-results/gpu}
 shift || true
-SECTIONS=${*:-evidence guidance latency kernels flags}
+SECTIONS=${*:-evidence guidance latency kernels flags}  # gains and followup run only when named
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=egl
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
@@ -32,10 +38,16 @@ start=$(date +%s)
 
 if [ "${SIZE:-full}" = tiny ]; then
   EP=4; SW=3; PR=4; MW=8; REP=2; BATCHES=1,8; REFB=8; BIG_BATCH=8; SCALE=${LIMIT_SCALE:-4}
+  KPS="0.01 10"; STEPS="2 10"; CELLS=${CELLS:-"push:joint"}; PIDV="0 1"
 else
   EP=1000; SW=500; PR=256; MW=512; REP=20; BATCHES=1,64,256,1024,4096; REFB=256; BIG_BATCH=${BIG_BATCH:-4096}
   SCALE=${LIMIT_SCALE:-1}
+  KPS="0.01 0.0316 0.1 0.316 1 3.16 10 31.6 100 316 1000"; STEPS="2 3 4 5 6 8 10"; PIDV="0 0.03 0.1 0.3 1"
+  CELLS=${CELLS:-"push:joint push:stagewise ball_stop:joint ball_stop:stagewise"}
 fi
+# Endpoint token-norm bound of the clip safeguard, in model units: the largest token norm of the normalised
+# training chunks of push (benchmarks.clip_bound; results/gains/clip_bound.json).
+CLIP=${CLIP:-2.7}
 
 # step NAME LIMIT_S MODULE ARGS...: `python3 -m MODULE ARGS...` under a time limit, its exit code and seconds.
 step() {
@@ -119,10 +131,68 @@ multi_output|--xla_gpu_unsupported_enable_triton_multi_output_fusion=true"}
   done
 }
 
+# waitall NAME:PID ...: waits for each background process and prints its exit code.
+waitall() {
+  local j
+  for j in "$@"; do wait "${j#*:}"; echo "${j%%:*}: rc $?"; done
+}
+
+gains() {
+  local F="python3 -m fbfm_jax.apps.cli" common="--no-progress --out $OUT" pids=() c t a g
+  for c in $CELLS; do
+    t=${c%%:*}; a=${c#*:}
+    $F sweep --task $t --arch $a --param kp --bisect 4 --seed 1 --episodes $SW --name kp_bisect_${t}_$a $common \
+      > "$OUT/log_kp_bisect_${t}_$a.txt" 2>&1 &
+    pids+=("kp_bisect_${t}_$a:$!")
+    for g in none trust_region clip; do
+      $F sweep --task $t --arch $a --param kp --values $KPS --safeguard $g --rho 1 \
+        $( [ $g = clip ] && echo --clip $CLIP ) --episodes $SW --name kp_${g}_${t}_$a $common \
+        > "$OUT/log_kp_${g}_${t}_$a.txt" 2>&1 &
+      pids+=("kp_${g}_${t}_$a:$!")
+    done
+  done
+  waitall "${pids[@]}"
+}
+
+# best_value RECORD: the value of a sweep record's best row; ties go to the gain nearest 1 on a log axis (as the
+# bisection breaks them) for kp, to the smallest value (P before PI before PID) for ki and kd.
+best_value() {
+  python3 -c "
+import json, math, sys
+r = json.load(open(sys.argv[1]))
+tie = (lambda v: -abs(math.log(v))) if r['config']['param'] == 'kp' else (lambda v: -v)
+print(max(r['rows'], key=lambda x: (x['success'], tie(x['value'])))['value'])" "$1"
+}
+
+followup() {
+  local F="python3 -m fbfm_jax.apps.cli" common="--no-progress --out $OUT" pids=() c t a kp m s
+  for c in $CELLS; do
+    t=${c%%:*}; a=${c#*:}
+    kp=$(best_value "$OUT/kp_bisect_${t}_$a.json") || continue
+    ( $F sweep --task $t --arch $a --param ki --values $PIDV --kp $kp --episodes $EP --name pid_ki_${t}_$a $common \
+      && $F sweep --task $t --arch $a --param kd --values $PIDV --kp $kp \
+           --ki "$(best_value "$OUT/pid_ki_${t}_$a.json")" --episodes $EP --name pid_kd_${t}_$a $common ) \
+      > "$OUT/log_pid_${t}_$a.txt" 2>&1 &
+    pids+=("pid_${t}_$a:$!")
+    for m in rtc fbfm; do
+      for s in euler ab2; do
+        $F sweep --task $t --arch $a --method $m --solver $s --param num_steps --values $STEPS --episodes $SW \
+          --name steps_${m}_${s}_${t}_$a $common > "$OUT/log_steps_${m}_${s}_${t}_$a.txt" 2>&1 &
+        pids+=("steps_${m}_${s}_${t}_$a:$!")
+      done
+    done
+    $F sweep --task $t --arch $a --method fbfm --native-every 2 --param num_steps --values $STEPS --episodes $SW \
+      --name steps_fbfm_reuse2_${t}_$a $common > "$OUT/log_steps_fbfm_reuse2_${t}_$a.txt" 2>&1 &
+    pids+=("steps_fbfm_reuse2_${t}_$a:$!")
+  done
+  waitall "${pids[@]}"
+}
+
 for s in $SECTIONS; do
   case $s in
-    evidence|guidance|latency|kernels|flags) echo "== $s"; $s ;;
-    *) echo "gpu.sh: error: unknown section $s; choose from evidence guidance latency kernels flags" >&2; exit 2 ;;
+    evidence|guidance|latency|kernels|flags|gains|followup) echo "== $s"; $s ;;
+    *) echo "gpu.sh: error: unknown section $s; choose from evidence guidance latency kernels flags gains followup" >&2
+       exit 2 ;;
   esac
 done
 echo "done after $(( $(date +%s) - start )) s"

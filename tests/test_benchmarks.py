@@ -242,3 +242,20 @@ def test_delay_curve_groups_rows_by_cell_and_method_sorted_by_delay():
     assert [(p["delay"], p["success"]) for p in data["push/joint"]["rtc"]] == [(2, 0.9), (4, 0.6), (8, 0.3)]
     with pytest.raises(ValueError, match="two records give push/joint/rtc at delay 4"):
         delay_curve.curves([record(4, 0.6), record(4, 0.5)])
+
+
+def test_clip_bound_is_the_largest_normalised_token_norm_rounded_up():
+    """benchmarks.clip_bound: token norms are taken per state slot and per action in model units (the normaliser
+    maps each coordinate's [lo, hi] to [-1, 1]), and the bound is the largest of them rounded up to a tenth."""
+    import numpy as np
+
+    from benchmarks import clip_bound
+    from models.normalize import Normalizer
+
+    norm = Normalizer(np.zeros(2), np.full(2, 2.0), np.zeros(1), np.ones(1), np.zeros(0), np.ones(0))
+    z = [np.array([[[2.0, 2.0], [1.0, 1.0]]])]  # model units (1, 1) and (0, 0): norms sqrt 2 and 0
+    a = [np.array([[[1.0], [0.0]]]), np.array([[0.5]])]  # model units 1, -1 and 0
+    norms = clip_bound.token_norms(z, a, norm)
+    np.testing.assert_allclose(np.sort(norms["state"]), [0.0, np.sqrt(2.0)], rtol=1e-6)
+    np.testing.assert_allclose(np.sort(norms["action"]), [0.0, 1.0, 1.0], rtol=1e-6)
+    assert clip_bound.bound(norms) == 1.5  # sqrt 2 = 1.414... rounded up to a tenth
