@@ -15,11 +15,12 @@
 #             benchmarks.hlo_counts: what each attention layout compiles into
 #   flags     XLA flag sets against the batch-1 latency (one process per set; FLAG_SETS="name|flags;..."
 #             replaces the list below); a flag this XLA does not know makes its step fail, its log says so
-#   gains     on push and ball_stop x joint and stage-wise: the paper's kp log bisection on seed 1 (apart from
-#             the evaluation's seed 0), and the kp grid 0.01 .. 1000 (2 points per decade) under each safeguard
-#             (none, trust_region at rho 1, clip at CLIP), as parallel processes
-#   followup  after `gains`: P against PI and PID at each cell's bisected kp (a ki sweep, then a kd sweep at the
-#             best ki), and the solver-steps study (num_steps K in STEPS for RTC and FBFM, Euler and AB2, and FBFM
+#   gains     on push and ball_stop x joint and stage-wise (CELLS="task:arch ..." picks): the paper's kp log
+#             bisection on seed 1, apart from the evaluation's seed 0
+#   safeguards  on CELLS: the kp grid 0.01 .. 1000 (2 points per decade) under each safeguard (none,
+#             trust_region at rho 1, clip at CLIP), as parallel processes
+#   followup  after `gains`, on CELLS: P against PI and PID at each cell's bisected kp (a ki sweep, then a kd
+#             sweep at the best ki), and the solver-steps study (num_steps K in STEPS for RTC and FBFM, Euler and AB2, and FBFM
 #             with the Jacobian reused every second step)
 # Every step runs in its own process under a time limit (LIMIT_SCALE multiplies them) with its log in
 # OUTDIR/log_STEP.txt and saves its rows as it measures them, so a stopped step keeps what it measured.
@@ -29,7 +30,7 @@
 set -u
 OUT=${1:-results/gpu}
 shift || true
-SECTIONS=${*:-evidence guidance latency kernels flags}  # gains and followup run only when named
+SECTIONS=${*:-evidence guidance latency kernels flags}  # gains, safeguards and followup only when named
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false MUJOCO_GL=egl
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
@@ -138,12 +139,20 @@ waitall() {
 }
 
 gains() {
-  local F="python3 -m fbfm_jax.apps.cli" common="--no-progress --out $OUT" pids=() c t a g
+  local F="python3 -m fbfm_jax.apps.cli" common="--no-progress --out $OUT" pids=() c t a
   for c in $CELLS; do
     t=${c%%:*}; a=${c#*:}
     $F sweep --task $t --arch $a --param kp --bisect 4 --seed 1 --episodes $SW --name kp_bisect_${t}_$a $common \
       > "$OUT/log_kp_bisect_${t}_$a.txt" 2>&1 &
     pids+=("kp_bisect_${t}_$a:$!")
+  done
+  waitall "${pids[@]}"
+}
+
+safeguards() {
+  local F="python3 -m fbfm_jax.apps.cli" common="--no-progress --out $OUT" pids=() c t a g
+  for c in $CELLS; do
+    t=${c%%:*}; a=${c#*:}
     for g in none trust_region clip; do
       $F sweep --task $t --arch $a --param kp --values $KPS --safeguard $g --rho 1 \
         $( [ $g = clip ] && echo --clip $CLIP ) --episodes $SW --name kp_${g}_${t}_$a $common \
@@ -190,8 +199,9 @@ followup() {
 
 for s in $SECTIONS; do
   case $s in
-    evidence|guidance|latency|kernels|flags|gains|followup) echo "== $s"; $s ;;
-    *) echo "gpu.sh: error: unknown section $s; choose from evidence guidance latency kernels flags gains followup" >&2
+    evidence|guidance|latency|kernels|flags|gains|safeguards|followup) echo "== $s"; $s ;;
+    *) echo "gpu.sh: error: unknown section $s; choose from evidence guidance latency kernels flags gains" \
+         "safeguards followup" >&2
        exit 2 ;;
   esac
 done
