@@ -5,8 +5,8 @@
 #   evidence  the paired `fbfm eval` grid (3 tasks x 2 archs x 6 methods), the P_Z screen and kp bisection of
 #             `fbfm sweep`, `fbfm predict` and `fbfm mechanism`, as parallel processes (their compiles run on
 #             separate CPU cores; the persistent compilation cache shares identical programs)
-#   guidance  benchmarks.guidance: guided / unguided per batch, the batch-1 chunk, the reference comparison
-#             and bf16 precision (RESULTS.md section 1)
+#   guidance  benchmarks.guidance: guided / unguided per batch, the batch-1 chunk at K in LAT_STEPS (10,4), the
+#             reference comparison and bf16 precision (docs/performance.md sections 1 to 6)
 #   latency   benchmarks.latency_breakdown: the batch-1 chunk layer by layer, the scan variants at batch 1,
 #             1024 and 4096 (fixed attention layouts included), with XLA's default command buffers and with
 #             loops and conditionals captured too; benchmarks.profile_guidance: XLA's cost model per evaluation
@@ -81,7 +81,8 @@ evidence() {
 }
 
 guidance() {
-  step guidance 300 benchmarks.guidance --batches $BATCHES --repeats $REP --reference-batch $REFB --out "$OUT/guidance.json"
+  step guidance 300 benchmarks.guidance --batches $BATCHES --repeats $REP --reference-batch $REFB \
+    --latency-steps "${LAT_STEPS:-10,4}" --out "$OUT/guidance.json"
   step guidance_tokens 100 benchmarks.guidance --attention tokens --sections overhead --batches $BATCHES \
     --repeats $REP --out "$OUT/guidance_tokens.json"
 }

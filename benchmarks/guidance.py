@@ -200,7 +200,8 @@ def reference_vs_ours(graphdef, params, cfg, batch: int, repeats: int) -> dict:
             "sweep_speedup": ref_wall / ours_wall, "per_chunk_speedup": ref_step["median_s"] / ours_step["median_s"]}
 
 
-def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: int = 1, attention: str = "auto"):
+def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: int = 1, attention: str = "auto",
+                  num_steps: int = K):
     """One FBFM chunk at batch 1 with the world (a replayed latent stream) inside the scan.
 
     Returns `(chunk, args)`: `chunk(*args)` is the chunk's final sample.
@@ -209,7 +210,7 @@ def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: 
     `native_every = n > 1` evaluates the model at every n-th solver step and
     reuses the native velocity and endpoint Jacobian in between (App. C; `fbfm
     eval --native-every n`): K solver steps for ceil(K / n) model evaluations.
-    `attention` as in `models.policy.policy`.
+    `attention` as in `models.policy.policy`; `num_steps` is the solver's K (per flow of a stage-wise model).
     """
     x, cond, target = _inputs(cfg, 1, jax.random.PRNGKey(1))
     x, cond = jax.tree.map(lambda a: a[0], (x, cond))
@@ -228,14 +229,15 @@ def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: 
         gp = samplers.guidance_params(mode=masks.Mode.FBFM)
         common = dict(world=replay_world(), world_state=(stream, jnp.zeros((), jnp.int32)),
                       overlap_actions=cons.action_target) if with_world else {}
-        native = solvers.native_schedule(K, math.ceil(K / native_every))
+        k = num_steps
+        native = solvers.native_schedule(k, math.ceil(k / native_every))
         common["reuse"] = native_every > 1
         if cfg.arch == "joint":
-            sched = samplers.make_schedule(solvers.flow_times(K), clock.lockstep_clock(K, 8), native)
+            sched = samplers.make_schedule(solvers.flow_times(k), clock.lockstep_clock(k, 8), native)
             return samplers.sample_joint(lambda x_, t_: p.field(x_, t_, cond), x, cons, gp, sched, **common).x
-        rz, ra = samplers.split_clock(clock.lockstep_clock(2 * K, 8), K)
-        sz = samplers.make_schedule(solvers.flow_times(K), rz, native)
-        sa = samplers.make_schedule(solvers.flow_times(K), ra, native)
+        rz, ra = samplers.split_clock(clock.lockstep_clock(2 * k, 8), k)
+        sz = samplers.make_schedule(solvers.flow_times(k), rz, native)
+        sa = samplers.make_schedule(solvers.flow_times(k), ra, native)
         return samplers.sample_stagewise(lambda z, t: p.state_field(z, t, cond), lambda a, t, ctx: p.action_field(
             a, t, cond, ctx), x.z, x.a, cons, gp, sz, sa, **common).x
 
@@ -243,15 +245,15 @@ def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: 
 
 
 def latency(graphdef, params, cfg, repeats: int, with_world: bool = True, native_every: int = 1,
-            attention: str = "auto") -> dict:
+            attention: str = "auto", num_steps: int = K) -> dict:
     """Wall time of `chunk_program` (compiled once, then timed `5 * repeats` times)."""
-    chunk, args = chunk_program(graphdef, params, cfg, with_world, native_every, attention)
+    chunk, args = chunk_program(graphdef, params, cfg, with_world, native_every, attention, num_steps)
     fn, c_s = compile_timed(chunk, *args)
     t = timeit(fn, *args, repeats=repeats * 5)
-    evals = (1 if cfg.arch == "joint" else 2) * math.ceil(K / native_every)
+    evals = (1 if cfg.arch == "joint" else 2) * math.ceil(num_steps / native_every)
     return {"arch": cfg.arch, "with_world": with_world, "native_every": native_every, "attention": attention,
             "evaluations": evals,
-            "solver_steps": K if cfg.arch == "joint" else 2 * K, "ms_per_chunk": 1e3 * t["median_s"],
+            "solver_steps": num_steps if cfg.arch == "joint" else 2 * num_steps, "ms_per_chunk": 1e3 * t["median_s"],
             "ms_per_guided_eval": 1e3 * t["median_s"] / evals, "compile_s": c_s}
 
 
@@ -296,6 +298,8 @@ def main(argv=None) -> None:
     p.add_argument("--attention", default="auto", choices=LAYOUTS,
                    help="the blocks' attention layout (auto: the backend's fastest); "
                         "applies to the overhead and latency sections")
+    p.add_argument("--latency-steps", default=str(K),
+                   help="comma-separated solver steps K at which the latency section times the batch-1 chunk")
     p.add_argument("--out", default="results/benchmarks/guidance.json")
     a = p.parse_args(argv)
     sections = set(a.sections.split(","))
@@ -307,9 +311,10 @@ def main(argv=None) -> None:
         graphdef, params, _, cfg, source = default_model(a.task, arch)
         record[f"{arch}_model"] = {"source": source, "config": cfg.to_dict()}
         if "latency" in sections:
-            for n in (1, 2):  # every solver step evaluates the model / every second one (Jacobian reuse)
-                record["latency"].append(latency(graphdef, params, cfg, a.repeats, native_every=n,
-                                                 attention=a.attention))
+            for k in (int(v) for v in a.latency_steps.split(",")):
+                for n in (1, 2):  # every solver step evaluates the model / every second one (Jacobian reuse)
+                    record["latency"].append(latency(graphdef, params, cfg, a.repeats, native_every=n,
+                                                     attention=a.attention, num_steps=k))
             save(record)
         if "overhead" in sections:
             overhead(graphdef, params, cfg, batches, a.repeats, a.attention, record["overhead"], lambda: save(record))

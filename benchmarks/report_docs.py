@@ -35,7 +35,7 @@ from benchmarks.report_records import (
 )
 
 # The campaign whose evaluations fill the README's headline table; point it at a new one by name.
-HEADLINE_CAMPAIGN = "grid"
+HEADLINE_CAMPAIGN = "headline"
 # What a headline campaign's records cannot say themselves (its runs kept no stores, whose configurations
 # would name the checkpoints by hash); shown under its table.
 HEADLINE_NOTES = {
@@ -188,11 +188,121 @@ def paper_table(root: pathlib.Path) -> list[str]:
     return out + [""]
 
 
+# Confirmations on fresh episodes: (store A, method A, store B, method B, cell, what B is), stores as campaign/run.
+CONFIRMATIONS = [
+    ("gains/confirm_push_joint_seed2", "rtc", "gains/confirm_push_joint_seed2_tr316", "fbfm", "push/joint",
+     "FBFM, trust region rho 1, kp 316"),
+    ("gains/confirm_push_joint_seed2", "none", "gains/confirm_push_joint_seed2_tr316", "fbfm", "push/joint",
+     "FBFM, trust region rho 1, kp 316"),
+    ("gains/confirm_push_joint_seed2", "rtc", "gains/confirm_push_joint_seed2", "fbfm", "push/joint", "FBFM, kp 1"),
+]
+
+
+def confirmation_rows(root: pathlib.Path, rows) -> list[str]:
+    """Paired comparisons across methods and stores that pair (same seed, episodes, disturbances)."""
+    from benchmarks.report_records import PAIRING_KEYS, store_outcomes
+    from fbfm_jax import stats
+
+    out = ["| B | A | cell | episodes | A % | B % | B - A, points | only B / only A | exact McNemar p |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for a, ma, b, mb, cell, what in rows:
+        if not all((root / st / "config.json").is_file() for st in (a, b)):
+            continue
+        ca, cb = (json.loads((root / st / "config.json").read_text()) for st in (a, b))
+        if any(ca.get(k) != cb.get(k) for k in PAIRING_KEYS):
+            raise ValueError(f"confirmation {a} vs {b}: the stores do not pair on {PAIRING_KEYS}")
+        xa, xb = store_outcomes(root / a, cell, ma), store_outcomes(root / b, cell, mb)
+        ps = stats.paired_summary(xa, xb)
+        out.append(f"| {what} ({link(f'results/{b}', b)}) | {METHOD_NAMES.get(ma, ma)} ({link(f'results/{a}', a)}) "
+                   f"| {cell} | {xa.size} | {100 * ps.rate_a:.1f} | {100 * ps.rate_b:.1f} | "
+                   f"{100 * (ps.rate_b - ps.rate_a):+.1f} | +{ps.b_only}/-{ps.a_only} | {p_value(ps.p_value)} |")
+    return out + [""] if len(out) > 2 else []
+
+
+def safeguard_reading(root: pathlib.Path) -> list[str]:
+    """The safeguarded kp grids per cell (benchmarks.sweep_study safeguards) and the confirmations."""
+    study = Campaign(root, "gains").runs.get("safeguards_study")
+    if not study:
+        return []
+    out = [f"Per cell and safeguard ({link('results/gains/safeguards_study.json', 'safeguards_study')}, "
+           f"`python -m benchmarks.sweep_study safeguards --campaign results/gains --baseline results/headline`): the "
+           f"gains whose success falls more than {100 * study['collapse_points']:.0f} points below the smallest "
+           "gain's, the largest 95th-percentile executed action norm over the grid, the best gain, and that gain "
+           "against RTC and NONE of the headline grid (its first episodes, the sweep's) and against the best "
+           "unguarded gain, each with the exact McNemar p.", "",
+           "| cell | safeguard | collapses at kp | max p95 norm | best kp | best % | clipped % | vs RTC | vs NONE | "
+           "vs best unguarded |", "|---|---|---|---|---|---|---|---|---|---|"]
+
+    def gap(d):
+        return f"{100 * d['gap']:+.1f} (p = {p_value(d['p'])})" if d else ""
+
+    for cell, guards in sorted(study["cells"].items()):
+        for g in ("none", "trust_region", "clip"):
+            e = guards.get(g)
+            if e:
+                out.append(f"| {cell} | {g} | {', '.join(num(k) for k in e['collapses']) or 'none'} | "
+                           f"{num(e['max_p95_action_norm'], 3)} | {num(e['best_kp'])} | "
+                           f"{100 * e['best_success']:.1f} | "
+                           f"{100 * e['best_clipped_fraction']:.1f} | {gap(e.get('best_vs_rtc'))} | "
+                           f"{gap(e.get('best_vs_none'))} | {gap(e.get('best_vs_unguarded_best'))} |")
+    out += ["", "![kp grids per safeguard](../results/gains/safeguards_study.png)", "",
+            "Confirmation on a fresh seed (seed 2; the grids ran on seed 0, the bisections on seed 1), "
+            "1000 paired episodes:", ""]
+    return out + confirmation_rows(root, CONFIRMATIONS)
+
+
+def steps_reading(root: pathlib.Path) -> list[str]:
+    """The solver-steps study (benchmarks.sweep_study steps): success against K, each K against K = 10."""
+    study = Campaign(root, "steps").runs.get("steps_study")
+    if not study:
+        return []
+    ks = sorted({pt["K"] for s in study["sweeps"].values() for pt in s["points"]})
+    out = [f"Success % per K ({link('results/steps/steps_study.json', 'steps_study')}, `python -m "
+           "benchmarks.sweep_study steps --campaign results/steps`); a K marked * qualifies: at most "
+           f"{100 * study['within']:.0f} point below K = {study['reference_K']} of the same sweep and, if below, not "
+           f"significantly (exact McNemar p > {study['alpha']}). "
+           + (f"**K = {study['chosen_K']}** is the smallest K that qualifies in all {study['default_solver_sweeps']} "
+              f"sweeps of the default solver (Euler, the model at every step; RTC and FBFM on "
+              f"{', '.join(study['cells'])})." if study["chosen_K"] else "No K qualifies in every sweep."), "",
+           "| sweep | " + " | ".join(f"K = {k}" for k in ks) + " | smallest qualifying K |",
+           "|---|" + "---|" * (len(ks) + 1)]
+    for run, s in sorted(study["sweeps"].items()):
+        pts = {pt["K"]: pt for pt in s["points"]}
+        out.append(f"| {run.removeprefix('steps_')} | " + " | ".join(
+            f"{100 * pts[k]['success']:.1f}{'*' if pts[k]['qualifies'] else ''}" if k in pts else "" for k in ks)
+            + f" | {s['smallest_qualifying_K']} |")
+    return out + ["", "![success against K](../results/steps/steps_study.png)", ""]
+
+
 _FINDINGS = [  # (campaign, heading, narrative before the tables)
-    ("grid", "The grid: every method on every agent model",
-     "Every method on every agent checkpoint, delay 8, execution horizon 8, chunks of 24 actions, 10 Euler steps, "
-     "DreamZero's lockstep clock, task-default disturbances. Paired comparisons count the episodes only one of two "
-     "methods solved, with the exact McNemar p (`fbfm compare` on two stores, or the columns of one eval)."),
+    ("headline", "The grid: every method on every shipped model",
+     "Every method on every shipped agent checkpoint (`bash benchmarks/gpu.sh OUT evidence`: the push models are "
+     "the flat ones trained from scratch on self-consistent chunks, section 'The flat models trained on a GPU'; "
+     "ball_stop and push_sequence keep their step-layout models), delay 8, execution horizon 8, chunks of 24 "
+     "actions, 10 Euler steps, DreamZero's lockstep clock, task-default disturbances, kp 1, 1000 paired "
+     "episodes per cell. Paired comparisons count the episodes only one of two methods solved, with the exact "
+     "McNemar p (`fbfm compare` on two stores, or the columns of one eval). The same campaign holds the p_z "
+     "screen and kp bisection of `fbfm sweep` on push and ball_stop (joint), `fbfm predict` and `fbfm mechanism`."),
+    ("gains", "Gains on the shipped models: the bisection, the safeguards, a confirmation",
+     "`bash benchmarks/gpu.sh OUT gains` is the paper's kp log bisection on seed 1 per cell; `safeguards` the kp grid "
+     "0.01 to 1000 (two points per decade, 500 paired episodes, seed 0) without a safeguard, with the trust region "
+     "(rho 1: the correction at most the native velocity's size, per modality block) and with the endpoint clip at "
+     "2.7, the largest token norm of the normalised training chunks (`clip_bound`). `rho_*` sweep the trust "
+     "region's radius at a fixed gain. On push the bisection, which starts from 0.001, 1 and 100, lands in the "
+     "flat region below kp 1 and misses the peak the grid finds between 10 and 100."),
+    ("pid", "P, PI and PID feedback at the bisected gains",
+     "`bash benchmarks/gpu.sh OUT followup`: at each cell's bisected kp, ki swept over 0 to 1 (ki = 0 is the "
+     "proportional law), then kd at the best ki, 1000 paired episodes (fbfm_jax/pid.py derives the terms). "
+     "vs_best_p in each row is the exact McNemar p against the sweep's best point."),
+    ("steps", "Fewer model evaluations per chunk",
+     "`bash benchmarks/gpu.sh OUT followup`: `fbfm sweep --param num_steps` over K = 2 to 10 for RTC and FBFM, with "
+     "Euler and AB2, and FBFM with the Jacobian reused every second step (`--native-every 2`), 500 paired "
+     "episodes per point, delay 8, kp 1; on ball_stop only the Euler sweeps of the joint model finished within "
+     "the device time."),
+    ("grid", "The grid on the earlier checkpoints (the A/B baseline)",
+     "Every method on the checkpoints shipped before the push models were retrained (the push ones are kept in "
+     "`results/grid/checkpoints/`, trained on windows of the noisy trajectory), delay 8, execution horizon 8, "
+     "chunks of 24 actions, 10 Euler steps, DreamZero's lockstep clock, task-default disturbances."),
     ("gain_search", "Gain search (kp bisection and the p_z screen)",
      "`fbfm sweep --param kp --bisect N` is the paper's log bisection, all values of a round in one compile; "
      "`--param p_z` screens the paper's rules and explicit values."),
@@ -289,6 +399,10 @@ def findings_page(root: pathlib.Path) -> str:
             out += headline_table(root, depth=1) + ["", "How to read it:", ""] + grid_reading(root)
         if name == "gain_search":
             out += gain_reading(root)
+        if name == "gains":
+            out += safeguard_reading(root)
+        if name == "steps":
+            out += steps_reading(root)
         for run in camp.runs:
             out += run_section(camp, run)
     out += [f"## {len(number) + 1}. Paired checks across stores", "",

@@ -259,3 +259,62 @@ def test_clip_bound_is_the_largest_normalised_token_norm_rounded_up():
     np.testing.assert_allclose(np.sort(norms["state"]), [0.0, np.sqrt(2.0)], rtol=1e-6)
     np.testing.assert_allclose(np.sort(norms["action"]), [0.0, 1.0, 1.0], rtol=1e-6)
     assert clip_bound.bound(norms) == 1.5  # sqrt 2 = 1.414... rounded up to a tenth
+
+
+def _fake_sweep(campaign, name, config, successes):
+    """A sweep record and store as `fbfm sweep` writes them: rows per value, v_<label>.npz per point."""
+    import json
+
+    import numpy as np
+
+    (campaign / name).mkdir(parents=True)
+    rows = []
+    for label, s in successes.items():
+        s = np.asarray(s, bool)
+        np.savez(campaign / name / f"v_{label}.npz", success=s)
+        rows.append({"label": label, "value": float(label), "success": float(s.mean()), "p95_action_norm": 1.0,
+                     "clipped_fraction": 0.0})
+    (campaign / f"{name}.json").write_text(json.dumps({"config": config, "rows": rows, "order": list(successes)}))
+
+
+def test_steps_study_picks_the_smallest_K_that_qualifies_in_every_default_sweep(tmp_path):
+    """benchmarks.sweep_study: K qualifies when at most 1 point below K = 10 or not significantly below; the
+    chosen K qualifies in every Euler sweep, and a reuse sweep does not vote."""
+    import numpy as np
+
+    from benchmarks import sweep_study
+
+    n = 200
+    ref = np.r_[np.ones(100), np.zeros(100)]
+    worse = ref.copy()
+    worse[:40] = 0  # 40 episodes lost, none gained: 20 points below, p ~ 1e-12
+    slightly = ref.copy()
+    slightly[:1] = 0  # half a point below: within 1 point
+    base = {"task": "push", "arch": "joint", "solver": "euler", "native_every": 1, "episodes": n}
+    _fake_sweep(tmp_path, "steps_rtc_euler", base | {"method": "rtc"}, {"2": worse, "4": slightly, "10": ref})
+    _fake_sweep(tmp_path, "steps_fbfm_euler", base | {"method": "fbfm"}, {"2": ref, "4": ref, "10": ref})
+    _fake_sweep(tmp_path, "steps_fbfm_reuse2", base | {"method": "fbfm", "native_every": 2},
+                {"2": ref, "4": worse, "10": ref})
+    study = sweep_study.steps_study(tmp_path)
+    assert study["sweeps"]["steps_rtc_euler"]["smallest_qualifying_K"] == 4
+    assert study["sweeps"]["steps_fbfm_euler"]["smallest_qualifying_K"] == 2
+    assert study["default_solver_sweeps"] == 2 and study["chosen_K"] == 4
+    assert sweep_study.qualifies(ref, worse)[0] is False and sweep_study.qualifies(ref, slightly)[0] is True
+
+
+def test_safeguard_study_counts_collapses_against_the_smallest_gain(tmp_path):
+    """A gain collapses when its success is more than 3 points below the smallest gain's; the best guarded gain
+    is paired with the best unguarded one on the same episodes."""
+    import numpy as np
+
+    from benchmarks import sweep_study
+
+    ones, half = np.ones(100), np.r_[np.ones(50), np.zeros(50)]
+    drop = np.r_[np.ones(96), np.zeros(4)]  # 4 points below the smallest gain's 100%
+    base = {"task": "push", "arch": "joint", "episodes": 100}
+    _fake_sweep(tmp_path, "kp_none_push_joint", base | {"safeguard": "none"}, {"0.1": ones, "10": drop, "100": half})
+    _fake_sweep(tmp_path, "kp_trust_region_push_joint", base | {"safeguard": "trust_region", "rho": 1.0},
+                {"0.1": ones, "10": ones, "100": ones})
+    cells = sweep_study.safeguard_study(tmp_path)["cells"]["push/joint"]
+    assert cells["none"]["collapses"] == [10.0, 100.0] and cells["trust_region"]["collapses"] == []
+    assert cells["trust_region"]["best_vs_unguarded_best"]["gap"] == 0.0
