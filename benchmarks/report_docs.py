@@ -365,7 +365,8 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "and delay 4 again at kp 0.3 and on a second seed. At d = 1 and 2 no state slot is realised within the delay "
      "(stride 4), so FBFM is RTC there; for a stage-wise model at d = 4 the slot is realised only after the "
      "state flow, so FBFM acts through the action flow's refreshed context (eq. state-context-refresh) and kp "
-     "changes nothing. `sync` waits for every chunk and executes s = 8 of it."),
+     "changes nothing. `sync` waits for every chunk and executes s = 8 of it. The two push models are now the "
+     "shipped `checkpoints/push_*.ckpt`; the ball_stop ones stay in `results/flat_gpu/checkpoints/`."),
     ("world_cpu", "A world model that trains on the CPU",
      "The ball_collision world model in the flat layout (`fbfm train --arch world --token-layout flat`, 1.4M "
      "parameters) trained from scratch on one core of the 2-core machine in 47 minutes on the shipped model's "
