@@ -195,6 +195,14 @@ CONFIRMATIONS = [
     ("gains/confirm_push_joint_seed2", "none", "gains/confirm_push_joint_seed2_tr316", "fbfm", "push/joint",
      "FBFM, trust region rho 1, kp 316"),
     ("gains/confirm_push_joint_seed2", "rtc", "gains/confirm_push_joint_seed2", "fbfm", "push/joint", "FBFM, kp 1"),
+    ("steps/confirm_push_joint_seed2_k4", "rtc", "steps/confirm_push_joint_seed2_k4_tr316", "fbfm", "push/joint",
+     "K = 4: FBFM, trust region rho 1, kp 316"),
+    ("steps/confirm_push_joint_seed2_k4", "none", "steps/confirm_push_joint_seed2_k4_tr316", "fbfm", "push/joint",
+     "K = 4: FBFM, trust region rho 1, kp 316"),
+    ("gains/confirm_ball_stop_stagewise_seed2_kp1000", "rtc", "gains/confirm_ball_stop_stagewise_seed2_kp1000", "fbfm",
+     "ball_stop/stagewise", "FBFM, kp 1000, no safeguard"),
+    ("gains/confirm_ball_stop_stagewise_seed2_kp1000", "none", "gains/confirm_ball_stop_stagewise_seed2_kp1000",
+     "fbfm", "ball_stop/stagewise", "FBFM, kp 1000, no safeguard"),
 ]
 
 
@@ -289,7 +297,11 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "(rho 1: the correction at most the native velocity's size, per modality block) and with the endpoint clip at "
      "2.7, the largest token norm of the normalised training chunks (`clip_bound`). `rho_*` sweep the trust "
      "region's radius at a fixed gain. On push the bisection, which starts from 0.001, 1 and 100, lands in the "
-     "flat region below kp 1 and misses the peak the grid finds between 10 and 100."),
+     "flat region below kp 1 and misses the peak the grid finds between 10 and 100. On ball_stop (stage-wise) "
+     "kp 1000 without a safeguard wins with its executed actions in range, but its state error (the table of "
+     "`confirm_ball_stop_stagewise_seed2_kp1000`) shows the state flow driven far off its range: the action flow "
+     "then reads a broken context, a gain that is not the guided field tracking the observations, and the trust "
+     "region, which keeps the state flow in range, gives it up."),
     ("pid", "P, PI and PID feedback at the bisected gains",
      "`bash benchmarks/gpu.sh OUT followup`: at each cell's bisected kp, ki swept over 0 to 1 (ki = 0 is the "
      "proportional law), then kd at the best ki, 1000 paired episodes (fbfm_jax/pid.py derives the terms). "
