@@ -16,12 +16,13 @@
 #   flags     XLA flag sets against the batch-1 latency (one process per set; FLAG_SETS="name|flags;..."
 #             replaces the list below); a flag this XLA does not know makes its step fail, its log says so
 #   gains     on push and ball_stop x joint and stage-wise (CELLS="task:arch ..." picks): the paper's kp log
-#             bisection on seed 1, apart from the evaluation's seed 0
+#             bisection on seed 1, apart from the evaluation's seed 0 (these three sections, like evidence, run
+#             their processes without a time limit of their own: bound them with `timeout`)
 #   safeguards  on CELLS: the kp grid 0.01 .. 1000 (2 points per decade) under each safeguard (none,
 #             trust_region at rho 1, clip at CLIP), as parallel processes
 #   followup  after `gains`, on CELLS: P against PI and PID at each cell's bisected kp (a ki sweep, then a kd
-#             sweep at the best ki), and the solver-steps study (num_steps K in STEPS for RTC and FBFM, Euler and AB2, and FBFM
-#             with the Jacobian reused every second step)
+#             sweep at the best ki), and the solver-steps study (num_steps K in STEPS for RTC and FBFM, Euler
+#             and AB2, and FBFM with the Jacobian reused every second step)
 # Every step runs in its own process under a time limit (LIMIT_SCALE multiplies them) with its log in
 # OUTDIR/log_STEP.txt and saves its rows as it measures them, so a stopped step keeps what it measured.
 # SIZE=tiny shrinks every step for a dry run on a CPU. Without mujoco on the machine: benchmarks/pack_mujoco_site.sh.
@@ -178,12 +179,15 @@ followup() {
   local F="python3 -m fbfm_jax.apps.cli" common="--no-progress --out $OUT" pids=() c t a kp m s
   for c in $CELLS; do
     t=${c%%:*}; a=${c#*:}
-    kp=$(best_value "$OUT/kp_bisect_${t}_$a.json") || continue
-    ( $F sweep --task $t --arch $a --param ki --values $PIDV --kp $kp --episodes $EP --name pid_ki_${t}_$a $common \
+    if kp=$(best_value "$OUT/kp_bisect_${t}_$a.json" 2> /dev/null); then
+      ( $F sweep --task $t --arch $a --param ki --values $PIDV --kp $kp --episodes $EP --name pid_ki_${t}_$a $common \
       && $F sweep --task $t --arch $a --param kd --values $PIDV --kp $kp \
            --ki "$(best_value "$OUT/pid_ki_${t}_$a.json")" --episodes $EP --name pid_kd_${t}_$a $common ) \
-      > "$OUT/log_pid_${t}_$a.txt" 2>&1 &
-    pids+=("pid_${t}_$a:$!")
+        > "$OUT/log_pid_${t}_$a.txt" 2>&1 &
+      pids+=("pid_${t}_$a:$!")
+    else
+      echo "pid_${t}_$a: skipped, no bisection record $OUT/kp_bisect_${t}_$a.json (run the gains section first)"
+    fi
     for m in rtc fbfm; do
       for s in euler ab2; do
         $F sweep --task $t --arch $a --method $m --solver $s --param num_steps --values $STEPS --episodes $SW \

@@ -237,7 +237,8 @@ def safeguard_reading(root: pathlib.Path) -> list[str]:
            f"gains whose success falls more than {100 * study['collapse_points']:.0f} points below the smallest "
            "gain's, the largest 95th-percentile executed action norm over the grid, the best gain, and that gain "
            "against RTC and NONE of the headline grid (its first episodes, the sweep's) and against the best "
-           "unguarded gain, each with the exact McNemar p.", "",
+           "unguarded gain, each with the exact McNemar p. The best gain is picked on these episodes, so these p "
+           "are optimistic; the confirmations below are on episodes it was not picked on.", "",
            "| cell | safeguard | collapses at kp | max p95 norm | best kp | best % | clipped % | vs RTC | vs NONE | "
            "vs best unguarded |", "|---|---|---|---|---|---|---|---|---|---|"]
 
@@ -295,7 +296,7 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "`bash benchmarks/gpu.sh OUT gains` is the paper's kp log bisection on seed 1 per cell; `safeguards` the kp grid "
      "0.01 to 1000 (two points per decade, 500 paired episodes, seed 0) without a safeguard, with the trust region "
      "(rho 1: the correction at most the native velocity's size, per modality block) and with the endpoint clip at "
-     "2.7, the largest token norm of the normalised training chunks (`clip_bound`). `rho_*` sweep the trust "
+     "the largest token norm of the normalised training chunks (`clip_bound`). `rho_*` sweep the trust "
      "region's radius at a fixed gain. On push the bisection, which starts from 0.001, 1 and 100, lands in the "
      "flat region below kp 1 and misses the peak the grid finds between 10 and 100. On ball_stop (stage-wise) "
      "kp 1000 without a safeguard wins with its executed actions in range, but its state error (the table of "

@@ -4,7 +4,8 @@
     python -m benchmarks.sweep_study safeguards --campaign results/gains
 
 Both read the sweep records (`fbfm sweep`) and their stores, whose points pair episode by episode (one seed, one
-episode count, one disturbance setting per store), and write `study.json` with a plot beside it in the campaign.
+episode count, one disturbance setting per store), and write `<study>_study.json` with a plot beside it in
+the campaign.
 
 * `steps`: every `--param num_steps` sweep's points against its K = 10 point, with the exact McNemar p. A K
   *qualifies* in a sweep when its success is at most 1 point below K = 10's, and, if below at all, not
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pathlib
 
 import numpy as np
@@ -102,7 +104,8 @@ def safeguard_study(campaign: pathlib.Path, baseline: pathlib.Path | None = None
         if run.startswith("kp_bisect") or c.get("safeguard") not in SAFEGUARDS:
             continue
         rows = sorted(r["rows"], key=lambda row: row["value"])
-        best = max(rows, key=lambda row: row["success"])
+        # Ties go to the gain nearest 1 on a log axis, as the bisection (fbfm_jax.apps.sweep) breaks them.
+        best = max(rows, key=lambda row: (row["success"], -abs(math.log(row["value"]))))
         entry = {"run": run, "rho": c.get("rho"), "clip": c.get("clip"), "episodes": c["episodes"],
                  "kp": [row["value"] for row in rows], "success": [row["success"] for row in rows],
                  "p95_action_norm": [row["p95_action_norm"] for row in rows],
@@ -123,7 +126,9 @@ def safeguard_study(campaign: pathlib.Path, baseline: pathlib.Path | None = None
         if "none" not in cell:
             continue
         ref = _success(campaign, cell["none"]["run"], cell["none"]["best_label"])
-        for e in cell.values():
+        for g, e in cell.items():
+            if g == "none":
+                continue
             ps = stats.paired_summary(ref, _success(campaign, e["run"], e["best_label"]))
             e["best_vs_unguarded_best"] = {"gap": ps.rate_b - ps.rate_a, "p": ps.p_value, "only_guarded": ps.b_only,
                                            "only_unguarded": ps.a_only}

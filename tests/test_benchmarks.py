@@ -278,8 +278,8 @@ def _fake_sweep(campaign, name, config, successes):
 
 
 def test_steps_study_picks_the_smallest_K_that_qualifies_in_every_default_sweep(tmp_path):
-    """benchmarks.sweep_study: K qualifies when at most 1 point below K = 10 or not significantly below; the
-    chosen K qualifies in every Euler sweep, and a reuse sweep does not vote."""
+    """benchmarks.sweep_study: K qualifies when at most 1 point below K = 10 and, if below, not significantly;
+    the chosen K qualifies in every Euler sweep, and a reuse sweep does not vote."""
     import numpy as np
 
     from benchmarks import sweep_study
@@ -300,6 +300,16 @@ def test_steps_study_picks_the_smallest_K_that_qualifies_in_every_default_sweep(
     assert study["sweeps"]["steps_fbfm_euler"]["smallest_qualifying_K"] == 2
     assert study["default_solver_sweeps"] == 2 and study["chosen_K"] == 4
     assert sweep_study.qualifies(ref, worse)[0] is False and sweep_study.qualifies(ref, slightly)[0] is True
+    # Either condition alone fails: 1 point below but significant (40 of 4000 lost, none gained), and 2 points
+    # below but not significant (4 of 200 lost, 0 gained: p = 0.125).
+    big = np.r_[np.ones(2000), np.zeros(2000)]
+    sig = big.copy()
+    sig[:40] = 0
+    assert sweep_study.qualifies(big, sig) == (False, pytest.approx(2 * 0.5**40))
+    two = ref.copy()
+    two[:4] = 0
+    ok, p = sweep_study.qualifies(ref, two)
+    assert ok is False and p == pytest.approx(0.125)
 
 
 def test_safeguard_study_counts_collapses_against_the_smallest_gain(tmp_path):
@@ -312,9 +322,15 @@ def test_safeguard_study_counts_collapses_against_the_smallest_gain(tmp_path):
     ones, half = np.ones(100), np.r_[np.ones(50), np.zeros(50)]
     drop = np.r_[np.ones(96), np.zeros(4)]  # 4 points below the smallest gain's 100%
     base = {"task": "push", "arch": "joint", "episodes": 100}
-    _fake_sweep(tmp_path, "kp_none_push_joint", base | {"safeguard": "none"}, {"0.1": ones, "10": drop, "100": half})
+    _fake_sweep(tmp_path, "kp_none_push_joint", base | {"safeguard": "none"},
+                {"0.1": ones, "10": drop, "100": half})
+    guarded_best = np.r_[np.zeros(3), np.ones(97)]  # 97%: loses the first 3 episodes, at kp 10
     _fake_sweep(tmp_path, "kp_trust_region_push_joint", base | {"safeguard": "trust_region", "rho": 1.0},
-                {"0.1": ones, "10": ones, "100": ones})
+                {"0.1": np.r_[np.ones(96), np.zeros(4)], "10": guarded_best, "100": guarded_best})
     cells = sweep_study.safeguard_study(tmp_path)["cells"]["push/joint"]
     assert cells["none"]["collapses"] == [10.0, 100.0] and cells["trust_region"]["collapses"] == []
-    assert cells["trust_region"]["best_vs_unguarded_best"]["gap"] == 0.0
+    # Ties between kp 10 and 100 go to the gain nearest 1; the unguarded best (kp 0.1, all solved) pairs with it.
+    assert cells["trust_region"]["best_kp"] == 10.0
+    vs = cells["trust_region"]["best_vs_unguarded_best"]
+    assert (vs["only_guarded"], vs["only_unguarded"]) == (0, 3) and vs["gap"] == pytest.approx(-0.03)
+    assert "best_vs_unguarded_best" not in cells["none"]
