@@ -195,10 +195,6 @@ CONFIRMATIONS = [
     ("gains/confirm_push_joint_seed2", "none", "gains/confirm_push_joint_seed2_tr316", "fbfm", "push/joint",
      "FBFM, trust region rho 1, kp 316"),
     ("gains/confirm_push_joint_seed2", "rtc", "gains/confirm_push_joint_seed2", "fbfm", "push/joint", "FBFM, kp 1"),
-    ("steps/confirm_push_joint_seed2_k4", "rtc", "steps/confirm_push_joint_seed2_k4_tr316", "fbfm", "push/joint",
-     "K = 4: FBFM, trust region rho 1, kp 316"),
-    ("steps/confirm_push_joint_seed2_k4", "none", "steps/confirm_push_joint_seed2_k4_tr316", "fbfm", "push/joint",
-     "K = 4: FBFM, trust region rho 1, kp 316"),
     ("gains/confirm_ball_stop_stagewise_seed2_kp1000", "rtc", "gains/confirm_ball_stop_stagewise_seed2_kp1000", "fbfm",
      "ball_stop/stagewise", "FBFM, kp 1000, no safeguard"),
     ("gains/confirm_ball_stop_stagewise_seed2_kp1000", "none", "gains/confirm_ball_stop_stagewise_seed2_kp1000",
@@ -260,6 +256,18 @@ def safeguard_reading(root: pathlib.Path) -> list[str]:
     return out + confirmation_rows(root, CONFIRMATIONS)
 
 
+# K = 4 against K = 10 on the fresh episodes of the gains confirmation (seed 2), and within K = 4.
+STEPS_CONFIRMATIONS = [
+    ("gains/confirm_push_joint_seed2", "rtc", "steps/confirm_push_joint_seed2_k4", "rtc", "push/joint", "K = 4, RTC"),
+    ("gains/confirm_push_joint_seed2", "fbfm", "steps/confirm_push_joint_seed2_k4", "fbfm", "push/joint",
+     "K = 4, FBFM at kp 1"),
+    ("gains/confirm_push_joint_seed2_tr316", "fbfm", "steps/confirm_push_joint_seed2_k4_tr316", "fbfm", "push/joint",
+     "K = 4, FBFM, trust region rho 1, kp 316"),
+    ("steps/confirm_push_joint_seed2_k4", "rtc", "steps/confirm_push_joint_seed2_k4_tr316", "fbfm", "push/joint",
+     "K = 4, FBFM, trust region rho 1, kp 316"),
+]
+
+
 def steps_reading(root: pathlib.Path) -> list[str]:
     """The solver-steps study (benchmarks.sweep_study steps): success against K, each K against K = 10."""
     study = Campaign(root, "steps").runs.get("steps_study")
@@ -280,7 +288,10 @@ def steps_reading(root: pathlib.Path) -> list[str]:
         out.append(f"| {run.removeprefix('steps_')} | " + " | ".join(
             f"{100 * pts[k]['success']:.1f}{'*' if pts[k]['qualifies'] else ''}" if k in pts else "" for k in ks)
             + f" | {s['smallest_qualifying_K']} |")
-    return out + ["", "![success against K](../results/steps/steps_study.png)", ""]
+    out += ["", "![success against K](../results/steps/steps_study.png)", "",
+            "The study holds at kp 1. At the gain where FBFM helps (the trust region at kp 316, section 'Gains') "
+            "fewer steps do not carry over, on 1000 fresh episodes (seed 2; A at K = 10):", ""]
+    return out + confirmation_rows(root, STEPS_CONFIRMATIONS)
 
 
 _FINDINGS = [  # (campaign, heading, narrative before the tables)
@@ -311,7 +322,8 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "`bash benchmarks/gpu.sh OUT followup`: `fbfm sweep --param num_steps` over K = 2 to 10 for RTC and FBFM, with "
      "Euler and AB2, and FBFM with the Jacobian reused every second step (`--native-every 2`), 500 paired "
      "episodes per point, delay 8, kp 1; on ball_stop only the Euler sweeps of the joint model finished within "
-     "the device time."),
+     "the device time (`*_cpu`: the stage-wise model at K = 4 and 10 on the CPU). The default stays K = 10: the "
+     "K that qualifies at kp 1 loses FBFM's gain at the trust-region gain (the last table)."),
     ("grid", "The grid on the earlier checkpoints (the A/B baseline)",
      "Every method on the checkpoints shipped before the push models were retrained (the push ones are kept in "
      "`results/grid/checkpoints/`, trained on windows of the noisy trajectory), delay 8, execution horizon 8, "
