@@ -322,8 +322,9 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "`bash benchmarks/gpu.sh OUT followup`: `fbfm sweep --param num_steps` over K = 2 to 10 for RTC and FBFM, with "
      "Euler and AB2, and FBFM with the Jacobian reused every second step (`--native-every 2`), 500 paired "
      "episodes per point, delay 8, kp 1; on ball_stop only the Euler sweeps of the joint model finished within "
-     "the device time (`*_cpu`: the stage-wise model at K = 4 and 10 on the CPU). The default stays K = 10: the "
-     "K that qualifies at kp 1 loses FBFM's gain at the trust-region gain (the last table)."),
+     "the device time (`*_cpu`: the stage-wise model at K = 4 and 10 only, on the CPU). The default stays K = 10: "
+     "with those two sweeps no smaller K qualifies in every sweep, and K = 4, which qualifies in the other six, "
+     "loses FBFM's gain at the trust-region gain (the last table)."),
     ("grid", "The grid on the earlier checkpoints (the A/B baseline)",
      "Every method on the checkpoints shipped before the push models were retrained (the push ones are kept in "
      "`results/grid/checkpoints/`, trained on windows of the noisy trajectory), delay 8, execution horizon 8, "
