@@ -44,7 +44,10 @@ def test_check_fails_on_a_stale_page(tmp_path, monkeypatch):
     text = readme.read_text()
     readme.write_text(text.replace("# fbfm-jax", "# fbfm-jax, edited"))
     assert report.stale(tmp_path) == []
-    readme.write_text(re.sub(r"\| 92\.5 \[", "| 93.5 [", text, count=1))
+    # Any change inside the block: here a character in its first table row, whatever the numbers are.
+    edited = re.sub(r"(<!-- headline:start -->.*?\n\| [a-z_]+ \| [a-z]+ \| )", r"\g<1>9", text, count=1, flags=re.S)
+    assert edited != text
+    readme.write_text(edited)
     assert report.stale(tmp_path) == [readme]
 
 
