@@ -195,6 +195,10 @@ CONFIRMATIONS = [
     ("gains/confirm_push_joint_seed2", "none", "gains/confirm_push_joint_seed2_tr316", "fbfm", "push/joint",
      "FBFM, trust region rho 1, kp 316"),
     ("gains/confirm_push_joint_seed2", "rtc", "gains/confirm_push_joint_seed2", "fbfm", "push/joint", "FBFM, kp 1"),
+    ("gains/confirm_push_joint_seed2_d4", "rtc", "gains/confirm_push_joint_seed2_d4_tr316", "fbfm", "push/joint",
+     "delay 4: FBFM, trust region rho 1, kp 316"),
+    ("gains/confirm_push_joint_seed2_d4", "none", "gains/confirm_push_joint_seed2_d4_tr316", "fbfm", "push/joint",
+     "delay 4: FBFM, trust region rho 1, kp 316"),
     ("gains/confirm_ball_stop_stagewise_seed2_kp1000", "rtc", "gains/confirm_ball_stop_stagewise_seed2_kp1000", "fbfm",
      "ball_stop/stagewise", "FBFM, kp 1000, no safeguard"),
     ("gains/confirm_ball_stop_stagewise_seed2_kp1000", "none", "gains/confirm_ball_stop_stagewise_seed2_kp1000",
@@ -252,7 +256,7 @@ def safeguard_reading(root: pathlib.Path) -> list[str]:
                            f"{gap(e.get('best_vs_none'))} | {gap(e.get('best_vs_unguarded_best'))} |")
     out += ["", "![kp grids per safeguard](../results/gains/safeguards_study.png)", "",
             "Confirmation on a fresh seed (seed 2; the grids ran on seed 0, the bisections on seed 1), "
-            "1000 paired episodes:", ""]
+            "1000 paired episodes, delay 8 unless the row says otherwise:", ""]
     return out + confirmation_rows(root, CONFIRMATIONS)
 
 
