@@ -208,7 +208,7 @@ CONFIRMATIONS = [
 
 def confirmation_rows(root: pathlib.Path, rows) -> list[str]:
     """Paired comparisons across methods and stores that pair (same seed, episodes, disturbances)."""
-    from benchmarks.report_records import PAIRING_KEYS, store_outcomes
+    from benchmarks.report_records import paired_outcomes
     from fbfm_jax import stats
 
     out = ["| B | A | cell | episodes | A % | B % | B - A, points | only B / only A | exact McNemar p |",
@@ -216,10 +216,7 @@ def confirmation_rows(root: pathlib.Path, rows) -> list[str]:
     for a, ma, b, mb, cell, what in rows:
         if not all((root / st / "config.json").is_file() for st in (a, b)):
             continue
-        ca, cb = (json.loads((root / st / "config.json").read_text()) for st in (a, b))
-        if any(ca.get(k) != cb.get(k) for k in PAIRING_KEYS):
-            raise ValueError(f"confirmation {a} vs {b}: the stores do not pair on {PAIRING_KEYS}")
-        xa, xb = store_outcomes(root / a, cell, ma), store_outcomes(root / b, cell, mb)
+        xa, xb = paired_outcomes(root, a, ma, b, mb, cell)
         ps = stats.paired_summary(xa, xb)
         out.append(f"| {what} ({link(f'results/{b}', b)}) | {METHOD_NAMES.get(ma, ma)} ({link(f'results/{a}', a)}) "
                    f"| {cell} | {xa.size} | {100 * ps.rate_a:.1f} | {100 * ps.rate_b:.1f} | "

@@ -355,6 +355,16 @@ def store_outcomes(store: pathlib.Path, cell: str, method: str):
     return np.concatenate(parts)
 
 
+def paired_outcomes(root: pathlib.Path, a: str, method_a: str, b: str, method_b: str, cell: str):
+    """Per-episode successes (A, B) of `method_a` in store `a` and `method_b` in store `b` (`campaign/run` under
+    `root`) in `cell`; refuses stores that do not pair (fbfm_jax.apps.compare's PAIRING_KEYS)."""
+    ca, cb = (json.loads((root / s / "config.json").read_text()) for s in (a, b))
+    for k in PAIRING_KEYS:
+        if ca.get(k) != cb.get(k):
+            raise ValueError(f"paired comparison {a} vs {b}: {k} is {ca.get(k)!r} and {cb.get(k)!r}")
+    return store_outcomes(root / a, cell, method_a), store_outcomes(root / b, cell, method_b)
+
+
 def paired_rows(root: pathlib.Path, pairs, depth: int = 1) -> list[str]:
     """A table of paired comparisons, each `(A, B, cell, method, what B changes)` with A and B stores named
     `campaign/run` under `root` (results/); refuses stores that do not pair."""
@@ -363,11 +373,7 @@ def paired_rows(root: pathlib.Path, pairs, depth: int = 1) -> list[str]:
     out = ["| B against A | A | B | cell, method | episodes | A % | B % | only B / only A | exact McNemar p |",
            "|---|---|---|---|---|---|---|---|---|"]
     for a, b, cell, method, what in pairs:
-        ca, cb = (json.loads((root / s / "config.json").read_text()) for s in (a, b))
-        for k in PAIRING_KEYS:
-            if ca.get(k) != cb.get(k):
-                raise ValueError(f"paired comparison {a} vs {b}: {k} is {ca.get(k)!r} and {cb.get(k)!r}")
-        xa, xb = store_outcomes(root / a, cell, method), store_outcomes(root / b, cell, method)
+        xa, xb = paired_outcomes(root, a, method, b, method, cell)
         ps = stats.paired_summary(xa, xb)
         out.append(f"| {what} | {link(f'results/{a}', a, depth)} | {link(f'results/{b}', b, depth)} | "
                    f"{cell}, {METHOD_NAMES.get(method, method)} | {xa.size} | {100 * ps.rate_a:.1f} | "

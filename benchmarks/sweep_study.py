@@ -135,14 +135,26 @@ def safeguard_study(campaign: pathlib.Path, baseline: pathlib.Path | None = None
     return {"collapse_points": COLLAPSE, "baseline": str(baseline) if baseline else None, "cells": cells}
 
 
-def plot_steps(study: dict, path: pathlib.Path) -> None:
+def _pyplot():
+    """matplotlib.pyplot on the file-only backend."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _save(plt, fig, path: pathlib.Path) -> None:
     from fbfm_jax.apps import reporting
 
+    fig.tight_layout()
+    reporting.save_figure(fig, path)
+    plt.close(fig)
+
+
+def plot_steps(study: dict, path: pathlib.Path) -> None:
+    plt = _pyplot()
     cells = sorted({(s["task"], s["arch"]) for s in study["sweeps"].values()})
     fig, axes = plt.subplots(1, len(cells), figsize=(3.6 * len(cells), 3.2), squeeze=False)
     for ax, (task, arch) in zip(axes[0], cells, strict=True):
@@ -157,19 +169,11 @@ def plot_steps(study: dict, path: pathlib.Path) -> None:
         ax.set_xlabel("model evaluations per chunk K")
         ax.set_ylabel("success %")
         ax.legend(fontsize=6)
-    fig.tight_layout()
-    reporting.save_figure(fig, path)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def plot_safeguards(study: dict, path: pathlib.Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from fbfm_jax.apps import reporting
-
+    plt = _pyplot()
     cells = sorted(study["cells"])
     fig, axes = plt.subplots(2, len(cells), figsize=(3.4 * len(cells), 5.6), squeeze=False)
     for j, cell in enumerate(cells):
@@ -184,9 +188,7 @@ def plot_safeguards(study: dict, path: pathlib.Path) -> None:
             ax.set_xscale("log")
             ax.set_xlabel("kp")
             ax.legend(fontsize=7)
-    fig.tight_layout()
-    reporting.save_figure(fig, path)
-    plt.close(fig)
+    _save(plt, fig, path)
 
 
 def main(argv=None) -> None:
