@@ -31,25 +31,33 @@ TRAIN_FLAGS = ("steps", "batch_size", "lr", "warmup", "width", "depth", "mlp_rat
 
 
 def make_data(task: str, out: pathlib.Path, episodes: int, seed: int, recipe: str, shard_size: int,
-              fork_kick_prob: float = 0.0) -> dict:
-    """The task's demonstrations (resumed if present) and their latent file; returns a record."""
+              fork_kick_prob: float = 0.0, fork_disturb: str = "inherit", stale_fraction: float = 0.3) -> dict:
+    """The task's demonstrations (resumed if present) and their latent file; returns a record.
+
+    The file name carries every recipe option that differs from the default (`_calm`: fork_disturb "off",
+    `_stale0.1`: stale_fraction 0.1, `_kick0.25`: fork_kick_prob 0.25)."""
     from fbfm_jax.apps import demos
     from sim import data as sim_data
 
-    name = f"{task}_{recipe}" + (f"_kick{fork_kick_prob:g}" if fork_kick_prob else "")
+    name = (f"{task}_{recipe}" + ("_calm" if fork_disturb == "off" else "")
+            + (f"_stale{stale_fraction:g}" if stale_fraction != 0.3 else "")
+            + (f"_kick{fork_kick_prob:g}" if fork_kick_prob else ""))
     root = out / "data" / name
     t0 = time.time()
     summary = sim_data.generate(sim_data.DataConfig(task=task, episodes=episodes, out=str(root), seed=seed,
                                                     recipe=recipe, shard_size=shard_size,
-                                                    fork_kick_prob=fork_kick_prob), progress=False)
+                                                    fork_kick_prob=fork_kick_prob, fork_disturb=fork_disturb,
+                                                    stale_fraction=stale_fraction), progress=False)
     latents = out / f"{name}.latents.npz"
-    kick_flag = f" --fork-kick-prob {fork_kick_prob:g}" if fork_kick_prob else ""
+    kick_flag = ((f" --fork-kick-prob {fork_kick_prob:g}" if fork_kick_prob else "")
+                 + (f" --fork-disturb {fork_disturb}" if fork_disturb != "inherit" else "")
+                 + (f" --stale-fraction {stale_fraction:g}" if stale_fraction != 0.3 else ""))
     if not latents.is_file():
         demos.export_latents(task, str(root), str(latents))
     return {"task": task, "recipe": recipe, "episodes": episodes, "seed": seed, "data": str(root),
             "latents": str(latents), "latents_bytes": latents.stat().st_size, "data_s": time.time() - t0,
             "expert_success": summary["success_rate"],
-            "fork_kick_prob": fork_kick_prob,
+            "fork_kick_prob": fork_kick_prob, "fork_disturb": fork_disturb, "stale_fraction": stale_fraction,
             "command": f"fbfm data --task {task} --episodes {episodes} --seed {seed} --recipe {recipe} "
                        f"--shard-size {shard_size}" + kick_flag + f" --out {root}"}
 
@@ -77,6 +85,9 @@ def main(argv=None) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fork-kick-prob", type=float, default=0.0,
                    help="forks given a kick of their own in their first steps (sim.data.DataConfig)")
+    p.add_argument("--fork-disturb", default="inherit", choices=["inherit", "off"],
+                   help="whether the episode's future kick fires inside the forks (sim.data.DataConfig)")
+    p.add_argument("--stale-fraction", type=float, default=0.3, help="forks with a stale prefix (sim.data)")
     p.add_argument("--shard-size", type=int, default=256, help="episodes simulated per compiled call")
     p.add_argument("--steps", type=int, default=10000)
     p.add_argument("--batch-size", type=int, default=256)
@@ -100,7 +111,7 @@ def main(argv=None) -> None:
     record = {"provenance": provenance.record(command), "data": [], "runs": []}
     for task in args.tasks:
         record["data"].append(make_data(task, out, args.episodes, args.seed, args.recipe, args.shard_size,
-                                        args.fork_kick_prob))
+                                        args.fork_kick_prob, args.fork_disturb, args.stale_fraction))
         print(json.dumps(record["data"][-1]), flush=True)
     env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
     procs = []

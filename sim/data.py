@@ -20,6 +20,12 @@ Two recipes cut the training chunks (``DataConfig.recipe``):
   previous fork's plan at the same env steps (what RTC commits, App. C) plus
   Gaussian noise, then the expert's correction: the model sees what a stale
   prefix implies. Noise injection stays in the history (the main trajectory).
+  With ``fork_disturb="off"`` the forks run without the episode's future
+  kick: a history-conditioned model cannot foresee that kick, so in the
+  inherited schedule it is variance the model learns to sample (on ball_stop
+  about half the windows of the catch carry a random future kick); "off"
+  leaves the chunk a deterministic function of the fork's start, but for its
+  stale prefix and the fork's own kick below.
   A fraction ``fork_kick_prob`` of the forks (default 0) gets a kick of its
   own at fork step k ~ U{0..fork_kick_within-1}, of the task's magnitude in a
   uniform direction, in place of the episode's schedule: at the task's rate a
@@ -71,6 +77,7 @@ FORMAT_VERSION = 1
 ARRAY_KEYS = ("obs", "action", "label", "condition", "success", "disturb_time", "noise_std")
 FORK_KEYS = ("fork_obs", "fork_action", "fork_prefix")
 RECIPES = ("chunks", "trajectory")
+FORK_DISTURB = ("inherit", "off")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,6 +100,7 @@ class DataConfig:
     stale_fraction: float = 0.3  # forks that begin with a stale committed prefix
     stale_max: int = 8  # longest stale prefix d (at most fork_horizon - fork_every)
     stale_noise: float = 0.1  # std of the Gaussian perturbation added to the stale prefix
+    fork_disturb: str = "inherit"  # inherit (the episode's future kick fires in the fork) | off (it does not)
     fork_kick_prob: float = 0.0  # forks given a kick of their own (replacing the episode's schedule)
     fork_kick_within: int = 8  # the fork's kick fires at fork step k ~ U{0..fork_kick_within - 1}
 
@@ -115,6 +123,8 @@ class DataConfig:
                              f"[1, {self.fork_horizon - self.fork_every}] (the previous fork's plan covers "
                              f"that much of this one); got {self.stale_max}")
         validation.check_nonnegative("stale_noise", self.stale_noise)
+        if self.fork_disturb not in FORK_DISTURB:
+            raise ValueError(f"fork_disturb must be one of {FORK_DISTURB}; got {self.fork_disturb!r}")
         validation.check_range("fork_kick_prob", self.fork_kick_prob, 0.0, 1.0)
         validation.check_int("fork_kick_within", self.fork_kick_within, 1)
         if self.fork_kick_within > self.fork_horizon:
@@ -181,7 +191,14 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
         raise ValueError(f"fork_kick_prob > 0 needs a task with disturbances; {cfg.task} has none")
 
     def own_kick(state, key):
-        """The fork's state with, at probability fork_kick_prob, a kick of its own in its first steps."""
+        """The fork's state: without the episode's future kick if fork_disturb is "off"; then, at probability
+        fork_kick_prob, with a kick of its own in its first steps."""
+        if cfg.fork_disturb == "off":  # a kick already past stays in the record; it changes nothing ahead
+            info = dict(state.info)
+            ahead = info["disturb_time"] >= info["step"]
+            info["disturb_time"] = jnp.where(ahead, disturbance.NO_DISTURBANCE, info["disturb_time"]).astype(
+                info["disturb_time"].dtype)
+            state = state.replace(info=info)
         if cfg.fork_kick_prob == 0:
             return state
         return state.replace(info=disturbance.rescheduled(state.info, key, cfg.fork_kick_within,

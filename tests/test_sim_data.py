@@ -180,6 +180,34 @@ def test_forked_chunks_are_one_trajectory_and_leave_the_main_one_unchanged(push_
 
 
 @pytest.mark.slow
+def test_calm_forks_drop_only_the_episodes_future_kick(tmp_path):
+    """fork_disturb "off": the main trajectory is bitwise the inherited recipe's, a fork whose window holds the
+    episode's kick (fork step t <= kick < t + H) departs from its inherited twin first at observation
+    kick - t + 1, and every other fork (kick before it, or after its window) is bitwise unchanged."""
+    short = {"episode_length": 24, "disturb_window": (5, 20), "disturb_prob": 1.0}
+
+    def make(mode):
+        cfg = data.DataConfig(task="push", episodes=8, out=str(tmp_path / mode), shard_size=8, seed=3,
+                              task_overrides=short, fork_horizon=8, fork_every=4, stale_fraction=0.0,
+                              stale_max=4, fork_disturb=mode)
+        data.generate(cfg, progress=False)
+        return data.load(cfg.out)
+
+    inherit, calm = make("inherit"), make("off")
+    for key in data.ARRAY_KEYS:
+        np.testing.assert_array_equal(inherit[key], calm[key])
+    kick = inherit["disturb_time"][:, None]  # [E, 1]
+    t = 4 * np.arange(inherit["fork_obs"].shape[1])[None]  # [1, F]
+    inside = (t <= kick) & (kick < t + 8)
+    differs = np.any(inherit["fork_obs"] != calm["fork_obs"], axis=-1)  # [E, F, H + 1]
+    np.testing.assert_array_equal(differs.any(-1), inside)
+    first = differs.argmax(-1)
+    np.testing.assert_array_equal(first[inside], np.broadcast_to(kick - t + 1, inside.shape)[inside])
+    assert inside.sum() >= 8  # every episode is kicked inside the 24 steps: some forks see it
+    with pytest.raises(ValueError, match="fork_disturb must be one of"):
+        data.DataConfig(task="push", episodes=1, out=str(tmp_path), fork_disturb="never")
+
+
 def test_fork_kicks_fire_in_the_first_steps_of_a_fork_and_leave_the_rest_unchanged(tmp_path):
     """fork_kick_prob: with the episode's own disturbances off, a fork with a kick of its own departs from the
     kick-free fork (same key) first at observation k + 1 for its kick step k < fork_kick_within; forks without
