@@ -6,7 +6,13 @@ disturbance in every episode (``disturb_prob = 1`` with the task's default
 magnitude and window), a do-nothing baseline (zero actions, no disturbance)
 that shows the task is not solved by the dynamics alone, and the expert with
 its actions executed 8 steps late (undisturbed and disturbed), which shows how
-much an 8-action inference delay costs without state feedback. It
+much an 8-action inference delay costs without state feedback; and the
+*chunked planner*: the expert run on a kick-blind copy of the simulator (a
+perfect world model that cannot foresee a kick) plans each chunk, of which 8
+actions are executed open loop, with no delay or with an 8-action delay
+covered by the previous chunk's committed actions (the setting of every
+delayed method): the success a perfect world-action model would reach, so
+what the learned models lose to it is theirs, not the delay's. It
 writes ``results/sim/experts.json`` and ``results/sim/experts.md``.
 For ball_collision (no agent) "success" is "the balls collided".
 """
@@ -68,6 +74,62 @@ def make_evaluator(env: MjxTask, action_delay: int = 0):
     return jax.jit(jax.vmap(episode))
 
 
+def make_chunked_evaluator(env: MjxTask, execution: int, delay: int):
+    """Jitted ``(keys, disturbed) -> success [N, T+1]`` of the kick-blind chunked planner.
+
+    Every ``execution`` steps a chunk is planned from the current state on a
+    copy of the simulator without the episode's future kick: the ``delay``
+    actions already committed are simulated first, then the expert for
+    ``execution`` steps; those are executed from ``delay`` steps on. The first
+    chunk is awaited (as the evaluations' first chunk is) and covers its own
+    delay with the expert's plan.
+    """
+    expert = registry.get_expert(env)
+
+    def kick_blind(state):
+        info = dict(state.info)
+        ahead = info["disturb_time"] >= info["step"]
+        info["disturb_time"] = jnp.where(ahead, NO_DISTURBANCE, info["disturb_time"]).astype(jnp.int32)
+        return state.replace(info=info)
+
+    def plan(state, committed, length):
+        """The committed actions, then the expert's, simulated kick-blind: [length, d_a] actions."""
+        def step(current, k):
+            action = jnp.clip(jnp.where(k < committed.shape[0], committed[jnp.minimum(k, committed.shape[0] - 1)]
+                                        if committed.shape[0] else 0.0, expert(current)), -1.0, 1.0)
+            return env.step(current, action), action
+
+        return jax.lax.scan(step, kick_blind(state), jnp.arange(length))[1]
+
+    def episode(key, disturbed):
+        state = env.reset(key)
+        info = {**state.info, "disturb_time": jnp.where(disturbed, state.info["disturb_time"], NO_DISTURBANCE)}
+        state = state.replace(info=info)
+        queue = plan(state, jnp.zeros((0, env.action_size)), delay + execution)  # actions from step t on
+
+        def body(carry, t):
+            current, queue = carry
+            replan = (t % execution == 0) & (t > 0)
+            queue = jax.lax.cond(replan, lambda q: plan(current, q[:delay], delay + execution), lambda q: q, queue)
+            following = env.step(current, queue[0])
+            return (following, jnp.concatenate([queue[1:], queue[-1:]])), following.metrics["success"]
+
+        _, success = jax.lax.scan(body, (state, queue), jnp.arange(env.episode_length))
+        return jnp.concatenate([state.metrics["success"][None], success])
+
+    return jax.jit(jax.vmap(episode))
+
+
+def _chunked(env: MjxTask, keys: jax.Array, disturbed: jax.Array, execution: int) -> dict[str, Any]:
+    """Success of the kick-blind chunked planner, undisturbed and disturbed, without and with the delay."""
+    half = keys.shape[0] // 2
+    rows = {}
+    for delay in (0, DELAY):
+        final = np.asarray(make_chunked_evaluator(env, execution, delay)(keys, disturbed))[:, -1] > 0.5
+        rows[f"delay_{delay}"] = {"undisturbed": _rate(final[:half]), "disturbed": _rate(final[half:])}
+    return {"execution": execution, **rows}
+
+
 def measure_task(name: str, episodes: int, seed: int, delay: int = DELAY) -> dict[str, Any]:
     """Success statistics of one task's expert (see module docstring)."""
     env = registry.load(name, {"disturb_prob": 1.0})
@@ -103,6 +165,7 @@ def measure_task(name: str, episodes: int, seed: int, delay: int = DELAY) -> dic
     if env.action_size > 0:
         row["action_delay"] = delay
         row.update(_delayed(env, keys[: 2 * episodes], disturbed[: 2 * episodes], delay))
+        row["chunked_planner"] = _chunked(env, keys[: 2 * episodes], disturbed[: 2 * episodes], DELAY)
     default = registry.default_config(name)
     row["disturbance"] = {
         "default_prob": default.disturb_prob,
@@ -121,6 +184,13 @@ def _delayed(env: MjxTask, keys: jax.Array, disturbed: jax.Array, delay: int) ->
     final = np.asarray(success)[:, -1] > 0.5
     half = final.shape[0] // 2
     return {"delayed_undisturbed": _rate(final[:half]), "delayed_disturbed": _rate(final[half:])}
+
+
+def _fmt_chunked(row: dict[str, Any]) -> str:
+    if "chunked_planner" not in row:
+        return "n/a (no agent)"
+    plan = row["chunked_planner"]
+    return " / ".join(_fmt(plan[f"delay_{d}"][kind]) for d in (0, DELAY) for kind in ("undisturbed", "disturbed"))
 
 
 def _median(values: np.ndarray) -> float | None:
@@ -150,6 +220,7 @@ def to_markdown(report: dict[str, Any]) -> str:
         "zero-action baseline",
         "kicks after success",
         "8-step-delayed expert (undisturbed / disturbed)",
+        "chunked planner, 8 actions per chunk (no delay: undisturbed / disturbed; delay 8: the same)",
         "episodes",
         "seed",
         "commit",
@@ -166,7 +237,10 @@ def to_markdown(report: dict[str, Any]) -> str:
         "*8-step-delayed expert*: the same (high-gain feedback) expert with every action "
         "executed 8 control steps (0.4 s) after the state it was computed from: how much the "
         "world moves during an 8-action inference delay (a chunking policy plans ahead instead, "
-        "so this is not a bound on its success). "
+        "so this is not a bound on its success). *Chunked planner*: the expert on a kick-blind copy of the "
+        "simulator (a perfect world model that cannot foresee a kick) plans each chunk, 8 actions of which are "
+        "executed open loop, without a delay or with 8 actions of delay covered by the previous chunk (the "
+        "setting of every delayed method): what a perfect world-action model would reach. "
         "ball_collision has no agent: its success is 'the balls collided'.",
         "",
         "| " + " | ".join(columns) + " |",
@@ -183,6 +257,7 @@ def to_markdown(report: dict[str, Any]) -> str:
             _fmt(row["zero_action_baseline"]),
             f"{100 * row['disturbed_success_before_kick']:.1f}%",
             _fmt_delayed(row),
+            _fmt_chunked(row),
             str(row["episodes"]),
             str(row["seed"]),
             report["commit"],

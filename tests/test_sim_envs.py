@@ -255,3 +255,17 @@ def test_rescheduled_kick_fires_within_its_window_at_the_given_magnitude():
     calm = jax.vmap(lambda k: disturbance.rescheduled(info, k, 5, 0.35, prob=0.0))(keys)
     assert np.all(np.asarray(calm["disturb_time"]) == NO_DISTURBANCE)
     assert not np.any(np.asarray(calm["disturb_velocity"]))
+
+
+def test_chunked_planner_of_one_action_is_the_expert():
+    """benchmarks.measure_experts' chunked planner: with one action per chunk and no delay it executes the
+    expert's closed loop exactly (its kick-blind copy only simulates, it never acts), so the latched success
+    equals the expert rollout's bitwise, kicked episodes included."""
+    from benchmarks.measure_experts import make_chunked_evaluator, make_evaluator
+
+    env = registry.load("ball_stop", {"episode_length": 30, "disturb_prob": 1.0, "disturb_window": (3, 10)})
+    keys = jax.random.split(jax.random.PRNGKey(4), 6)
+    disturbed = jnp.array([False, True] * 3)
+    expert, _ = make_evaluator(env)(keys, disturbed, jnp.zeros(6, bool))
+    planned = make_chunked_evaluator(env, 1, 0)(keys, disturbed)
+    np.testing.assert_array_equal(np.asarray(planned), np.asarray(expert))
