@@ -39,6 +39,7 @@ class Demos(NamedTuple):
     fork_z: jax.Array | None = None  # [E, F, H_f + 1, d_z] forked chunks' latents (fork_z[:, f, 0] = z_t)
     fork_a: jax.Array | None = None  # [E, F, H_f, d_a] the actions executed in the forks
     fork_every: int = 0  # control steps between forks (static)
+    state_weight: jax.Array | None = None  # [E] 1: the window trains states and actions; 0: actions only
 
 
 class Forked(NamedTuple):
@@ -56,6 +57,7 @@ class Batch(NamedTuple):
     task: jax.Array  # [B, d_c]
     z: jax.Array  # [B, n_slots, d_z]
     a: jax.Array  # [B, H, d_a]
+    state_weight: jax.Array | None = None  # [B] weight of the window's state loss (None: 1 for every window)
 
 
 def window_index(n_episodes: int, n_steps: int, horizon: int, disturb_time: np.ndarray | None = None) -> np.ndarray:
@@ -122,7 +124,8 @@ def window(demos: Demos, cfg: WAMConfig, e, t) -> Batch:
         future = ze[t + offsets]
         a = jax.lax.dynamic_slice_in_dim(demos.a[e], t, cfg.horizon, axis=0) if cfg.d_a else demos.a[e, : cfg.horizon]
     hist_t = jnp.maximum(t - cfg.hist_stride * (cfg.n_hist - 1 - jnp.arange(cfg.n_hist)), 0)
-    return Batch(history=ze[hist_t], task=demos.c[e, t], z=future, a=a)
+    weight = None if demos.state_weight is None else demos.state_weight[e]
+    return Batch(history=ze[hist_t], task=demos.c[e, t], z=future, a=a, state_weight=weight)
 
 
 def sample(demos: Demos, cfg: WAMConfig, key: jax.Array, batch_size: int) -> Batch:

@@ -5,6 +5,11 @@ velocity X - eps; tau is sampled uniformly or logit-normally. The stage-wise
 action flow is trained on the clean future states as its context, perturbed
 by a little noise so that it tolerates generated (and feedback-refreshed)
 states at inference.
+
+A batch may weight each window's state loss (``Batch.state_weight``): windows
+of weight 0 train the actions only, so chunks whose states the history cannot
+foresee (a kick inside the chunk) teach the actions to read those states
+without teaching the state flow to imagine them.
 """
 
 from __future__ import annotations
@@ -36,6 +41,14 @@ def _mse(v, u):
     return jnp.mean(jnp.square(v.astype(jnp.float32) - u))
 
 
+def _state_mse(v, u, weight):
+    """The state loss: `_mse`, or with per-window weights [B] the weighted mean of the windows' errors."""
+    if weight is None:
+        return _mse(v, u)
+    per_window = jnp.mean(jnp.square(v.astype(jnp.float32) - u).reshape(v.shape[0], -1), axis=1)
+    return jnp.sum(weight * per_window) / jnp.maximum(jnp.sum(weight), 1e-6)
+
+
 def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "uniform",
          context_noise: float = 0.05) -> jax.Array:
     """Mean-squared velocity error of `model` on `batch` (scalar)."""
@@ -49,13 +62,13 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
         v_z, v_a = model(z_t, a_t, tau, batch.history, batch.task)
         n_z, n_a = u_z[0].size, u_a[0].size
         # Per-coordinate mean over the whole joint chunk.
-        return (_mse(v_z, u_z) * n_z + _mse(v_a, u_a) * n_a) / (n_z + n_a)
+        return (_state_mse(v_z, u_z, batch.state_weight) * n_z + _mse(v_a, u_a) * n_a) / (n_z + n_a)
     if arch == "stagewise":
         ctx = batch.z + context_noise * jax.random.normal(k_ctx, batch.z.shape)
         # Independent flow times for the two flows: they are separate models.
         tau_a = sample_tau(jax.random.fold_in(k_tau, 1), batch.z.shape[:1], tau_sampling)
         a_t, u_a = _path(k_a, batch.a, tau_a)
-        return _mse(model.state(z_t, tau, batch.history, batch.task), u_z) + _mse(
+        return _state_mse(model.state(z_t, tau, batch.history, batch.task), u_z, batch.state_weight) + _mse(
             model.action(a_t, tau_a, batch.history, batch.task, ctx), u_a
         )
     raise ValueError(f"arch must be one of ('joint', 'stagewise', 'world'); got {arch!r}")

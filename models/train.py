@@ -39,6 +39,9 @@ class TrainConfig:
     out: str = "runs/push_joint"  # run directory: model.ckpt, loss.csv, loss.png, train.json
     # demonstrations: directory or .npz, several comma-separated ("" = data/<task>, generated if missing)
     data: str = ""
+    # demonstrations (.npz, comma-separated) whose windows train the actions only: their state loss is masked,
+    # so kicked forks teach the actions to read in-chunk states without the state flow learning to imagine kicks
+    action_only_data: str = ""
     episodes: int = 2000  # demonstrations to generate when `data` has none
     batch_size: int = 256  # training windows per optimiser step, >= 1
     lr: float = 3e-4  # peak learning rate (AdamW, cosine schedule), > 0
@@ -72,6 +75,8 @@ class TrainConfig:
         for name in ("steps", "batch_size", "val_every", "steps_per_call", "episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
+        if self.action_only_data and self.arch == "world":
+            raise ValueError("action_only_data needs an arch with actions (joint or stagewise); got arch 'world'")
         if self.mlp_ratio < 0:
             raise ValueError(f"mlp_ratio must be 0 (the model's default) or > 0; got {self.mlp_ratio}")
         if self.scale not in ("cpu", "gpu"):
@@ -200,6 +205,30 @@ def latent_source(cfg: TrainConfig, source: str):
     return lat["z"], lat["label"], lat["condition"], lat["disturb_time"], lat["forks"], lat["meta"]
 
 
+def _load_all(cfg: TrainConfig, load_source=latent_source):
+    """`_load_demos` of `cfg.data`, then of `cfg.action_only_data` appended: (..., state_weight [E] or None).
+
+    state_weight is 1 for the episodes of `data` and 0 for those of `action_only_data` (None without any).
+    """
+    demos = _load_demos(cfg, load_source)
+    if not cfg.action_only_data:
+        return (*demos, None)
+    extra = _load_demos(dataclasses.replace(cfg, data=cfg.action_only_data), load_source)
+    if demos[0].shape[1:] != extra[0].shape[1:] or (demos[4] is None) != (extra[4] is None):
+        raise ValueError(f"action_only_data {cfg.action_only_data!r} must match data {cfg.data!r} in episode "
+                         f"length, sizes and recipe; got z {extra[0].shape[1:]} against {demos[0].shape[1:]}")
+    arrays = [np.concatenate([np.asarray(a), np.asarray(b)]) for a, b in zip(demos[:4], extra[:4], strict=True)]
+    forks = None
+    if demos[4] is not None:
+        if demos[4].z.shape[1:] != extra[4].z.shape[1:] or demos[4].every != extra[4].every:
+            raise ValueError("action_only_data's forks differ from data's in count, horizon or spacing")
+        forks = dataset.Forked(np.concatenate([demos[4].z, extra[4].z]), np.concatenate([demos[4].a, extra[4].a]),
+                               demos[4].every)
+    weight = np.concatenate([np.ones(len(demos[0]), np.float32), np.zeros(len(extra[0]), np.float32)])
+    meta = {"task": cfg.task, "data": demos[5], "action_only_data": extra[5]}
+    return (*arrays, forks, meta, weight)
+
+
 def _load_demos(cfg: TrainConfig, load_source=latent_source):
     """Latents z [E, T+1, d_z], labels [E, T, d_a], conditions [E, d_c], kick times [E], forks and the data's meta.
 
@@ -240,7 +269,7 @@ def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None =
     """
     out = pathlib.Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    z, a, c, kick, forks, data_meta = _load_demos(cfg, load_source)
+    z, a, c, kick, forks, data_meta, state_weight = _load_all(cfg, load_source)
     train_idx, val_idx = dataset.split_episodes(len(z), cfg.val_fraction, cfg.seed)
     mcfg = model_config(cfg, z.shape[-1], a.shape[-1], c.shape[-1])
     start = None
@@ -261,7 +290,8 @@ def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None =
 
     def demos_of(idx):
         part = None if forks is None else dataset.Forked(forks.z[idx], forks.a[idx], forks.every)
-        return dataset.to_demos(z[idx], a[idx], c[idx], norm, mcfg.horizon, kick[idx], mcfg.condition_map, part)
+        demos = dataset.to_demos(z[idx], a[idx], c[idx], norm, mcfg.horizon, kick[idx], mcfg.condition_map, part)
+        return demos if state_weight is None else demos._replace(state_weight=jnp.asarray(state_weight[idx]))
 
     demos, val = demos_of(train_idx), demos_of(val_idx)
     tx = optimizer(cfg)
@@ -309,6 +339,8 @@ def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None =
         "model_config": mcfg.to_dict(), "params": wam.param_count(nnx.merge(graphdef, state[1])),
         "episodes_train": int(len(train_idx)), "episodes_val": int(len(val_idx)),
         "data": {"source": str(cfg.data or f"data/{cfg.task}"), "episodes": int(len(z)),
+                 **({"action_only_source": cfg.action_only_data,
+                     "action_only_episodes": int(np.sum(state_weight == 0))} if state_weight is not None else {}),
                  "steps_per_episode": int(z.shape[1] - 1), "meta": data_meta,
                  "windows": "self-consistent forks" if forks is not None else "main trajectory",
                  "windows_train": int(demos.index.shape[0])},

@@ -525,3 +525,53 @@ def test_flat_joint_model_learns_and_its_actions_read_its_states():
     z, a = jax.random.normal(jax.random.PRNGKey(2), (2, 4)), jax.random.normal(jax.random.PRNGKey(3), (8, 2))
     j_za = jax.jacrev(lambda z_: model(z_, a, 0.5, jnp.zeros((2, 4)), jnp.zeros(2))[1])(z)
     assert float(jnp.abs(j_za).max()) > 1e-4
+
+
+def _window_batch(seed: int, n: int = 6) -> dataset.Batch:
+    rng = np.random.default_rng(seed)
+    f = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)  # noqa: E731
+    return dataset.Batch(history=f(n, 2, 4), task=f(n, 2), z=f(n, 2, 4), a=f(n, 8, 2))
+
+
+@pytest.mark.parametrize("arch", ["joint", "stagewise"])
+def test_action_only_windows_train_no_state_loss(arch):
+    """Batch.state_weight (models.objective): all ones is the unweighted loss to float rounding; the state loss is
+    the weighted mean of the windows' own, so the loss at weights w is the w-weighted mean of the losses at the
+    one-hot weights (the action term is the same in all); and with every weight 0 the stage-wise state flow gets
+    an exactly zero gradient while the action flow's is the unweighted one."""
+    from models import objective
+
+    model = _randomize_heads(wam.build(WAMConfig(arch=arch, **TINY | {"token_layout": "flat"})), seed=3)
+    graphdef, params = nnx.split(model, nnx.Param)
+    batch, key = _window_batch(5), jax.random.PRNGKey(2)
+
+    def loss(p, w):
+        return objective.loss(nnx.merge(graphdef, p), arch, batch._replace(state_weight=w), key)
+
+    np.testing.assert_allclose(loss(params, jnp.ones(6)), loss(params, None), rtol=1e-6)
+    one_hot = np.array([float(loss(params, jnp.eye(6)[b])) for b in range(6)])
+    assert one_hot.std() > 1e-3 * one_hot.mean()  # the windows' state errors differ
+    w = jnp.array([0.0, 1.0, 0.0, 1.0, 1.0, 0.0])
+    np.testing.assert_allclose(float(loss(params, w)), np.sum(np.asarray(w) * one_hot) / 3.0, rtol=1e-5)
+    if arch == "stagewise":
+        g_plain = nnx.to_pure_dict(jax.grad(loss)(params, None))
+        g_zero = nnx.to_pure_dict(jax.grad(loss)(params, jnp.zeros(6)))
+        assert all(np.all(np.asarray(x) == 0) for x in jax.tree.leaves(g_zero["state"]))
+        assert any(np.any(np.asarray(x) != 0) for x in jax.tree.leaves(g_plain["state"]))
+        for x, y in zip(jax.tree.leaves(g_zero["action"]), jax.tree.leaves(g_plain["action"]), strict=True):
+            np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7)
+
+
+def test_action_only_data_appends_episodes_with_state_weight_zero(tmp_path):
+    z1, a1, c1 = _synthetic(n_ep=3, steps=10, seed=1)
+    z2, a2, c2 = _synthetic(n_ep=2, steps=10, seed=2)
+    p1, p2 = tmp_path / "calm.npz", tmp_path / "kicked.npz"
+    dataset.save_latents(p1, z1, a1, c1, {"task": "push"})
+    dataset.save_latents(p2, z2, a2, c2, {"task": "push"})
+    cfg = train.TrainConfig(data=str(p1), action_only_data=str(p2), progress=False)
+    z, a, c, kick, forks, meta, weight = train._load_all(cfg)
+    np.testing.assert_array_equal(z, np.concatenate([z1, z2]))
+    np.testing.assert_array_equal(weight, [1, 1, 1, 0, 0])
+    assert train._load_all(train.TrainConfig(data=str(p1), progress=False))[-1] is None
+    with pytest.raises(ValueError, match="action_only_data needs an arch with actions"):
+        train.TrainConfig(arch="world", action_only_data=str(p2))
