@@ -298,8 +298,10 @@ def steps_reading(root: pathlib.Path) -> list[str]:
 _FINDINGS = [  # (campaign, heading, narrative before the tables)
     ("headline", "The grid: every method on every shipped model",
      "Every method on every shipped agent checkpoint (`bash benchmarks/gpu.sh OUT evidence`: the push models are "
-     "the flat ones trained from scratch on self-consistent chunks, section 'The flat models trained on a GPU'; "
-     "ball_stop and push_sequence keep their step-layout models), delay 8, execution horizon 8, chunks of 24 "
+     "the flat ones trained from scratch on self-consistent chunks, section 'The flat models trained on a GPU', the "
+     "ball_stop joint one the flat model trained on the CPU on calm chunks, section 'ball_stop: which variance...'; "
+     "the ball_stop stage-wise and push_sequence ones keep their step-layout models; `cpu_eval_*` ran on the CPU), "
+     "delay 8, execution horizon 8, chunks of 24 "
      "actions, 10 Euler steps, DreamZero's lockstep clock, task-default disturbances, kp 1, 1000 paired "
      "episodes per cell. Paired comparisons count the episodes only one of two methods solved, with the exact "
      "McNemar p (`fbfm compare` on two stores, or the columns of one eval). The same campaign holds the p_z "
@@ -326,6 +328,22 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "the device time (`*_cpu`: the stage-wise model at K = 4 and 10 only, on the CPU). The default stays K = 10: "
      "with those two sweeps no smaller K qualifies in every sweep, and K = 4, which qualifies in the other six, "
      "loses FBFM's gain at the trust-region gain (the last table)."),
+    ("recipe_ab", "ball_stop: which variance in the training chunks costs the open-loop success",
+     "The flat ball_stop models of `flat_gpu` solve most disturbed episodes when they replan after every action "
+     "but under half when they execute 8 actions of each chunk, while the kick-blind chunked planner of "
+     "`results/sim/experts.md` solves all of them at delay 8: their chunks are wrong open loop. A model conditioned "
+     "on the history cannot foresee a kick inside its chunk, so kicked forks (the episode's own, or `fbfm data "
+     "--fork-kick-prob`) and stale prefixes are variance it learns to sample, and in a synchronous chunk it acts on "
+     "kicks that never come. Flat joint models trained from scratch on one CPU core each (width 384, batch 256, "
+     "2000 episodes of demonstrations, `recipe_ab.json` has the data commands): `calm0` on forks without any kick "
+     "(`--fork-disturb off --stale-fraction 0`), a chunk a deterministic function of its start; `calmk` with a "
+     "quarter of the forks kicked in their first 8 steps and 30% stale prefixes; `listen_*` on `calm0`'s chunks "
+     "plus 2000 episodes with half the forks kicked as action-only windows (`fbfm train --action-only-data`: "
+     "their state loss is masked), so that the actions learn to follow in-chunk states the state flow does not "
+     "learn to imagine. Disturbed, delay 8, kp 1, 1000 paired episodes. `flat_k*` and `flatgpu_bs_*` are the "
+     "`flat_gpu` joint model at other solver steps, undisturbed, and replanning after every action; `shipped_bs_off` "
+     "the step-layout joint model undisturbed. The `calm0` joint model is now the shipped "
+     "`checkpoints/ball_stop_joint.ckpt`; the step-layout one it replaced is in `results/grid/checkpoints/`."),
     ("grid", "The grid on the earlier checkpoints (the A/B baseline)",
      "Every method on the checkpoints shipped before the push models were retrained (the push ones are kept in "
      "`results/grid/checkpoints/`, trained on windows of the noisy trajectory), delay 8, execution horizon 8, "
