@@ -316,7 +316,8 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "kp 1000 without a safeguard wins with its executed actions in range, but its state error (the table of "
      "`confirm_ball_stop_stagewise_seed2_kp1000`) shows the state flow driven far off its range: the action flow "
      "then reads a broken context, a gain that is not the guided field tracking the observations, and the trust "
-     "region, which keeps the state flow in range, gives it up."),
+     "region, which keeps the state flow in range, gives it up. `*_flat` is the flat ball_stop joint model shipped "
+     "since (section 'ball_stop: which variance...'), on the CPU."),
     ("pid", "P, PI and PID feedback at the bisected gains",
      "`bash benchmarks/gpu.sh OUT followup`: at each cell's bisected kp, ki swept over 0 to 1 (ki = 0 is the "
      "proportional law), then kd at the best ki, 1000 paired episodes (fbfm_jax/pid.py derives the terms). "
