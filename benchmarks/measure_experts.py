@@ -35,7 +35,7 @@ import numpy as np
 from fbfm_jax.apps import provenance
 from fbfm_jax.stats import wilson_interval
 from sim import registry
-from sim.disturbance import NO_DISTURBANCE
+from sim.disturbance import NO_DISTURBANCE, without_future_kick
 from sim.env import MjxTask
 from sim.rollout import rollout
 
@@ -86,20 +86,17 @@ def make_chunked_evaluator(env: MjxTask, execution: int, delay: int):
     """
     expert = registry.get_expert(env)
 
-    def kick_blind(state):
-        info = dict(state.info)
-        ahead = info["disturb_time"] >= info["step"]
-        info["disturb_time"] = jnp.where(ahead, NO_DISTURBANCE, info["disturb_time"]).astype(jnp.int32)
-        return state.replace(info=info)
-
     def plan(state, committed, length):
-        """The committed actions, then the expert's, simulated kick-blind: [length, d_a] actions."""
+        """The committed actions [n, d_a], then the expert's, simulated kick-blind: [length, d_a] actions."""
+        n = committed.shape[0]
+
         def step(current, k):
-            action = jnp.clip(jnp.where(k < committed.shape[0], committed[jnp.minimum(k, committed.shape[0] - 1)]
-                                        if committed.shape[0] else 0.0, expert(current)), -1.0, 1.0)
+            action = expert(current) if n == 0 else jnp.where(k < n, committed[jnp.minimum(k, n - 1)], expert(current))
+            action = jnp.clip(action, -1.0, 1.0)
             return env.step(current, action), action
 
-        return jax.lax.scan(step, kick_blind(state), jnp.arange(length))[1]
+        calm = state.replace(info=without_future_kick(state.info))
+        return jax.lax.scan(step, calm, jnp.arange(length))[1]
 
     def episode(key, disturbed):
         state = env.reset(key)

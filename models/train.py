@@ -77,6 +77,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
         if self.action_only_data and self.arch == "world":
             raise ValueError("action_only_data needs an arch with actions (joint or stagewise); got arch 'world'")
+        if self.action_only_data and not self.data:
+            raise ValueError("action_only_data needs data named explicitly (the windows that train the states)")
         if self.mlp_ratio < 0:
             raise ValueError(f"mlp_ratio must be 0 (the model's default) or > 0; got {self.mlp_ratio}")
         if self.scale not in ("cpu", "gpu"):
@@ -206,27 +208,18 @@ def latent_source(cfg: TrainConfig, source: str):
 
 
 def _load_all(cfg: TrainConfig, load_source=latent_source):
-    """`_load_demos` of `cfg.data`, then of `cfg.action_only_data` appended: (..., state_weight [E] or None).
+    """`_load_demos` of `cfg.data` followed by `cfg.action_only_data`: (..., state_weight [E] or None).
 
-    state_weight is 1 for the episodes of `data` and 0 for those of `action_only_data` (None without any).
+    Both lists are one concatenation (`_load_demos` checks that the sources agree); state_weight is 1 for the
+    episodes of `data` and 0 for those of `action_only_data` (None without any).
     """
-    demos = _load_demos(cfg, load_source)
     if not cfg.action_only_data:
-        return (*demos, None)
-    extra = _load_demos(dataclasses.replace(cfg, data=cfg.action_only_data), load_source)
-    if demos[0].shape[1:] != extra[0].shape[1:] or (demos[4] is None) != (extra[4] is None):
-        raise ValueError(f"action_only_data {cfg.action_only_data!r} must match data {cfg.data!r} in episode "
-                         f"length, sizes and recipe; got z {extra[0].shape[1:]} against {demos[0].shape[1:]}")
-    arrays = [np.concatenate([np.asarray(a), np.asarray(b)]) for a, b in zip(demos[:4], extra[:4], strict=True)]
-    forks = None
-    if demos[4] is not None:
-        if demos[4].z.shape[1:] != extra[4].z.shape[1:] or demos[4].every != extra[4].every:
-            raise ValueError("action_only_data's forks differ from data's in count, horizon or spacing")
-        forks = dataset.Forked(np.concatenate([demos[4].z, extra[4].z]), np.concatenate([demos[4].a, extra[4].a]),
-                               demos[4].every)
-    weight = np.concatenate([np.ones(len(demos[0]), np.float32), np.zeros(len(extra[0]), np.float32)])
-    meta = {"task": cfg.task, "data": demos[5], "action_only_data": extra[5]}
-    return (*arrays, forks, meta, weight)
+        return (*_load_demos(cfg, load_source), None)
+    n_data = len([s for s in cfg.data.split(",") if s])
+    *loaded, meta = _load_demos(dataclasses.replace(cfg, data=f"{cfg.data},{cfg.action_only_data}"), load_source)
+    counts = [source["episodes"] for source in meta["sources"]]
+    weight = np.repeat(np.array([1.0] * n_data + [0.0] * (len(counts) - n_data), np.float32), counts)
+    return (*loaded, meta, weight)
 
 
 def _load_demos(cfg: TrainConfig, load_source=latent_source):

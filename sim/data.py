@@ -193,12 +193,8 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
     def own_kick(state, key):
         """The fork's state: without the episode's future kick if fork_disturb is "off"; then, at probability
         fork_kick_prob, with a kick of its own in its first steps."""
-        if cfg.fork_disturb == "off":  # a kick already past stays in the record; it changes nothing ahead
-            info = dict(state.info)
-            ahead = info["disturb_time"] >= info["step"]
-            info["disturb_time"] = jnp.where(ahead, disturbance.NO_DISTURBANCE, info["disturb_time"]).astype(
-                info["disturb_time"].dtype)
-            state = state.replace(info=info)
+        if cfg.fork_disturb == "off":
+            state = state.replace(info=disturbance.without_future_kick(state.info))
         if cfg.fork_kick_prob == 0:
             return state
         return state.replace(info=disturbance.rescheduled(state.info, key, cfg.fork_kick_within,

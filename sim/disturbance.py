@@ -77,6 +77,18 @@ def rescheduled(info: dict, key: jax.Array, within: int, magnitude: float, prob:
     return info
 
 
+def without_future_kick(info: dict) -> dict:
+    """``info`` with the kick removed if it is still to come (``disturb_time >= step``).
+
+    What a simulator copy that cannot foresee the episode's kick runs on: a calm fork (sim.data) or a kick-blind
+    planner (benchmarks.measure_experts). A kick already past stays in the record; it changes nothing ahead.
+    """
+    info = dict(info)
+    ahead = info["disturb_time"] >= info["step"]
+    info["disturb_time"] = jnp.where(ahead, NO_DISTURBANCE, info["disturb_time"]).astype(info["disturb_time"].dtype)
+    return info
+
+
 def apply(data: mjx.Data, info: dict, dofs: tuple[int, int]) -> mjx.Data:
     """Add the episode's velocity kick to ``qvel[dofs]`` if this is the disturbance step.
 
