@@ -12,7 +12,9 @@
 #   calm    chunks, fork_disturb off, stale_fraction 0.3
 #   calmk   chunks, fork_disturb off, stale_fraction 0.3, fork kicks 0.25 in the first 8 steps (what FBFM observes)
 #   traj    the trajectory recipe, kick futures excluded (the recipe of the step-layout checkpoints)
-# joint models on all four, stage-wise on calm0 and calmk. Runs end in OUTDIR/s1/VARIANT_ARCH/, checkpoints in
+#   obs     calm0 plus half the forks observed windows (sim.data observe_fraction 0.5, a kick in half of them),
+#           trained with --observe-max 8: the model is told how many of its states the sampler observes
+# joint models on the first four, stage-wise on calm0 and calmk (RUNS="VARIANT:ARCH ..." picks others). Runs end in OUTDIR/s1/VARIANT_ARCH/, checkpoints in
 # OUTDIR/ck_VARIANT/ball_stop_ARCH.ckpt, evaluations in OUTDIR/eval/ab_VARIANT.json.
 # Without mujoco on the machine: benchmarks/pack_mujoco_site.sh, then PYTHONPATH=/tmp/site:$PWD.
 set -uo pipefail
@@ -23,13 +25,18 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1 MUJOCO_GL=egl
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 FBFM='import sys; from fbfm_jax.apps.cli import main; sys.exit(main(sys.argv[1:]))'
 mkdir -p "$G/eval"
-declare -A SPEC=([calm0]="chunks 0.0 off 0.0" [calm]="chunks 0.0 off 0.3" [calmk]="chunks 0.25 off 0.3"
-                 [traj]="trajectory 0.0 inherit 0.3")
-for v in calm0 calm calmk traj; do
-  read -r recipe kick disturb stale <<< "${SPEC[$v]}"
+RUNS=${RUNS:-"calm0:joint calm:joint calmk:joint traj:joint calm0:stagewise calmk:stagewise"}
+# recipe, fork kick prob, fork disturb, stale fraction, observe fraction, observe kick prob
+declare -A SPEC=([calm0]="chunks 0.0 off 0.0 0.0 0.5" [calm]="chunks 0.0 off 0.3 0.0 0.5"
+                 [calmk]="chunks 0.25 off 0.3 0.0 0.5" [traj]="trajectory 0.0 inherit 0.3 0.0 0.5"
+                 [obs]="chunks 0.0 off 0.0 0.5 0.5")
+VARIANTS=$(for run in $RUNS; do echo "${run%%:*}"; done | sort -u)
+for v in $VARIANTS; do
+  read -r recipe kick disturb stale observe okick <<< "${SPEC[$v]}"
   python -c "
 from benchmarks.retrain import make_data; import pathlib, json
-r = make_data('ball_stop', pathlib.Path('$G'), $EPISODES, 0, '$recipe', min(1000, $EPISODES), $kick, '$disturb', $stale)
+r = make_data('ball_stop', pathlib.Path('$G'), $EPISODES, 0, '$recipe', min(1000, $EPISODES), $kick, '$disturb', $stale,
+              $observe, $okick)
 print(json.dumps(r)); pathlib.Path('$G/$v.latents').write_text(r['latents'])
 " > "$G/$v.data.log" 2>&1 &
 done
@@ -37,21 +44,22 @@ wait
 cat "$G"/*.data.log | grep -v Warning
 BUDGET=$(( END_S - EVAL_S - ($(date +%s) - T0) ))
 echo "data done at $(( $(date +%s) - T0 )) s; training budget $BUDGET s"
-for run in calm0:joint calm:joint calmk:joint traj:joint calm0:stagewise calmk:stagewise; do
+for run in $RUNS; do
   v=${run%%:*}; arch=${run##*:}
   width=384; [ "$arch" = stagewise ] && width=256
+  observe=""; [ "$v" = obs ] && observe="--observe-max 8"
   dir=$G/s1/${v}_$arch
   mkdir -p "$dir"
   python -c "$FBFM" train --task ball_stop --arch "$arch" --data "$(cat "$G/$v.latents")" --out "$dir" \
     --token-layout flat --width "$width" --depth 4 --mlp-ratio 2 --steps 400000 --batch-size 512 \
-    --lr 3e-4 --warmup 1000 --time-budget-s "$BUDGET" --steps-per-call 200 --val-every 2000 --no-progress \
+    --lr 3e-4 --warmup 1000 --time-budget-s "$BUDGET" --steps-per-call 200 --val-every 2000 --no-progress $observe \
     > "$dir/log.txt" 2>&1 &
   sleep 3  # staggered starts: the compiles do not all contend at once
 done
 wait
 for dir in "$G"/s1/*; do echo "$dir: $(tail -n 1 "$dir/log.txt")"; done
 echo "training done at $(( $(date +%s) - T0 )) s"
-for v in calm0 calm calmk traj; do
+for v in $VARIANTS; do
   mkdir -p "$G/ck_$v"
   archs=""
   for arch in joint stagewise; do

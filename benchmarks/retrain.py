@@ -27,37 +27,46 @@ from benchmarks.common import ROOT
 from fbfm_jax.io import atomic_write_bytes, atomic_write_text
 
 TRAIN_FLAGS = ("steps", "batch_size", "lr", "warmup", "width", "depth", "mlp_ratio", "token_layout", "time_budget_s",
-               "seed")
+               "seed", "observe_max")
 
 
 def make_data(task: str, out: pathlib.Path, episodes: int, seed: int, recipe: str, shard_size: int,
-              fork_kick_prob: float = 0.0, fork_disturb: str = "inherit", stale_fraction: float = 0.3) -> dict:
+              fork_kick_prob: float = 0.0, fork_disturb: str = "inherit", stale_fraction: float = 0.3,
+              observe_fraction: float = 0.0, observe_kick_prob: float = 0.5) -> dict:
     """The task's demonstrations (resumed if present) and their latent file; returns a record.
 
     The file name carries every recipe option that differs from the default (`_calm`: fork_disturb "off",
-    `_stale0.1`: stale_fraction 0.1, `_kick0.25`: fork_kick_prob 0.25)."""
+    `_stale0.1`: stale_fraction 0.1, `_kick0.25`: fork_kick_prob 0.25, `_obs0.5`: observe_fraction 0.5,
+    `_okick0.25`: observe_kick_prob 0.25)."""
     from fbfm_jax.apps import demos
     from sim import data as sim_data
 
     name = (f"{task}_{recipe}" + ("_calm" if fork_disturb == "off" else "")
             + (f"_stale{stale_fraction:g}" if stale_fraction != 0.3 else "")
-            + (f"_kick{fork_kick_prob:g}" if fork_kick_prob else ""))
+            + (f"_kick{fork_kick_prob:g}" if fork_kick_prob else "")
+            + (f"_obs{observe_fraction:g}" if observe_fraction else "")
+            + (f"_okick{observe_kick_prob:g}" if observe_fraction and observe_kick_prob != 0.5 else ""))
     root = out / "data" / name
     t0 = time.time()
     summary = sim_data.generate(sim_data.DataConfig(task=task, episodes=episodes, out=str(root), seed=seed,
                                                     recipe=recipe, shard_size=shard_size,
                                                     fork_kick_prob=fork_kick_prob, fork_disturb=fork_disturb,
-                                                    stale_fraction=stale_fraction), progress=False)
+                                                    stale_fraction=stale_fraction,
+                                                    observe_fraction=observe_fraction,
+                                                    observe_kick_prob=observe_kick_prob), progress=False)
     latents = out / f"{name}.latents.npz"
     kick_flag = ((f" --fork-kick-prob {fork_kick_prob:g}" if fork_kick_prob else "")
                  + (f" --fork-disturb {fork_disturb}" if fork_disturb != "inherit" else "")
-                 + (f" --stale-fraction {stale_fraction:g}" if stale_fraction != 0.3 else ""))
+                 + (f" --stale-fraction {stale_fraction:g}" if stale_fraction != 0.3 else "")
+                 + (f" --observe-fraction {observe_fraction:g}" if observe_fraction else "")
+                 + (f" --observe-kick-prob {observe_kick_prob:g}" if observe_fraction else ""))
     if not latents.is_file():
         demos.export_latents(task, str(root), str(latents))
     return {"task": task, "recipe": recipe, "episodes": episodes, "seed": seed, "data": str(root),
             "latents": str(latents), "latents_bytes": latents.stat().st_size, "data_s": time.time() - t0,
             "expert_success": summary["success_rate"],
             "fork_kick_prob": fork_kick_prob, "fork_disturb": fork_disturb, "stale_fraction": stale_fraction,
+            "observe_fraction": observe_fraction, "observe_kick_prob": observe_kick_prob,
             "command": f"fbfm data --task {task} --episodes {episodes} --seed {seed} --recipe {recipe} "
                        f"--shard-size {shard_size}" + kick_flag + f" --out {root}"}
 
@@ -88,6 +97,9 @@ def main(argv=None) -> None:
     p.add_argument("--fork-disturb", default="inherit", choices=["inherit", "off"],
                    help="whether the episode's future kick fires inside the forks (sim.data.DataConfig)")
     p.add_argument("--stale-fraction", type=float, default=0.3, help="forks with a stale prefix (sim.data)")
+    p.add_argument("--observe-fraction", type=float, default=0.0,
+                   help="observed windows: a committed prefix whose states the model is told it observes (sim.data)")
+    p.add_argument("--observe-kick-prob", type=float, default=0.5, help="observed windows with a kick (sim.data)")
     p.add_argument("--shard-size", type=int, default=256, help="episodes simulated per compiled call")
     p.add_argument("--steps", type=int, default=10000)
     p.add_argument("--batch-size", type=int, default=256)
@@ -98,6 +110,8 @@ def main(argv=None) -> None:
     p.add_argument("--mlp-ratio", type=float, default=0.0, help="0: the model's default")
     p.add_argument("--token-layout", default="slot", choices=["slot", "step", "flat"])
     p.add_argument("--time-budget-s", type=float, default=0.0)
+    p.add_argument("--observe-max", type=int, default=0,
+                   help="> 0: the model reads the observed-window length o / observe_max (models.condition_map)")
     p.add_argument("--init", default="", help="warm start from DIR/<task>_<arch>.ckpt (same architecture)")
     p.add_argument("--steps-per-call", type=int, default=100)
     p.add_argument("--val-every", type=int, default=1000)
@@ -111,7 +125,8 @@ def main(argv=None) -> None:
     record = {"provenance": provenance.record(command), "data": [], "runs": []}
     for task in args.tasks:
         record["data"].append(make_data(task, out, args.episodes, args.seed, args.recipe, args.shard_size,
-                                        args.fork_kick_prob, args.fork_disturb, args.stale_fraction))
+                                        args.fork_kick_prob, args.fork_disturb, args.stale_fraction,
+                                        args.observe_fraction, args.observe_kick_prob))
         print(json.dumps(record["data"][-1]), flush=True)
     env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
     procs = []

@@ -53,10 +53,14 @@ PyTree = Any
 
 
 class Condition(NamedTuple):
-    """The native conditioning of a WAM at launch: history H_t and task c_T."""
+    """The native conditioning of a WAM at launch: history H_t, task c_T and the observed-window length o."""
 
     history: jax.Array  # [n_hist, d_z]: real latents, oldest first, newest = z_t
     task: jax.Array  # [d_c]: task condition (goals)
+    # [] int32: leading chunk steps whose states the sampler observes while it runs: the delay under state
+    # feedback (FBFM), 0 without (NONE, RTC, a synchronous chunk); None counts as 0. Only a model trained on
+    # observed windows reads it (models.condition_map.with_observed); every other field ignores it.
+    observed: jax.Array | None = None
 
 
 class JointPolicy(NamedTuple):
@@ -336,7 +340,9 @@ def _wave(policy, env: EnvFns, spec: RolloutSpec, params: RolloutParams, carry: 
     env_state, log = carry.world
     t0, s = log.t, params.execution
     delay = jnp.where(w == 0, 0, params.delay)  # the first chunk is awaited
-    cond = Condition(history=hs.history_tokens(carry.hist, spec.hist_stride), task=carry.task)
+    # The model is told how many of its states will be observed: the delay under state feedback, else none.
+    observed = delay * (masks.mode_gates(params.mode).state > 0)
+    cond = Condition(history=hs.history_tokens(carry.hist, spec.hist_stride), task=carry.task, observed=observed)
     y_a = _committed(carry.chunk_a, s)
     w_a = masks.action_weights(delay, s, spec.horizon, params.schedule) * (w > 0)
     d_z = carry.hist.z.shape[-1]

@@ -1,4 +1,4 @@
-"""How a model reads the task condition: as given, or as a queue of goals.
+"""How a model reads the task condition: as given, or as a queue of goals; and the observed-window length.
 
 A push_sequence condition holds two goals [g_A; g_B] for the whole episode,
 and which of them is active depends on the stage flag (the last latent
@@ -17,6 +17,16 @@ brings the puck to goal A is the one that brings it to goal B. The map is a
 deterministic function of the condition and the current latent z_t, applied in
 environment units before normalisation, by the training windows and by the
 policy alike, so nothing outside the model changes.
+
+An observation-conditioned model (``WAMConfig.observe_max`` > 0) also reads
+o, the number of leading chunk steps whose states the sampler will observe
+while it generates the chunk (the delay d under state feedback; 0 for a
+synchronous chunk and for methods that observe nothing): `with_observed`
+appends o / observe_max to the normalised condition, the same way for the
+training windows (o from the data's observed windows, sim.data) and the
+policy (o from `fbfm_jax.rollout.Condition.observed`). Told o = 0 the model
+generates the calm chunks it was trained on; told o > 0 it may expect an
+event in those steps, which the state feedback then pins to what happened.
 """
 
 from __future__ import annotations
@@ -34,6 +44,18 @@ def check(name: str, d_z: int, d_c: int) -> None:
     if name == "goal_queue" and (d_c < 2 or d_c % 2 or d_z < 1):
         raise ValueError(f"condition_map 'goal_queue' needs an even d_c >= 2 (two goals) and a stage latent; "
                          f"got d_c={d_c}, d_z={d_z}")
+
+
+def with_observed(task: jax.Array, observed, observe_max: int) -> jax.Array:
+    """The network's task input: `task` [..., d_c] and, if `observe_max` > 0, o / observe_max [..., 1] after it.
+
+    `observed` is o, [...] (int or float; None counts as 0), broadcast against task's leading axes.
+    """
+    if not observe_max:
+        return task
+    o = jnp.zeros(task.shape[:-1]) if observed is None else jnp.asarray(observed, jnp.float32)
+    o = jnp.broadcast_to(o / observe_max, task.shape[:-1])[..., None].astype(task.dtype)
+    return jnp.concatenate([task, o], axis=-1)
 
 
 def apply(name: str, condition: jax.Array, z_t: jax.Array) -> jax.Array:

@@ -41,6 +41,9 @@ class WAMConfig:
     dtype: str = "float32"  # compute dtype ("bfloat16" for the precision benchmark); params stay float32
     condition_map: str = "identity"  # how the task condition is read (models.condition_map)
     token_layout: str = "step"  # step | slot | flat (TOKEN_LAYOUTS)
+    # > 0: the task input carries one more feature, o / observe_max, o the number of leading chunk steps whose
+    # states the sampler observes while it runs (models.condition_map.with_observed); 0: the model does not read o
+    observe_max: int = 0
 
     def __post_init__(self):
         if self.arch not in ARCHS:
@@ -60,6 +63,9 @@ class WAMConfig:
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dtype must be 'float32' or 'bfloat16'; got {self.dtype!r}")
         condition_map.check(self.condition_map, self.d_z, self.d_c)
+        if int(self.observe_max) < 0 or (self.observe_max and self.arch == "world"):
+            raise ValueError(f"observe_max must be >= 0 (0 for arch 'world', which has no delay); "
+                             f"got {self.observe_max}")
         if self.token_layout not in TOKEN_LAYOUTS:
             raise ValueError(f"token_layout must be one of {TOKEN_LAYOUTS}; got {self.token_layout!r}")
 
@@ -67,6 +73,11 @@ class WAMConfig:
     def cond_width(self) -> int:
         """Width of the flow-time vector that modulates the flat layout's MLP blocks."""
         return max(32, self.width // 4)
+
+    @property
+    def d_task(self) -> int:
+        """Size of the task input the network reads: the condition, and o / observe_max if the model reads o."""
+        return self.d_c + (1 if self.observe_max else 0)
 
     @property
     def n_slots(self) -> int:

@@ -40,6 +40,7 @@ class Demos(NamedTuple):
     fork_a: jax.Array | None = None  # [E, F, H_f, d_a] the actions executed in the forks
     fork_every: int = 0  # control steps between forks (static)
     state_weight: jax.Array | None = None  # [E] 1: the window trains states and actions; 0: actions only
+    fork_o: jax.Array | None = None  # [E, F] int32: the fork's observed-window length o (0: none; sim.data)
 
 
 class Forked(NamedTuple):
@@ -48,13 +49,14 @@ class Forked(NamedTuple):
     z: np.ndarray  # [E, F, H_f + 1, d_z]
     a: np.ndarray  # [E, F, H_f, d_a]
     every: int  # control steps between forks
+    observed: np.ndarray | None = None  # [E, F] int: observed-window length o of each fork (None: 0 everywhere)
 
 
 class Batch(NamedTuple):
     """A batch of training windows (normalised)."""
 
     history: jax.Array  # [B, n_hist, d_z]
-    task: jax.Array  # [B, d_c]
+    task: jax.Array  # [B, d_task]: the condition, then o / observe_max if the model reads o (WAMConfig.d_task)
     z: jax.Array  # [B, n_slots, d_z]
     a: jax.Array  # [B, H, d_a]
     state_weight: jax.Array | None = None  # [B] weight of the window's state loss (None: 1 for every window)
@@ -109,23 +111,29 @@ def to_demos(z: np.ndarray, a: np.ndarray, c: np.ndarray, norm: Normalizer, hori
     demos = Demos(norm.z(z), norm.a(jnp.asarray(a, jnp.float32)), norm.c(c_t), jnp.asarray(index))
     if forks is None:
         return demos
+    observed = np.zeros(forks.a.shape[:2], np.int32) if forks.observed is None else forks.observed
     return demos._replace(fork_z=norm.z(jnp.asarray(forks.z, jnp.float32)),
-                          fork_a=norm.a(jnp.asarray(forks.a, jnp.float32)), fork_every=int(forks.every))
+                          fork_a=norm.a(jnp.asarray(forks.a, jnp.float32)), fork_every=int(forks.every),
+                          fork_o=jnp.asarray(observed, jnp.int32))
 
 
 def window(demos: Demos, cfg: WAMConfig, e, t) -> Batch:
     """The (unbatched) window of episode e at time t (with forks: at fork t, time fork_every * t)."""
     offsets = cfg.state_stride * (1 + jnp.arange(cfg.n_slots))
     ze = demos.z[e]
+    observed = jnp.zeros((), jnp.int32)
     if demos.fork_z is not None:
         f, t = t, t * demos.fork_every
         future, a = demos.fork_z[e, f, offsets], demos.fork_a[e, f, : cfg.horizon]
+        if demos.fork_o is not None:
+            observed = demos.fork_o[e, f]
     else:
         future = ze[t + offsets]
         a = jax.lax.dynamic_slice_in_dim(demos.a[e], t, cfg.horizon, axis=0) if cfg.d_a else demos.a[e, : cfg.horizon]
     hist_t = jnp.maximum(t - cfg.hist_stride * (cfg.n_hist - 1 - jnp.arange(cfg.n_hist)), 0)
     weight = None if demos.state_weight is None else demos.state_weight[e]
-    return Batch(history=ze[hist_t], task=demos.c[e, t], z=future, a=a, state_weight=weight)
+    task = cmap.with_observed(demos.c[e, t], observed, cfg.observe_max)
+    return Batch(history=ze[hist_t], task=task, z=future, a=a, state_weight=weight)
 
 
 def sample(demos: Demos, cfg: WAMConfig, key: jax.Array, batch_size: int) -> Batch:
@@ -159,6 +167,8 @@ def save_latents(path, z: np.ndarray, label: np.ndarray, condition: np.ndarray, 
     kick = np.full(len(z), -1, np.int32) if disturb_time is None else np.asarray(disturb_time, np.int32)
     extra = {} if forks is None else {"fork_z": np.asarray(forks.z, np.float32),
                                       "fork_a": np.asarray(forks.a, np.float32), "fork_every": int(forks.every)}
+    if forks is not None and forks.observed is not None:
+        extra["fork_observed"] = np.asarray(forks.observed, np.int32)
     atomic_write(path, lambda f: np.savez_compressed(
         f, z=np.asarray(z, np.float32), label=np.asarray(label, np.float32),
         condition=np.asarray(condition, np.float32), disturb_time=kick, format=LATENTS_FORMAT,
@@ -172,7 +182,10 @@ def load_latents(path) -> dict:
     with np.load(path, allow_pickle=False) as f:
         if str(f["format"]) != LATENTS_FORMAT:
             raise ValueError(f"{path} is not a latent-demonstration file ({LATENTS_FORMAT})")
-        forks = Forked(f["fork_z"], f["fork_a"], int(f["fork_every"])) if "fork_z" in f.files else None
+        forks = None
+        if "fork_z" in f.files:
+            observed = f["fork_observed"] if "fork_observed" in f.files else None
+            forks = Forked(f["fork_z"], f["fork_a"], int(f["fork_every"]), observed)
         return {"z": f["z"], "label": f["label"], "condition": f["condition"], "disturb_time": f["disturb_time"],
                 "meta": json.loads(str(f["meta"])), "forks": forks}
 
@@ -193,7 +206,8 @@ def truncate_latents(src: str, out: str, max_steps: int) -> dict:
     forks = lat["forks"]
     if forks is not None:  # the forks launched within the kept steps
         kept = -(-max_steps // forks.every)
-        forks = Forked(forks.z[:, :kept], forks.a[:, :kept], forks.every)
+        forks = Forked(forks.z[:, :kept], forks.a[:, :kept], forks.every,
+                       None if forks.observed is None else forks.observed[:, :kept])
     save_latents(out, lat["z"][:, : max_steps + 1], lat["label"][:, :max_steps], lat["condition"], meta,
                  disturb_time=lat["disturb_time"], forks=forks)
     return {"episodes": int(len(lat["z"])), "steps": int(max_steps), "out": out}

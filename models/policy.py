@@ -23,12 +23,14 @@ from models.layers import ATTENTION
 from models.normalize import Normalizer
 
 
-def _task(norm: Normalizer, cond: Condition, condition_map: str) -> jax.Array:
-    """The normalised task token input: the condition as the model reads it at the current latent."""
-    if condition_map == "identity":  # static: no work on z_t inside every solver evaluation
-        return norm.c(cond.task)
-    z_t = norm.z_inv(cond.history[..., -1, :])
-    return norm.c(cmap.apply(condition_map, cond.task, z_t))
+def _task(norm: Normalizer, cond: Condition, cfg) -> jax.Array:
+    """The task input: the normalised condition as the model reads it at the current latent, then o if read."""
+    if cfg.condition_map == "identity":  # static: no work on z_t inside every solver evaluation
+        task = norm.c(cond.task)
+    else:
+        z_t = norm.z_inv(cond.history[..., -1, :])
+        task = norm.c(cmap.apply(cfg.condition_map, cond.task, z_t))
+    return cmap.with_observed(task, cond.observed, cfg.observe_max)
 
 
 # How the blocks' attention is written for XLA (`models.layers.ATTENTION`; the same arithmetic, other float
@@ -59,16 +61,16 @@ def policy(graphdef, params: nnx.State, norm: Normalizer, attention: str = "auto
     decode = norm.a_inv
     if cfg.arch == "joint":
         def field(x: JointChunk, tau, cond: Condition) -> JointChunk:
-            v_z, v_a = model(x.z, x.a, tau, cond.history, _task(norm, cond, cfg.condition_map))
+            v_z, v_a = model(x.z, x.a, tau, cond.history, _task(norm, cond, cfg))
             return JointChunk(v_z, v_a)
 
         return JointPolicy(field=field, decode_action=decode, action_size=cfg.d_a)
     if cfg.arch == "stagewise":
         def state_field(z, tau, cond: Condition):
-            return model.state(z, tau, cond.history, _task(norm, cond, cfg.condition_map))
+            return model.state(z, tau, cond.history, _task(norm, cond, cfg))
 
         def action_field(a, tau, cond: Condition, context):
-            return model.action(a, tau, cond.history, _task(norm, cond, cfg.condition_map), context)
+            return model.action(a, tau, cond.history, _task(norm, cond, cfg), context)
 
         return StagewisePolicy(state_field=state_field, action_field=action_field, decode_action=decode,
                                action_size=cfg.d_a)
@@ -82,7 +84,7 @@ def world_field(graphdef, params: nnx.State, norm: Normalizer) -> Callable:
         raise ValueError(f"world_field needs a world-model checkpoint; got arch {model.cfg.arch!r}")
 
     def field(z, tau, cond: Condition):
-        return model(z, tau, cond.history, _task(norm, cond, model.cfg.condition_map))
+        return model(z, tau, cond.history, _task(norm, cond, model.cfg))
 
     return field
 

@@ -65,6 +65,9 @@ class TrainConfig:
     mlp_ratio: float = 0.0  # hidden width / width of each block's MLP (0: the model's default, 4)
     token_layout: str = "slot"  # slot (one token per state slot and its actions) | step | flat (models.config)
     condition_map: str = ""  # "" = the init checkpoint's (identity from scratch) | identity | goal_queue
+    # > 0: the model reads o / observe_max, o the window's observed-window length (the data's observed windows,
+    # sim.data `observe_fraction`; models.condition_map.with_observed); 0: it does not
+    observe_max: int = 0
     progress: bool = True  # show a progress bar
 
     def __post_init__(self):
@@ -72,6 +75,8 @@ class TrainConfig:
         # the simulator's registry where the simulator is wired in (fbfm_jax.apps.train_app.TrainFlags).
         if self.arch not in ARCHS:
             raise ValueError(f"arch must be one of {ARCHS}; got {self.arch!r}")
+        if self.observe_max < 0 or (self.observe_max and self.arch == "world"):
+            raise ValueError(f"observe_max must be >= 0 (0 for arch 'world'); got {self.observe_max}")
         for name in ("steps", "batch_size", "val_every", "steps_per_call", "episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
@@ -104,7 +109,8 @@ def model_config(cfg: TrainConfig, d_z: int, d_a: int, d_c: int) -> WAMConfig:
         size["mlp_ratio"] = cfg.mlp_ratio
     horizon = cfg.horizon or (120 if cfg.arch == "world" else 24)
     return WAMConfig(arch=cfg.arch, d_z=d_z, d_a=0 if cfg.arch == "world" else d_a, d_c=d_c, horizon=horizon,
-                     condition_map=cfg.condition_map or "identity", token_layout=cfg.token_layout, **size)
+                     condition_map=cfg.condition_map or "identity", token_layout=cfg.token_layout,
+                     observe_max=cfg.observe_max, **size)
 
 
 def optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
@@ -247,10 +253,25 @@ def _load_demos(cfg: TrainConfig, load_source=latent_source):
     if all(forked):
         if len({(p[4].z.shape[1:], p[4].every) for p in parts}) != 1:
             raise ValueError(f"data sources {sources} differ in their forks' count, horizon or spacing")
+        observed = [np.zeros(p[4].a.shape[:2], np.int32) if p[4].observed is None else p[4].observed
+                    for p in parts]
         forks = dataset.Forked(np.concatenate([p[4].z for p in parts]), np.concatenate([p[4].a for p in parts]),
-                               parts[0][4].every)
+                               parts[0][4].every, np.concatenate(observed))
     return (*arrays, forks, {"task": cfg.task, "sources": [{"source": s, "episodes": int(len(p[0])), "meta": p[5]}
                                                            for s, p in zip(sources, parts, strict=True)]})
+
+
+def _check_observed(cfg: TrainConfig, forks) -> None:
+    """An observation-conditioned model needs observed windows, each no longer than `observe_max`."""
+    if not cfg.observe_max:
+        return
+    largest = 0 if forks is None or forks.observed is None else int(np.max(forks.observed))
+    if largest == 0:
+        raise ValueError(f"observe_max={cfg.observe_max} needs data with observed windows (sim.data "
+                         f"observe_fraction > 0); the data {cfg.data!r} has none")
+    if largest > cfg.observe_max:
+        raise ValueError(f"observe_max must be at least the data's longest observed window, {largest}; "
+                         f"got {cfg.observe_max}")
 
 
 def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None = None) -> dict:
@@ -263,6 +284,7 @@ def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None =
     out = pathlib.Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     z, a, c, kick, forks, data_meta, state_weight = _load_all(cfg, load_source)
+    _check_observed(cfg, forks)
     train_idx, val_idx = dataset.split_episodes(len(z), cfg.val_fraction, cfg.seed)
     mcfg = model_config(cfg, z.shape[-1], a.shape[-1], c.shape[-1])
     start = None
@@ -282,7 +304,8 @@ def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None =
     kick = kick if cfg.exclude_kick_futures else np.full(len(z), -1)
 
     def demos_of(idx):
-        part = None if forks is None else dataset.Forked(forks.z[idx], forks.a[idx], forks.every)
+        part = None if forks is None else dataset.Forked(
+            forks.z[idx], forks.a[idx], forks.every, None if forks.observed is None else forks.observed[idx])
         demos = dataset.to_demos(z[idx], a[idx], c[idx], norm, mcfg.horizon, kick[idx], mcfg.condition_map, part)
         return demos if state_weight is None else demos._replace(state_weight=jnp.asarray(state_weight[idx]))
 
@@ -336,7 +359,9 @@ def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None =
                      "action_only_episodes": int(np.sum(state_weight == 0))} if state_weight is not None else {}),
                  "steps_per_episode": int(z.shape[1] - 1), "meta": data_meta,
                  "windows": "self-consistent forks" if forks is not None else "main trajectory",
-                 "windows_train": int(demos.index.shape[0])},
+                 "windows_train": int(demos.index.shape[0]),
+                 **({"observed_windows": float(np.mean(forks.observed > 0))} if forks is not None
+                    and forks.observed is not None else {})},
         "final_train_loss": history[-1]["train_loss"] if history else None,
         "final_val_loss": history[-1]["val_loss"] if history else None,
         "wall_s_this_session": wall, "compile_and_first_call_s": (t_warm or t_start) - t_start,

@@ -49,8 +49,8 @@ class _Prefix(nnx.Module):
 
     def __init__(self, cfg: WAMConfig, *, rngs: nnx.Rngs):
         self.hist_in = nnx.Linear(cfg.d_z, cfg.width, rngs=rngs)
-        self.task_in = nnx.Linear(cfg.d_c, cfg.width, rngs=rngs) if cfg.d_c else None
-        self.n_tokens = cfg.n_hist + (1 if cfg.d_c else 0)
+        self.task_in = nnx.Linear(cfg.d_task, cfg.width, rngs=rngs) if cfg.d_task else None
+        self.n_tokens = cfg.n_hist + (1 if cfg.d_task else 0)
 
     def __call__(self, history: jax.Array, task: jax.Array) -> list[jax.Array]:
         tokens = [self.hist_in(history)]
@@ -86,11 +86,11 @@ class _FlatNet(nnx.Module):
 
 def _n_prefix(cfg: WAMConfig) -> int:
     """Size of the flattened history and task."""
-    return cfg.n_hist * cfg.d_z + cfg.d_c
+    return cfg.n_hist * cfg.d_z + cfg.d_task
 
 
 def _task_part(cfg: WAMConfig, task):
-    return (task, 1) if cfg.d_c else (None, 1)
+    return (task, 1) if cfg.d_task else (None, 1)
 
 
 def _patch(z, a, stride: int):

@@ -33,6 +33,19 @@ Two recipes cut the training chunks (``DataConfig.recipe``):
   the next chunk is generated) in a few percent of windows, too few for the
   fresh actions to learn to read those states; the evaluation's disturbances
   stay the task's.
+  A fraction ``observe_fraction`` of the forks (default 0) are *observed
+  windows*, the situation of a chunk generated under delay d with state
+  feedback: they begin with a committed prefix of o ~ U{1..stale_max} actions
+  from the previous fork's plan (the plan made before anything in this fork
+  happened, as RTC commits it), and at probability ``observe_kick_prob`` a
+  kick of the task's magnitude fires at fork step k ~ U{0..m - 1}, m =
+  ``observe_stride`` * floor(o / ``observe_stride``), so an observed state
+  slot reveals it; the expert reacts from step o on. The window records o in
+  ``fork_observed`` (0 for every other fork), and a model trained with
+  ``observe_max`` > 0 reads it (models.condition_map.with_observed): told
+  that the sampler will observe the first o states, the model may learn
+  kicks there and the fresh actions' reaction to them, while a chunk told o =
+  0 (synchronous, or a method without state feedback) stays calm.
 * ``"trajectory"``: windows of the noisy main trajectory, labelled with the
   clean expert actions at its states (the states of a window are then not the
   consequences of its labels); kept for the A/B.
@@ -44,7 +57,8 @@ Layout of ``out/``:
                          noise_std float32 [E], shard_index, key_data (the shard's PRNG key);
                          recipe "chunks" adds fork_obs [E, F, H+1, d_obs] (fork_obs[:, f, 0] =
                          obs[:, fork_every * f]), fork_action [E, F, H, d_a] (executed in the fork),
-                         fork_prefix int32 [E, F] (stale prefix length, 0 for none)
+                         fork_prefix int32 [E, F] (stale prefix length, 0 for none),
+                         fork_observed int32 [E, F] (observed window's o, 0 for none)
     meta.json            task, task config, data config, per-shard counts and keys,
                          format version, total episodes, success rate
 
@@ -75,7 +89,7 @@ from sim.rollout import ActionNoise, Forks, rollout
 
 FORMAT_VERSION = 1
 ARRAY_KEYS = ("obs", "action", "label", "condition", "success", "disturb_time", "noise_std")
-FORK_KEYS = ("fork_obs", "fork_action", "fork_prefix")
+FORK_KEYS = ("fork_obs", "fork_action", "fork_prefix", "fork_observed")
 RECIPES = ("chunks", "trajectory")
 FORK_DISTURB = ("inherit", "off")
 
@@ -103,6 +117,9 @@ class DataConfig:
     fork_disturb: str = "inherit"  # inherit (the episode's future kick fires in the fork) | off (it does not)
     fork_kick_prob: float = 0.0  # forks given a kick of their own (replacing the episode's schedule)
     fork_kick_within: int = 8  # the fork's kick fires at fork step k ~ U{0..fork_kick_within - 1}
+    observe_fraction: float = 0.0  # forks that are observed windows (committed prefix o, maybe a kick in it)
+    observe_kick_prob: float = 0.5  # observed windows with a kick that an observed state slot reveals
+    observe_stride: int = 4  # steps per state slot of the model to be trained: where the observed slots lie
 
     def __post_init__(self):
         if self.task not in registry.ALL:
@@ -127,6 +144,12 @@ class DataConfig:
             raise ValueError(f"fork_disturb must be one of {FORK_DISTURB}; got {self.fork_disturb!r}")
         validation.check_range("fork_kick_prob", self.fork_kick_prob, 0.0, 1.0)
         validation.check_int("fork_kick_within", self.fork_kick_within, 1)
+        validation.check_range("observe_fraction", self.observe_fraction, 0.0, 1.0)
+        if self.stale_fraction + self.observe_fraction > 1.0:
+            raise ValueError(f"stale_fraction + observe_fraction must be at most 1 (a fork is one or the other); "
+                             f"got {self.stale_fraction} + {self.observe_fraction}")
+        validation.check_range("observe_kick_prob", self.observe_kick_prob, 0.0, 1.0)
+        validation.check_int("observe_stride", self.observe_stride, 1)
         if self.fork_kick_within > self.fork_horizon:
             raise ValueError(f"fork_kick_within must lie in [1, fork_horizon] = [1, {self.fork_horizon}]; "
                              f"got {self.fork_kick_within}")
@@ -201,11 +224,24 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
                                                           env.config.disturb_magnitude, cfg.fork_kick_prob))
 
     def run(state, plan, key):
-        stale_key, length_key, noise_key = jax.random.split(key, 3)
+        kind_key, length_key, noise_key = jax.random.split(key, 3)
+        kick_key = jax.random.fold_in(key, 11)
         state = own_kick(state, jax.random.fold_in(key, 7))
+        # One uniform draw picks the fork's kind: stale prefix, observed window or neither (`bernoulli` is
+        # this comparison, so datasets without observed windows are the ones generated before they existed).
         # The first fork has no earlier plan to be stale against.
-        stale = jax.random.bernoulli(stale_key, cfg.stale_fraction) & (state.info["step"] > 0)
-        prefix_length = jnp.where(stale, jax.random.randint(length_key, (), 1, cfg.stale_max + 1), 0)
+        u = jax.random.uniform(kind_key)
+        first = state.info["step"] == 0
+        stale = (u < cfg.stale_fraction) & ~first
+        observed = (u >= cfg.stale_fraction) & (u < cfg.stale_fraction + cfg.observe_fraction) & ~first
+        prefix_length = jnp.where(stale | observed, jax.random.randint(length_key, (), 1, cfg.stale_max + 1), 0)
+        if cfg.observe_fraction > 0 and hasattr(env.config, "disturb_magnitude"):
+            # The kick lands before the last observed slot, so the states FBFM observes reveal it.
+            revealed = cfg.observe_stride * (prefix_length // cfg.observe_stride)
+            kicked = disturbance.rescheduled(state.info, kick_key, jnp.maximum(revealed, 1),
+                                             env.config.disturb_magnitude, cfg.observe_kick_prob)
+            kick = observed & (revealed > 0)
+            state = state.replace(info={k: jnp.where(kick, kicked[k], v) for k, v in state.info.items()})
         # The earlier plan's actions at this fork's env steps: the previous fork began `every` steps ago.
         earlier = jnp.roll(plan, -every, axis=0)
         prefix = earlier + cfg.stale_noise * jax.random.normal(noise_key, plan.shape)
@@ -217,7 +253,8 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
 
         _, (obs, actions) = jax.lax.scan(step, state, jnp.arange(horizon))
         record = {"fork_obs": jnp.concatenate([state.obs[None], obs]), "fork_action": actions,
-                  "fork_prefix": prefix_length.astype(jnp.int32)}
+                  "fork_prefix": prefix_length.astype(jnp.int32),
+                  "fork_observed": jnp.where(observed, prefix_length, 0).astype(jnp.int32)}
         return actions, record
 
     return Forks(every=every, run=run, init=jnp.zeros((horizon, env.action_size), jnp.float32))
@@ -287,6 +324,7 @@ def _shard_is_complete(path: pathlib.Path, index: int, episodes: int, env: MjxTa
                     "fork_obs": (episodes, forks, horizon + 1, env.observation_size),
                     "fork_action": (episodes, forks, horizon, env.action_size),
                     "fork_prefix": (episodes, forks),
+                    "fork_observed": (episodes, forks),
                 }
             shapes_ok = all(shard[k].shape == shape for k, shape in expected.items())
             return shapes_ok and int(shard["shard_index"]) == index
@@ -392,7 +430,7 @@ def load(out: str | os.PathLike) -> dict[str, Any]:
       ``condition`` [N, d_c], ``success`` [N], ``disturb_time`` [N],
       ``noise_std`` [N] and ``meta`` (the parsed meta.json); recipe "chunks"
       adds ``fork_obs`` [N, F, H+1, d_obs], ``fork_action`` [N, F, H, d_a],
-      ``fork_prefix`` [N, F] and ``fork_every``.
+      ``fork_prefix`` [N, F], ``fork_observed`` [N, F] and ``fork_every``.
     """
     out = pathlib.Path(out)
     meta_path = out / "meta.json"
@@ -407,7 +445,10 @@ def load(out: str | os.PathLike) -> dict[str, Any]:
     for shard in meta["shards"]:
         with np.load(shard_path(out, shard["index"])) as arrays:
             for k in keys:
-                parts[k].append(arrays[k])
+                if k == "fork_observed" and k not in arrays.files:  # written before observed windows existed
+                    parts[k].append(np.zeros_like(arrays["fork_prefix"]))
+                else:
+                    parts[k].append(arrays[k])
     loaded: dict[str, Any] = {k: np.concatenate(v, axis=0) for k, v in parts.items()}
     if chunks:
         loaded["fork_every"] = int(meta["data_config"]["fork_every"])

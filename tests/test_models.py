@@ -575,3 +575,62 @@ def test_action_only_data_appends_episodes_with_state_weight_zero(tmp_path):
     assert train._load_all(train.TrainConfig(data=str(p1), progress=False))[-1] is None
     with pytest.raises(ValueError, match="action_only_data needs an arch with actions"):
         train.TrainConfig(arch="world", action_only_data=str(p2))
+
+
+def test_observed_windows_tell_the_model_o_and_the_policy_tells_it_the_same_way():
+    """observe_max > 0: a fork window's task input is [norm.c(c); o / observe_max], o its observed-window length
+    (0 for windows without one); the policy appends cond.observed the same way (None counts as 0), so the
+    field is bitwise the model on that input; and a model that reads o answers to it."""
+    from models import condition_map
+
+    z, a, c = _synthetic(n_ep=3, steps=40, seed=5)
+    forks = _forked(3, 10, 24, 4, seed=6)
+    observed = np.random.default_rng(7).integers(0, 9, size=(3, 10)).astype(np.int32)
+    cfg = WAMConfig(arch="joint", d_z=4, d_a=2, d_c=2, horizon=24, width=32, depth=1, heads=2, token_layout="flat",
+                    observe_max=8)
+    assert cfg.d_task == 3 and dataclasses.replace(cfg, observe_max=0).d_task == 2
+    norm = normalize.fit(z, forks.a, c)
+    demos = dataset.to_demos(z, a, c, norm, cfg.horizon, forks=forks._replace(observed=observed))
+    for e, f in ((0, 0), (1, 3), (2, 9)):
+        w = dataset.window(demos, cfg, e, f)
+        np.testing.assert_allclose(w.task[:2], norm.c(c[e]), atol=1e-6)
+        assert float(w.task[2]) == observed[e, f] / 8
+        plain = dataset.window(demos, dataclasses.replace(cfg, observe_max=0), e, f)
+        np.testing.assert_array_equal(plain.task, w.task[:2])
+    without = dataset.to_demos(z, a, c, norm, cfg.horizon, forks=forks)  # no record of o: every window has o = 0
+    assert float(dataset.window(without, cfg, 1, 3).task[2]) == 0.0
+    model = wam.build(cfg, 0)
+    graphdef, params = nnx.split(model, nnx.Param)
+    params = randomize_heads(nnx.to_pure_dict(params), seed=1)
+    pol = policy.policy(graphdef, params, norm)
+    merged = nnx.merge(graphdef, params)
+    x = JointChunk(jnp.ones((cfg.n_slots, 4)), 0.5 * jnp.ones((24, 2)))
+    history, task = jnp.asarray(z[0, :3]), jnp.asarray(c[0])
+    for o, expect in ((4, 0.5), (None, 0.0), (0, 0.0)):
+        v = pol.field(x, 0.3, Condition(norm.z(history), task, None if o is None else jnp.asarray(o)))
+        ref = merged(x.z, x.a, 0.3, norm.z(history), jnp.concatenate([norm.c(task), jnp.array([expect])]))
+        np.testing.assert_array_equal(v.a, ref[1])
+        np.testing.assert_array_equal(v.z, ref[0])
+    told = pol.field(x, 0.3, Condition(norm.z(history), task, jnp.asarray(8)))
+    assert float(jnp.abs(told.a - pol.field(x, 0.3, Condition(norm.z(history), task)).a).max()) > 1e-4
+    np.testing.assert_array_equal(condition_map.with_observed(task, 8, 0), task)
+
+
+def test_observe_max_needs_observed_windows(tmp_path):
+    z, a, c = _synthetic(n_ep=8, steps=40, seed=1)
+    forks = _forked(8, 10, 24, 4, seed=2)
+    path = str(tmp_path / "demos.npz")
+    dataset.save_latents(path, z, a, c, {"task": "push"}, forks=forks)
+    base = dict(task="push", arch="joint", data=path, out=str(tmp_path / "run"), steps=1, progress=False,
+                observe_max=8)
+    with pytest.raises(ValueError, match="observe_max=8 needs data with observed windows"):
+        train.train(train.TrainConfig(**base))
+    dataset.save_latents(path, z, a, c, {"task": "push"},
+                         forks=forks._replace(observed=np.full((8, 10), 9, np.int32)))
+    assert int(dataset.load_latents(path)["forks"].observed.max()) == 9  # o travels with the latent file
+    with pytest.raises(ValueError, match="observe_max must be at least the data's longest observed window, 9"):
+        train.train(train.TrainConfig(**base))
+    with pytest.raises(ValueError, match="observe_max must be >= 0"):
+        train.TrainConfig(observe_max=-1)
+    with pytest.raises(ValueError, match="observe_max must be >= 0"):
+        WAMConfig(arch="world", d_z=4, d_a=0, d_c=0, observe_max=8)

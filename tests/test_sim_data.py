@@ -237,3 +237,45 @@ def test_fork_kicks_fire_in_the_first_steps_of_a_fork_and_leave_the_rest_unchang
         data.DataConfig(task="push", episodes=1, out=str(tmp_path), fork_kick_within=25)
     with pytest.raises(ValueError, match="fork_kick_prob"):
         data.DataConfig(task="push", episodes=1, out=str(tmp_path), fork_kick_prob=1.5)
+
+
+def test_observed_windows_commit_the_earlier_plan_and_reveal_their_kick():
+    """observe_fraction 1: every fork after the first commits o ~ U{1..stale_max} actions of the earlier plan
+    (recorded as fork_observed and fork_prefix); with observe_kick_prob 1 a fork with an observed slot
+    (o >= observe_stride) departs from its kick-free twin (same key, same plan) first at an observation
+    j <= observe_stride * floor(o / observe_stride), the last observed slot, and a fork with o < observe_stride
+    is its twin (to float rounding)."""
+    import jax
+    import jax.numpy as jnp
+
+    def forks(p):
+        cfg = data.DataConfig(task="push", episodes=1, out="unused", disturb=False, fork_horizon=16, fork_every=4,
+                              stale_fraction=0.0, stale_max=8, stale_noise=0.0, observe_fraction=1.0,
+                              observe_kick_prob=p, task_overrides={"episode_length": 24, "disturb_window": (5, 20)})
+        env = data.make_env(cfg)
+        return env, data.make_forks(env, registry.get_expert(env), cfg)
+
+    (env, calm), (_, kicked) = forks(0.0), forks(1.0)
+    state = env.reset(jax.random.PRNGKey(0))
+    for _ in range(3):  # a fork at step > 0 has an earlier plan to commit
+        state = env.step(state, jnp.zeros(env.action_size))
+    plan = jax.random.uniform(jax.random.PRNGKey(1), calm.init.shape, minval=-0.5, maxval=0.5)
+    keys = jax.random.split(jax.random.PRNGKey(2), 48)
+    run = lambda f: jax.jit(jax.vmap(lambda k: f.run(state, plan, k)))(keys)  # noqa: E731
+    (a0, r0), (a1, r1) = run(calm), run(kicked)
+    o = np.asarray(r0["fork_observed"])
+    np.testing.assert_array_equal(o, r1["fork_observed"])
+    np.testing.assert_array_equal(o, r0["fork_prefix"])
+    assert o.min() >= 1 and o.max() <= 8 and len(set(o.tolist())) == 8
+    earlier = np.roll(np.asarray(plan), -4, axis=0)
+    for i, n in enumerate(o):
+        np.testing.assert_array_equal(np.asarray(a0[i, :n]), earlier[:n])
+        np.testing.assert_array_equal(np.asarray(a1[i, :n]), earlier[:n])  # the kick never changes the prefix
+    # a kick moves the state by far more than the two programs' float rounding (fast-compile flags in tests)
+    differs = np.abs(np.asarray(r0["fork_obs"]) - np.asarray(r1["fork_obs"])).max(-1) > 1e-3  # [keys, H + 1]
+    revealed = 4 * (o // 4)
+    np.testing.assert_array_equal(differs.any(-1), revealed > 0)
+    first = differs.argmax(-1)
+    assert np.all((first[revealed > 0] >= 1) & (first[revealed > 0] <= revealed[revealed > 0]))
+    with pytest.raises(ValueError, match="stale_fraction \\+ observe_fraction must be at most 1"):
+        data.DataConfig(task="push", episodes=1, out="x", stale_fraction=0.6, observe_fraction=0.5)

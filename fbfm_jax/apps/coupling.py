@@ -174,6 +174,9 @@ class _Model:
         """The chunk of `method` (an arm of ARMS) from `noise`: committed `target` [H, d_a], realised `future`
         [d, d_z]."""
         gp = samplers.guidance_params(mode=_MODES[method], kp=self.cfg.kp, beta=self.cfg.beta)
+        # As in the closed loop (fbfm_jax.rollout): the model is told the delay's states are observed under state
+        # feedback only.
+        cond = cond._replace(observed=jnp.asarray(self.cfg.delay if _MODES[method] == masks.Mode.FBFM else 0))
         schedule = self.schedules["instant" if method == "fbfm_instant" else "lockstep"]
         mc = self.mc
         cons = samplers.Constraints(target, self.weight, feedback.feedback_init(launch, mc.n_slots, mc.d_z,
@@ -297,6 +300,8 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
 
         _, realised = jax.lax.scan(commit, state, executed)  # [d, d_z]: what FBFM observes during the delay
         cond = rollout.Condition(_history(zbuf, t0, mc), task_c)
+        # The arms that read the realised states and the Jacobian screen see the model as FBFM does: told o = d.
+        cond_o = cond._replace(observed=jnp.asarray(d))
         noise = model.noise(k_noise)
         out = {m: model.sample(m, cond, noise, target, zbuf[t0], realised) for m in ARMS}
         true_buf = jax.lax.dynamic_update_slice_in_dim(zbuf, realised, t0 + 1, axis=0)
@@ -305,12 +310,12 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
         exact_arm = arch == "stagewise" and d % mc.state_stride == 0
         if exact_arm:  # (d): the context right in every slot; see the module docstring
             exact = exact_context(np.asarray(model.offsets), d, mc.state_stride, realised, oracle.z)
-            exact_a = samplers.sample_unguided(lambda a, t: model.pol.action_field(a, t, cond, exact), noise[1],
+            exact_a = samplers.sample_unguided(lambda a, t: model.pol.action_field(a, t, cond_o, exact), noise[1],
                                                solvers.flow_times(cfg.action_steps))
             observed = jnp.asarray(np.asarray(model.offsets) <= d)
-            painted = inpaint_state_flow(lambda z, t: model.pol.state_field(z, t, cond), noise[0], exact, observed,
+            painted = inpaint_state_flow(lambda z, t: model.pol.state_field(z, t, cond_o), noise[0], exact, observed,
                                          solvers.flow_times(cfg.num_steps))
-            inpaint_a = samplers.sample_unguided(lambda a, t: model.pol.action_field(a, t, cond, painted), noise[1],
+            inpaint_a = samplers.sample_unguided(lambda a, t: model.pol.action_field(a, t, cond_o, painted), noise[1],
                                                  solvers.flow_times(cfg.action_steps))
         act = lambda a: ckpt.normalizer.a_inv(a)  # noqa: E731
         rms = lambda a, b: jnp.sqrt(jnp.mean(jnp.square(act(a) - act(b))))  # noqa: E731
@@ -324,7 +329,7 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
             "spread": rms(oracle2.a[:s], oracle.a[:s]),
             "fbfm_max_abs_action": jnp.max(jnp.abs(fbfm_fresh)),
             "fbfm_out_of_range": jnp.mean(jnp.abs(fbfm_fresh) > 1.0),
-            "jacobian": model.jacobian_norms(cond, out["none"].x, context, noise, taus),
+            "jacobian": model.jacobian_norms(cond_o, out["none"].x, context, noise, taus),
         }
 
     def episode(key):
