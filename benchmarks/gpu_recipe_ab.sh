@@ -14,6 +14,7 @@
 #   traj    the trajectory recipe, kick futures excluded (the recipe of the step-layout checkpoints)
 #   obs     calm0 plus half the forks observed windows (sim.data observe_fraction 0.5, a kick in half of them),
 #           trained with --observe-max 8: the model is told how many of its states the sampler observes
+#   obsk2   obs with a kick in a fifth of the observed windows
 # joint models on the first four, stage-wise on calm0 and calmk (RUNS="VARIANT:ARCH ..." picks others). Runs end in OUTDIR/s1/VARIANT_ARCH/, checkpoints in
 # OUTDIR/ck_VARIANT/ball_stop_ARCH.ckpt, evaluations in OUTDIR/eval/ab_VARIANT.json.
 # Without mujoco on the machine: benchmarks/pack_mujoco_site.sh, then PYTHONPATH=/tmp/site:$PWD.
@@ -29,7 +30,7 @@ RUNS=${RUNS:-"calm0:joint calm:joint calmk:joint traj:joint calm0:stagewise calm
 # recipe, fork kick prob, fork disturb, stale fraction, observe fraction, observe kick prob
 declare -A SPEC=([calm0]="chunks 0.0 off 0.0 0.0 0.5" [calm]="chunks 0.0 off 0.3 0.0 0.5"
                  [calmk]="chunks 0.25 off 0.3 0.0 0.5" [traj]="trajectory 0.0 inherit 0.3 0.0 0.5"
-                 [obs]="chunks 0.0 off 0.0 0.5 0.5")
+                 [obs]="chunks 0.0 off 0.0 0.5 0.5" [obsk2]="chunks 0.0 off 0.0 0.5 0.2")
 VARIANTS=$(for run in $RUNS; do echo "${run%%:*}"; done | sort -u)
 for v in $VARIANTS; do
   read -r recipe kick disturb stale observe okick <<< "${SPEC[$v]}"
@@ -47,7 +48,7 @@ echo "data done at $(( $(date +%s) - T0 )) s; training budget $BUDGET s"
 for run in $RUNS; do
   v=${run%%:*}; arch=${run##*:}
   width=384; [ "$arch" = stagewise ] && width=256
-  observe=""; [ "$v" = obs ] && observe="--observe-max 8"
+  observe=""; [[ "$v" == obs* ]] && observe="--observe-max 8"
   dir=$G/s1/${v}_$arch
   mkdir -p "$dir"
   python -c "$FBFM" train --task ball_stop --arch "$arch" --data "$(cat "$G/$v.latents")" --out "$dir" \
