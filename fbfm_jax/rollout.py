@@ -153,16 +153,20 @@ class RolloutParams:
     execution: jax.Array  # [] int32: execution horizon s, in [delay, H - delay]
     schedule: jax.Array  # [] int32: prefix schedule code (masks.PREFIX_SCHEDULES)
     encoder_stride: jax.Array  # [] int32: rolling state target's stride (fbfm_jax.feedback; 0: one install per slot)
+    # [] int32: 1 tells the model o = the wave's delay (Condition.observed), 0 tells it o = 0; by default 1 exactly
+    # under state feedback (FBFM), the other values are the ablations of an observation-conditioned model
+    told: jax.Array
     # kp, p_z, p_a, beta, confidence (mode duplicated there); safeguard (code, rho, clip) and pid (ki, kd)
     guidance: samplers.GuidanceParams
 
 
 def rollout_params(horizon: int, *, mode=masks.Mode.FBFM, delay=8, execution=8, schedule="zeros",
                    kp=1.0, p_z=1.0, p_a=1.0, beta=10.0, confidence=1.0, encoder_stride=0,
-                   safeguard=None, rho=None, clip=None, ki=None, kd=None) -> RolloutParams:
+                   safeguard=None, rho=None, clip=None, ki=None, kd=None, told=None) -> RolloutParams:
     """RolloutParams from Python values, validated (names and allowed ranges in errors).
 
     `safeguard`, `rho`, `clip`, `ki`, `kd` go to `samplers.guidance_params` (None: compiled out).
+    `told`: whether the model is told that the delay's states are observed (None: under state feedback only).
     Rows stacked into one `evaluate` must agree on which of the two groups they carry: give
     every row of a sweep a safeguard ("none" included) or none, ki/kd (0 included) or none.
     """
@@ -172,8 +176,9 @@ def rollout_params(horizon: int, *, mode=masks.Mode.FBFM, delay=8, execution=8, 
     g = samplers.guidance_params(mode=mode, kp=kp, p_z=p_z, p_a=p_a, beta=beta, confidence=confidence,
                                  safeguard=safeguard, rho=rho, clip=clip, ki=ki, kd=kd)
     i32 = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
+    told = masks.mode_gates(mode).state > 0 if told is None else told
     return RolloutParams(mode=i32(mode), delay=i32(delay), execution=i32(execution), schedule=i32(code),
-                         encoder_stride=i32(encoder_stride), guidance=g)
+                         encoder_stride=i32(encoder_stride), told=i32(told), guidance=g)
 
 
 @jax.tree_util.register_dataclass
@@ -340,8 +345,8 @@ def _wave(policy, env: EnvFns, spec: RolloutSpec, params: RolloutParams, carry: 
     env_state, log = carry.world
     t0, s = log.t, params.execution
     delay = jnp.where(w == 0, 0, params.delay)  # the first chunk is awaited
-    # The model is told how many of its states will be observed: the delay under state feedback, else none.
-    observed = delay * (masks.mode_gates(params.mode).state > 0)
+    # The model is told how many of its states will be observed: by default the delay under state feedback, else 0.
+    observed = delay * params.told
     cond = Condition(history=hs.history_tokens(carry.hist, spec.hist_stride), task=carry.task, observed=observed)
     y_a = _committed(carry.chunk_a, s)
     w_a = masks.action_weights(delay, s, spec.horizon, params.schedule) * (w > 0)

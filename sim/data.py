@@ -212,6 +212,9 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
     horizon, every = cfg.fork_horizon, cfg.fork_every
     if cfg.fork_kick_prob > 0 and not hasattr(env.config, "disturb_magnitude"):
         raise ValueError(f"fork_kick_prob > 0 needs a task with disturbances; {cfg.task} has none")
+    if cfg.observe_fraction > 0 and cfg.observe_kick_prob > 0 and not hasattr(env.config, "disturb_magnitude"):
+        raise ValueError(f"observe_kick_prob > 0 needs a task with disturbances; {cfg.task} has none "
+                         f"(set observe_kick_prob 0 for observed windows without kicks)")
 
     def own_kick(state, key):
         """The fork's state: without the episode's future kick if fork_disturb is "off"; then, at probability
@@ -235,7 +238,7 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
         stale = (u < cfg.stale_fraction) & ~first
         observed = (u >= cfg.stale_fraction) & (u < cfg.stale_fraction + cfg.observe_fraction) & ~first
         prefix_length = jnp.where(stale | observed, jax.random.randint(length_key, (), 1, cfg.stale_max + 1), 0)
-        if cfg.observe_fraction > 0 and hasattr(env.config, "disturb_magnitude"):
+        if cfg.observe_fraction > 0 and cfg.observe_kick_prob > 0:
             # The kick lands before the last observed slot, so the states FBFM observes reveal it.
             revealed = cfg.observe_stride * (prefix_length // cfg.observe_stride)
             kicked = disturbance.rescheduled(state.info, kick_key, jnp.maximum(revealed, 1),

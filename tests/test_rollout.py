@@ -387,20 +387,22 @@ def test_the_model_is_told_the_delay_only_under_state_feedback():
     """Condition.observed is the wave's delay in FBFM and 0 in NONE and RTC and in the awaited first wave. A
     field whose action velocity is `observed` has the identity as its endpoint Jacobian, so the guidance (hard
     prefix, schedule "zeros") leaves the actions after the delay alone and they move by exactly `observed` from
-    the episode's paired noise: a_hat(mode) - a_hat(NONE) = observed(mode) there, in every wave."""
+    the episode's paired noise: a_hat(mode) - a_hat(NONE) = observed(mode) there, in every wave. `told`
+    overrides the default both ways."""
 
     def field(x, tau, cond):
         o = jnp.zeros(()) if cond.observed is None else cond.observed.astype(jnp.float32)
         return JointChunk(jnp.zeros_like(x.z), jnp.full_like(x.a, o))
 
     policy = rollout.JointPolicy(field=field, decode_action=lambda a: a, action_size=DA)
-    modes = [masks.Mode.NONE, masks.Mode.RTC, masks.Mode.FBFM, masks.Mode.FBFM]
-    delays = [8, 8, 8, 4]
-    ps = [rollout.rollout_params(H, mode=m, delay=d) for m, d in zip(modes, delays, strict=True)]
+    modes = [masks.Mode.NONE, masks.Mode.RTC, masks.Mode.FBFM, masks.Mode.FBFM, masks.Mode.RTC, masks.Mode.FBFM]
+    delays = [8, 8, 8, 4, 8, 8]
+    told = [None, None, None, None, True, False]  # the last two: the ablations rtc_told and fbfm_untold
+    ps = [rollout.rollout_params(H, mode=m, delay=d, told=o) for m, d, o in zip(modes, delays, told, strict=True)]
     params = jax.tree.map(lambda *x: jnp.stack(x), *ps)
     keys = jnp.stack([jax.random.PRNGKey(5)] * len(modes))
     res = jax.jit(lambda p, k: rollout.evaluate(policy, _env(), _spec(), p, k))(params, keys)
     shift = (res.waves.a_hat - res.waves.a_hat[:1])[:, :, 8:]  # [modes, W, H - 8, d_a]: after every delay
-    expect = np.array([0, 0, 8, 4], np.float32)[:, None] * (np.arange(shift.shape[1]) > 0)[None]
+    expect = np.array([0, 0, 8, 4, 8, 0], np.float32)[:, None] * (np.arange(shift.shape[1]) > 0)[None]
     np.testing.assert_allclose(shift, np.broadcast_to(expect[..., None, None], shift.shape), atol=1e-5)
     assert res.waves.a_hat.shape[1] >= 3  # several guided waves are checked

@@ -23,6 +23,9 @@ class Method(NamedTuple):
     synchronous: bool  # the environment waits for each chunk (delay 0)
     bid: bool  # best of N native samples by backward loss (its own program: a static sample count)
     description: str  # the method in words, for tables and records
+    # whether an observation-conditioned model is told the delay's states are observed (None: exactly under state
+    # feedback; models.condition_map.with_observed); other models ignore it
+    told: bool | None = None
 
 
 METHODS = {
@@ -37,6 +40,12 @@ METHODS = {
     "fbfm": Method(masks.Mode.FBFM, "zeros", False, False, "FBFM, feedback flow matching: the committed prefix and "
                    "dynamic state feedback"),
     "fbfm_exp": Method(masks.Mode.FBFM, "exp", False, False, "FBFM with the soft exp prefix"),
+    # The ablations of an observation-conditioned model (WAMConfig.observe_max > 0): the prior told without the
+    # feedback that pins it, and the feedback on the prior told nothing.
+    "rtc_told": Method(masks.Mode.RTC, "zeros", False, False, "RTC with the model told that the delay's states "
+                       "are observed (no state feedback)", told=True),
+    "fbfm_untold": Method(masks.Mode.FBFM, "zeros", False, False, "FBFM with the model told that nothing is "
+                          "observed", told=False),
 }
 
 DESCRIPTIONS = {name: m.description for name, m in METHODS.items()}
@@ -85,4 +94,4 @@ def method_params(name: str, horizon: int, *, delay: int, execution: int, kp: fl
     m = METHODS[name]
     return rollout.rollout_params(horizon, mode=m.mode, delay=0 if m.synchronous else delay, execution=execution,
                                   schedule=m.schedule, kp=kp, p_z=p_z, p_a=p_a, beta=beta,
-                                  encoder_stride=encoder_stride, **guard)
+                                  encoder_stride=encoder_stride, told=m.told, **guard)
