@@ -18,7 +18,8 @@ from fbfm_jax.apps import methods as M
 # Literal so that --help lists the choices; tests check them against sim.registry, fbfm_jax.clock and METHODS.
 Task = Literal["push", "ball_stop", "push_sequence"]  # sim.registry.AGENT_TASKS: the tasks with an agent
 Arch = Literal["joint", "stagewise"]
-Method = Literal["sync", "none", "rtc", "rtc_exp", "bid", "fbfm", "fbfm_exp"]  # methods.METHODS
+Method = Literal["sync", "none", "rtc", "rtc_exp", "bid", "fbfm", "fbfm_exp", "rtc_told",
+                 "fbfm_untold"]  # methods.METHODS
 Solver = Literal["euler", "ab2"]
 ClockName = Literal["lockstep", "uniform", "block"]  # fbfm_jax.clock.CLOCKS
 DType = Literal["float32", "bfloat16"]
@@ -151,7 +152,8 @@ class EvalConfig(RunFlags):
     methods: tuple[Method, ...] = ("sync", "none", "rtc", "fbfm")
     """methods, one or more: sync (no delay), none (naive asynchronous), rtc (real-time chunking, committed
     prefix), rtc_exp (RTC's soft prefix), bid (bidirectional decoding), fbfm (feedback flow matching),
-    fbfm_exp (FBFM with the soft prefix)"""
+    fbfm_exp (FBFM with the soft prefix); on a model trained with --observe-max, rtc_told (RTC with the model
+    told the delay's states are observed) and fbfm_untold (FBFM with it told none are)"""
     episodes: int = 30
     """paired episodes per task, architecture and method: an integer in [1, 10^7]"""
     bid_samples: int = 8
