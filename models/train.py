@@ -291,13 +291,15 @@ def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None =
     if cfg.init:  # warm start from a checkpoint of the same architecture (its normalisation is kept)
         start = checkpoint.load(cfg.init, task=cfg.task, arch=cfg.arch)
         # A warm start may change how the condition is read (the weights have the same shapes); nothing else.
+        # So may reading o: a model without it is widened (wam.widen_for_observed), the same function at start.
         mcfg = dataclasses.replace(mcfg, condition_map=cfg.condition_map or start.config.condition_map)
-        if start.config != dataclasses.replace(mcfg, condition_map=start.config.condition_map):
+        same = dataclasses.replace(mcfg, condition_map=start.config.condition_map, observe_max=start.config.observe_max)
+        if start.config != same or start.config.observe_max not in (0, mcfg.observe_max):
             raise ValueError(f"init checkpoint {cfg.init} has config {start.config}, the run needs {mcfg}")
     graphdef, params = nnx.split(wam.build(mcfg, cfg.seed), nnx.Param)
     params = nnx.to_pure_dict(params)
     if start is not None:
-        params, norm = start.params, start.normalizer
+        params, norm = wam.widen_for_observed(start.params, start.config, mcfg), start.normalizer
     else:
         # With forks, the chunks' actions are the forks' (stale prefixes included), not the labels.
         norm = fit(z[train_idx], a[train_idx] if forks is None else forks.a[train_idx], c[train_idx])

@@ -27,6 +27,8 @@ All models work in normalised coordinates and accept any leading batch shape.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -234,6 +236,36 @@ def backbones(model: nnx.Module) -> list:
     if isinstance(model, StageWiseWAM):
         return [model.state.backbone, model.action.backbone]
     return [model.backbone]
+
+
+def widen_for_observed(params: dict, old: WAMConfig, new: WAMConfig) -> dict:
+    """The parameters of a model `old` that does not read o (observe_max 0) as a model `new` that does.
+
+    The task input gains one feature, o / observe_max (models.condition_map.with_observed): its input weights
+    start at zero, so the widened model is the old one for every o, and fine-tuning on observed windows
+    begins from the old model's behaviour. Returns `params` unchanged if `old` already reads o as `new` does.
+    """
+    if old.observe_max == new.observe_max:
+        return params
+    if old.observe_max or dataclasses.replace(old, observe_max=new.observe_max) != new:
+        raise ValueError(f"widen_for_observed widens a model with observe_max 0 into the same model with "
+                         f"observe_max > 0; got {old} -> {new}")
+    if old.token_layout != "flat" and not old.d_c:
+        raise ValueError("a token-layout model without a task token cannot be widened to read o; train it anew")
+    # Where the new input row goes: after the condition, at the end of the task token or of the flat vector's task.
+    row = {"flat_in": old.n_hist * old.d_z + old.d_c, "task_in": old.d_c}
+
+    def walk(tree, name=None):
+        if isinstance(tree, dict):
+            if name in row and "kernel" in tree:
+                kernel = jnp.asarray(tree["kernel"])
+                zero = jnp.zeros((1, kernel.shape[1]), kernel.dtype)
+                i = row[name]
+                return {**tree, "kernel": jnp.concatenate([kernel[:i], zero, kernel[i:]], axis=0)}
+            return {k: walk(v, k) for k, v in tree.items()}
+        return tree
+
+    return walk(params)
 
 
 def param_count(model: nnx.Module) -> int:

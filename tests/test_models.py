@@ -634,3 +634,35 @@ def test_observe_max_needs_observed_windows(tmp_path):
         train.TrainConfig(observe_max=-1)
     with pytest.raises(ValueError, match="observe_max must be >= 0"):
         WAMConfig(arch="world", d_z=4, d_a=0, d_c=0, observe_max=8)
+
+
+@pytest.mark.parametrize("arch,layout", [("joint", "flat"), ("stagewise", "flat"), ("joint", "slot"),
+                                         ("stagewise", "step")])
+def test_a_widened_model_is_the_old_one_for_every_o(arch, layout):
+    """wam.widen_for_observed: the widened parameters have the shapes of a fresh observe_max model, and the
+    widened model answers as the old one whatever o it is told (zero weights on the new input row)."""
+    old_cfg = WAMConfig(arch=arch, token_layout=layout, **TINY)
+    new_cfg = dataclasses.replace(old_cfg, observe_max=8)
+    graphdef, params = nnx.split(wam.build(old_cfg, 0), nnx.Param)
+    params = randomize_heads(nnx.to_pure_dict(params), seed=3)
+    widened = wam.widen_for_observed(params, old_cfg, new_cfg)
+    new_graphdef, fresh = nnx.split(wam.build(new_cfg, 0), nnx.Param)
+    fresh = nnx.to_pure_dict(fresh)
+    assert jax.tree.map(jnp.shape, widened) == jax.tree.map(jnp.shape, fresh)
+    norm = normalize.Normalizer(-jnp.ones(4), jnp.ones(4), -jnp.ones(2), jnp.ones(2), -jnp.ones(2), jnp.ones(2))
+    old_pol, new_pol = policy.policy(graphdef, params, norm), policy.policy(new_graphdef, widened, norm)
+    key = jax.random.PRNGKey(4)
+    z, a = jax.random.normal(key, (2, 2, 4)), jax.random.normal(key, (2, 8, 2))
+    cond = Condition(jax.random.normal(key, (2, 2, 4)), jnp.ones((2, 2)))
+    for o in (0, 3, 8):
+        told = cond._replace(observed=jnp.full((2,), o))
+        if arch == "joint":
+            ref, out = old_pol.field(JointChunk(z, a), 0.4, cond), new_pol.field(JointChunk(z, a), 0.4, told)
+            np.testing.assert_allclose(out.z, ref.z, atol=1e-6)
+            np.testing.assert_allclose(out.a, ref.a, atol=1e-6)
+        else:
+            np.testing.assert_allclose(new_pol.state_field(z, 0.4, told), old_pol.state_field(z, 0.4, cond), atol=1e-6)
+            np.testing.assert_allclose(new_pol.action_field(a, 0.4, told, z), old_pol.action_field(a, 0.4, cond, z),
+                                       atol=1e-6)
+    with pytest.raises(ValueError, match="widen_for_observed widens a model with observe_max 0"):
+        wam.widen_for_observed(params, dataclasses.replace(old_cfg, width=64), new_cfg)
