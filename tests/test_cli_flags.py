@@ -75,8 +75,9 @@ def test_named_fields_list_their_choices_in_the_help():
     assert set(C.Method.__args__) == set(M.METHODS)
     assert C.ClockName.__args__ == tuple(clock.CLOCKS)
     text = " ".join(_help("eval").split())
-    for choices in ("{push,ball_stop,push_sequence}", "{joint,stagewise}", "{sync,none,rtc,rtc_exp,bid,fbfm,fbfm_exp}",
-                    "{euler,ab2}", "{lockstep,uniform,block}", "{float32,bfloat16}", "{both,state}"):
+    for choices in ("{push,ball_stop,push_sequence}", "{joint,stagewise}",
+                    "{sync,none,rtc,rtc_exp,bid,fbfm,fbfm_exp,rtc_told,fbfm_untold}", "{euler,ab2}",
+                    "{lockstep,uniform,block}", "{float32,bfloat16}", "{both,state}"):
         assert choices in text
     hints = typing.get_type_hints(C.EvalConfig)
     assert hints["tasks"] == tuple[C.Task, ...] and hints["solver"] == C.Solver and hints["dtype"] == C.DType
