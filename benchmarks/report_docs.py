@@ -345,6 +345,24 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "`flat_gpu` joint model at other solver steps, undisturbed, and replanning after every action; `shipped_bs_off` "
      "the step-layout joint model undisturbed. The `calm0` joint model is now the shipped "
      "`checkpoints/ball_stop_joint.ckpt`; the step-layout one it replaced is in `results/grid/checkpoints/`."),
+    ("observed", "ball_stop: observed windows, a model told what the sampler will observe",
+     "The calm recipe (`calm0` of the section before) buys open-loop competence and no coupling: nothing in a calm "
+     "chunk depends on its states beyond the history. Observed windows (`fbfm data --observe-fraction 0.5`, "
+     "`observed.json` has the data command) are what a chunk generated under delay d with state feedback sees: a "
+     "committed prefix of o <= 8 actions from the earlier plan and, in half of them, a kick that an observed slot "
+     "reveals, the expert reacting from step o on; the other half of the forks stay calm. A model trained with "
+     "`--observe-max 8` reads o beside its goal, and the rollout tells it o = d under FBFM and o = 0 otherwise, so "
+     "NONE, RTC and the synchronous chunk keep the calm prior. `rtc_told` (RTC told o = d) and `fbfm_untold` (FBFM "
+     "told o = 0) split what the conditioning and the feedback each do. `obs_*` are flat models trained from "
+     "scratch on one CPU core each (joint width 384, stage-wise 256, batch 256, about 50 minutes); `obsft_joint` "
+     "is the shipped `calm0` joint model fine-tuned on the same data (`fbfm train --init`, its task input widened "
+     "by a zero row, so it starts as the calm model for every o). Disturbed, delay 8, kp 1, 1000 paired "
+     "episodes; `kp_trust_region_obs_joint` is FBFM's gain on `obs_joint` under the trust region. Their "
+     "coupling screens are in section 'Coupling' (`ball_stop_*_obs*_kicked`). The reading: in none of the three "
+     "does FBFM beat RTC, and `rtc_told` lands where FBFM does, so telling the model o = d costs what it costs "
+     "and the state feedback does not win it back, at any gain of the trust-region grids; the synchronous success "
+     "falls below `calm0`'s in all three. The fresh actions read their states more (the Jacobian screens) without "
+     "moving towards the delay-free replan (the oracle distances). The shipped model stays `calm0`."),
     ("grid", "The grid on the earlier checkpoints (the A/B baseline)",
      "Every method on the checkpoints shipped before the push models were retrained (the push ones are kept in "
      "`results/grid/checkpoints/`, trained on windows of the noisy trajectory), delay 8, execution horizon 8, "
