@@ -51,6 +51,16 @@ class Forked(NamedTuple):
     every: int  # control steps between forks
     observed: np.ndarray | None = None  # [E, F] int: observed-window length o of each fork (None: 0 everywhere)
 
+    @property
+    def lengths(self) -> np.ndarray:
+        """The observed-window length o of each fork, [E, F] int32 (zeros where none were recorded)."""
+        return np.zeros(self.a.shape[:2], np.int32) if self.observed is None else np.asarray(self.observed, np.int32)
+
+    def take(self, episodes) -> Forked:
+        """The forks of the episodes `episodes` (an index array)."""
+        return Forked(self.z[episodes], self.a[episodes], self.every,
+                      None if self.observed is None else self.observed[episodes])
+
 
 class Batch(NamedTuple):
     """A batch of training windows (normalised)."""
@@ -111,10 +121,9 @@ def to_demos(z: np.ndarray, a: np.ndarray, c: np.ndarray, norm: Normalizer, hori
     demos = Demos(norm.z(z), norm.a(jnp.asarray(a, jnp.float32)), norm.c(c_t), jnp.asarray(index))
     if forks is None:
         return demos
-    observed = np.zeros(forks.a.shape[:2], np.int32) if forks.observed is None else forks.observed
     return demos._replace(fork_z=norm.z(jnp.asarray(forks.z, jnp.float32)),
                           fork_a=norm.a(jnp.asarray(forks.a, jnp.float32)), fork_every=int(forks.every),
-                          fork_o=jnp.asarray(observed, jnp.int32))
+                          fork_o=jnp.asarray(forks.lengths))
 
 
 def window(demos: Demos, cfg: WAMConfig, e, t) -> Batch:

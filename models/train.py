@@ -253,10 +253,8 @@ def _load_demos(cfg: TrainConfig, load_source=latent_source):
     if all(forked):
         if len({(p[4].z.shape[1:], p[4].every) for p in parts}) != 1:
             raise ValueError(f"data sources {sources} differ in their forks' count, horizon or spacing")
-        observed = [np.zeros(p[4].a.shape[:2], np.int32) if p[4].observed is None else p[4].observed
-                    for p in parts]
         forks = dataset.Forked(np.concatenate([p[4].z for p in parts]), np.concatenate([p[4].a for p in parts]),
-                               parts[0][4].every, np.concatenate(observed))
+                               parts[0][4].every, np.concatenate([p[4].lengths for p in parts]))
     return (*arrays, forks, {"task": cfg.task, "sources": [{"source": s, "episodes": int(len(p[0])), "meta": p[5]}
                                                            for s, p in zip(sources, parts, strict=True)]})
 
@@ -265,7 +263,7 @@ def _check_observed(cfg: TrainConfig, forks) -> None:
     """An observation-conditioned model needs observed windows, each no longer than `observe_max`."""
     if not cfg.observe_max:
         return
-    largest = 0 if forks is None or forks.observed is None else int(np.max(forks.observed))
+    largest = 0 if forks is None else int(np.max(forks.lengths))
     if largest == 0:
         raise ValueError(f"observe_max={cfg.observe_max} needs data with observed windows (sim.data "
                          f"observe_fraction > 0); the data {cfg.data!r} has none")
@@ -293,8 +291,9 @@ def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None =
         # A warm start may change how the condition is read (the weights have the same shapes); nothing else.
         # So may reading o: a model without it is widened (wam.widen_for_observed), the same function at start.
         mcfg = dataclasses.replace(mcfg, condition_map=cfg.condition_map or start.config.condition_map)
+        # (wam.widen_for_observed refuses any other change of observe_max).
         same = dataclasses.replace(mcfg, condition_map=start.config.condition_map, observe_max=start.config.observe_max)
-        if start.config != same or start.config.observe_max not in (0, mcfg.observe_max):
+        if start.config != same:
             raise ValueError(f"init checkpoint {cfg.init} has config {start.config}, the run needs {mcfg}")
     graphdef, params = nnx.split(wam.build(mcfg, cfg.seed), nnx.Param)
     params = nnx.to_pure_dict(params)
@@ -306,8 +305,7 @@ def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None =
     kick = kick if cfg.exclude_kick_futures else np.full(len(z), -1)
 
     def demos_of(idx):
-        part = None if forks is None else dataset.Forked(
-            forks.z[idx], forks.a[idx], forks.every, None if forks.observed is None else forks.observed[idx])
+        part = None if forks is None else forks.take(idx)
         demos = dataset.to_demos(z[idx], a[idx], c[idx], norm, mcfg.horizon, kick[idx], mcfg.condition_map, part)
         return demos if state_weight is None else demos._replace(state_weight=jnp.asarray(state_weight[idx]))
 
@@ -362,8 +360,7 @@ def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None =
                  "steps_per_episode": int(z.shape[1] - 1), "meta": data_meta,
                  "windows": "self-consistent forks" if forks is not None else "main trajectory",
                  "windows_train": int(demos.index.shape[0]),
-                 **({"observed_windows": float(np.mean(forks.observed > 0))} if forks is not None
-                    and forks.observed is not None else {})},
+                 **({"observed_windows": float(np.mean(forks.lengths > 0))} if forks is not None else {})},
         "final_train_loss": history[-1]["train_loss"] if history else None,
         "final_val_loss": history[-1]["val_loss"] if history else None,
         "wall_s_this_session": wall, "compile_and_first_call_s": (t_warm or t_start) - t_start,

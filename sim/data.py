@@ -240,11 +240,11 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
         prefix_length = jnp.where(stale | observed, jax.random.randint(length_key, (), 1, cfg.stale_max + 1), 0)
         if cfg.observe_fraction > 0 and cfg.observe_kick_prob > 0:
             # The kick lands before the last observed slot, so the states FBFM observes reveal it.
+            # Forks that are not observed windows, or have no observed slot, get probability 0: unchanged.
             revealed = cfg.observe_stride * (prefix_length // cfg.observe_stride)
-            kicked = disturbance.rescheduled(state.info, kick_key, jnp.maximum(revealed, 1),
-                                             env.config.disturb_magnitude, cfg.observe_kick_prob)
-            kick = observed & (revealed > 0)
-            state = state.replace(info={k: jnp.where(kick, kicked[k], v) for k, v in state.info.items()})
+            prob = jnp.where(observed & (revealed > 0), cfg.observe_kick_prob, 0.0)
+            state = state.replace(info=disturbance.rescheduled(state.info, kick_key, jnp.maximum(revealed, 1),
+                                                               env.config.disturb_magnitude, prob))
         # The earlier plan's actions at this fork's env steps: the previous fork began `every` steps ago.
         earlier = jnp.roll(plan, -every, axis=0)
         prefix = earlier + cfg.stale_noise * jax.random.normal(noise_key, plan.shape)
