@@ -24,8 +24,27 @@ from fbfm_jax.io import atomic_write_text
 METHOD_ORDER = ("sync", "none", "rtc", "rtc_exp", "bid", "fbfm", "fbfm_exp")
 
 
+# Settings that must agree across the records of one curve (only the delay and the execution horizon vary);
+# their values before the flag existed.
+SHARED = {"temperature": 1.0, "kp": 1.0, "num_steps": 10, "solver": "euler", "clock": "lockstep",
+          "disturb": "default"}
+
+
+def shared_settings(records: list[dict]) -> dict:
+    """The settings of SHARED the records agree on; ValueError naming the first that differs."""
+    out = {}
+    for key, before in SHARED.items():
+        values = {r["config"].get(key, before) for r in records}
+        if len(values) > 1:
+            raise ValueError(f"the records differ in {key} ({', '.join(map(str, sorted(values, key=str)))}): "
+                             "one curve varies the delay only")
+        out[key] = values.pop()
+    return out
+
+
 def curves(records: list[dict]) -> dict:
     """{"task/arch": {method: [{"delay", "success", "ci_low", "ci_high", "episodes", "clipped_fraction"}, ...]}}."""
+    shared_settings(records)
     out: dict = {}
     for record in records:
         delay = int(record["config"]["delay"])
@@ -86,6 +105,7 @@ def main(argv=None) -> None:
         "provenance": provenance.record(command),
         "kind": "delay_curve",
         "paired_across_delays": len(pairing) == 1,
+        "settings": shared_settings(records),
         "inputs": [{"record": path, **{k: r["provenance"].get(k) for k in ("command", "commit", "device", "date")}}
                    for path, r in zip(args.records, records, strict=True)],
         "curves": data,

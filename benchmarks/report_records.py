@@ -205,6 +205,8 @@ def eval_table(camp: Campaign, run: str) -> list[str]:
     cfg = record.get("config", {})
     shown = {k: cfg[k] for k in ("delay", "execution", "disturb", "kp", "p_z", "num_steps", "solver", "clock",
                                  "native_every", "seed") if k in cfg}
+    if cfg.get("temperature", 1.0) != 1.0:  # shown only off the model's own distribution (records before it: 1)
+        shown["temperature"] = cfg["temperature"]
     if shown.get("execution") == 0:  # 0 means s = delay (the paper's protocol)
         shown["execution"] = f"0 (= delay {cfg.get('delay')})"
     settings = ", ".join(f"{k} {v}" for k, v in shown.items())

@@ -156,29 +156,40 @@ class RolloutParams:
     # [] int32: 1 tells the model o = the wave's delay (Condition.observed), 0 tells it o = 0; by default 1 exactly
     # under state feedback (FBFM), the other values are the ablations of an observation-conditioned model
     told: jax.Array
+    # [] float32: scale of the initial noise x0 of every chunk (1: a sample of the model's distribution; 0: the
+    # flow from the prior's mean, so a chunk is a deterministic function of its condition; between: the usual
+    # low-temperature sampling of flow policies). Scales BID's candidates too (at 0 they are all one chunk).
+    temperature: jax.Array
     # kp, p_z, p_a, beta, confidence (mode duplicated there); safeguard (code, rho, clip) and pid (ki, kd)
     guidance: samplers.GuidanceParams
 
 
+MAX_TEMPERATURE = 10.0  # far above any use: a typo's 1e3 would only sample noise
+
+
 def rollout_params(horizon: int, *, mode=masks.Mode.FBFM, delay=8, execution=8, schedule="zeros",
                    kp=1.0, p_z=1.0, p_a=1.0, beta=10.0, confidence=1.0, encoder_stride=0,
-                   safeguard=None, rho=None, clip=None, ki=None, kd=None, told=None) -> RolloutParams:
+                   safeguard=None, rho=None, clip=None, ki=None, kd=None, told=None,
+                   temperature=1.0) -> RolloutParams:
     """RolloutParams from Python values, validated (names and allowed ranges in errors).
 
     `safeguard`, `rho`, `clip`, `ki`, `kd` go to `samplers.guidance_params` (None: compiled out).
     `told`: whether the model is told that the delay's states are observed (None: under state feedback only).
+    `temperature`: the initial noise's scale, in [0, MAX_TEMPERATURE] (1: the model's distribution).
     Rows stacked into one `evaluate` must agree on which of the two groups they carry: give
     every row of a sweep a safeguard ("none" included) or none, ki/kd (0 included) or none.
     """
     validation.check_delay_and_execution(delay, execution, horizon)
     validation.check_in_range("encoder_stride", encoder_stride, 0, horizon)
+    validation.check_in_range("temperature", temperature, 0.0, MAX_TEMPERATURE)
     code = masks.schedule_code(schedule) if isinstance(schedule, str) else schedule
     g = samplers.guidance_params(mode=mode, kp=kp, p_z=p_z, p_a=p_a, beta=beta, confidence=confidence,
                                  safeguard=safeguard, rho=rho, clip=clip, ki=ki, kd=kd)
     i32 = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
     told = masks.mode_gates(mode).state > 0 if told is None else told
     return RolloutParams(mode=i32(mode), delay=i32(delay), execution=i32(execution), schedule=i32(code),
-                         encoder_stride=i32(encoder_stride), told=i32(told), guidance=g)
+                         encoder_stride=i32(encoder_stride), told=i32(told),
+                         temperature=jnp.asarray(temperature, jnp.float32), guidance=g)
 
 
 @jax.tree_util.register_dataclass
@@ -259,9 +270,11 @@ def _schedules(spec: RolloutSpec, delay):
     return one(spec.num_steps, rz), one(spec.action_steps, ra)
 
 
-def _noise(spec: RolloutSpec, key, slot_shape, d_a) -> JointChunk:
+def _noise(spec: RolloutSpec, key, slot_shape, d_a, temperature) -> JointChunk:
+    """The chunk's initial noise x0 ~ N(0, temperature^2 I), states [n_slots, d_z] and actions [H, d_a]."""
     kz, ka = jax.random.split(key)
-    return JointChunk(jax.random.normal(kz, slot_shape), jax.random.normal(ka, (spec.horizon, d_a)))
+    return JointChunk(temperature * jax.random.normal(kz, slot_shape),
+                      temperature * jax.random.normal(ka, (spec.horizon, d_a)))
 
 
 def _sample(policy, spec: RolloutSpec, gparams, cond, constraints, delay, x0: JointChunk, world, world_state, overlap):
@@ -280,7 +293,8 @@ def _sample(policy, spec: RolloutSpec, gparams, cond, constraints, delay, x0: Jo
     )
 
 
-def _sample_bid(policy, spec: RolloutSpec, gparams, cond, constraints, delay, key, world, world_state, overlap):
+def _sample_bid(policy, spec: RolloutSpec, gparams, cond, constraints, delay, key, world, world_state, overlap,
+                temperature):
     """BID's backward coherence: the best of N native samples against the committed prefix.
 
     Candidates are sampled without feedback (mode NONE), so the environment runs
@@ -289,7 +303,7 @@ def _sample_bid(policy, spec: RolloutSpec, gparams, cond, constraints, delay, ke
     """
     none = dataclasses.replace(gparams, mode=jnp.asarray(masks.Mode.NONE, jnp.int32))
     keys = jax.random.split(key, spec.bid_samples)
-    x0s = jax.vmap(lambda k: _noise(spec, k, constraints.feedback.target.shape, overlap.shape[-1]))(keys)
+    x0s = jax.vmap(lambda k: _noise(spec, k, constraints.feedback.target.shape, overlap.shape[-1], temperature))(keys)
     cands = jax.vmap(lambda x0: _sample(policy, spec, none, cond, constraints, delay, x0, None, None, overlap))(x0s)
     w = constraints.action_weight[:, None]
     loss = jax.vmap(lambda a: jnp.sum(w * jnp.square(a - constraints.action_target)))(cands.x.a)
@@ -360,9 +374,10 @@ def _wave(policy, env: EnvFns, spec: RolloutSpec, params: RolloutParams, carry: 
     key = jax.random.fold_in(carry.key, w)
     gparams = dataclasses.replace(params.guidance, mode=params.mode)
     if spec.bid_samples > 0:
-        res = _sample_bid(policy, spec, gparams, cond, constraints, delay, key, world, carry.world, y_a)
+        res = _sample_bid(policy, spec, gparams, cond, constraints, delay, key, world, carry.world, y_a,
+                          params.temperature)
     else:
-        x0 = _noise(spec, key, constraints.feedback.target.shape, y_a.shape[-1])
+        x0 = _noise(spec, key, constraints.feedback.target.shape, y_a.shape[-1], params.temperature)
         res = _sample(policy, spec, gparams, cond, constraints, delay, x0, world, carry.world, y_a)
     # The sampler's chunk becomes the next wave's carry: the same [n_slots, d_z] and [H, d_a] as it was launched with.
     chex.assert_shape([res.x.z, res.x.a], [constraints.feedback.target.shape, y_a.shape])

@@ -116,6 +116,28 @@ def test_pid_and_safeguard_flags_sweep_in_one_compile_and_match_eval(ckpts, tmp_
         sweep.SweepConfig(task="push", arch="joint", param="ki", values=("-1",), checkpoints=str(ckpts))
 
 
+def test_temperature_sweeps_in_one_compile_matches_eval_and_keys_the_store_off_one(ckpts, tmp_path):
+    """`--param temperature` is one compile; its row at T = 1 is the plain `fbfm eval`, its row at T = 0.5 is
+    `fbfm eval --temperature 0.5`, which differs from T = 1; a store is keyed by T only off 1 (older stores
+    resume)."""
+    from fbfm_jax.apps import store
+
+    cfg = sweep.SweepConfig(task="push", arch="joint", method="none", param="temperature", values=("0.5", "1"),
+                            episodes=3, num_steps=4, checkpoints=str(ckpts), out=str(tmp_path), progress=False)
+    record = sweep.run(cfg)
+    assert record["compiles"] == 1 and [(r["param"], r["value"]) for r in record["rows"]] == [
+        ("temperature", 0.5), ("temperature", 1.0)]
+    fields = ("successes", "max_action_norm", "state_error", "mean_length")
+    (plain,) = ev.run(_cfg(ckpts, tmp_path / "t1", methods=("none",), num_steps=4))["rows"]
+    (half,) = ev.run(_cfg(ckpts, tmp_path / "t05", methods=("none",), num_steps=4, temperature=0.5))["rows"]
+    for field in fields:
+        np.testing.assert_allclose(record["rows"][0][field], half[field], rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(record["rows"][1][field], plain[field], rtol=1e-4, atol=1e-6)
+    assert half["max_action_norm"] != plain["max_action_norm"]
+    assert "temperature" not in store.resume_key(_cfg(ckpts, tmp_path / "plain"))
+    assert store.resume_key(_cfg(ckpts, tmp_path / "cold", temperature=0.0))["temperature"] == 0.0
+
+
 def _stored(directory: pathlib.Path, pattern: str, prefix: str = "") -> dict:
     """The per-episode arrays of the one stored `.npz` matching `pattern` under `directory`, `prefix` taken off."""
     (path,) = directory.glob(pattern)

@@ -229,7 +229,8 @@ def test_program_outputs_compare_flags_every_kind_of_difference(tmp_path, capsys
 
 def test_delay_curve_groups_rows_by_cell_and_method_sorted_by_delay():
     """benchmarks.delay_curve: one point per record's delay, sync (no delay of its own) left out, points sorted
-    by delay, and two records at the same delay refused."""
+    by delay, two records at the same delay refused, and so are records at different temperatures (a record
+    before the flag counts as temperature 1)."""
     from benchmarks import delay_curve
 
     def record(delay, success):
@@ -242,6 +243,13 @@ def test_delay_curve_groups_rows_by_cell_and_method_sorted_by_delay():
     assert [(p["delay"], p["success"]) for p in data["push/joint"]["rtc"]] == [(2, 0.9), (4, 0.6), (8, 0.3)]
     with pytest.raises(ValueError, match="two records give push/joint/rtc at delay 4"):
         delay_curve.curves([record(4, 0.6), record(4, 0.5)])
+    cold = record(2, 0.9)
+    cold["config"]["temperature"] = 0.0
+    with pytest.raises(ValueError, match=r"the records differ in temperature \(0.0, 1.0\)"):
+        delay_curve.curves([record(8, 0.3), cold])
+    warm = record(2, 0.9)
+    warm["config"]["temperature"] = 1.0
+    assert delay_curve.shared_settings([record(8, 0.3), warm])["temperature"] == 1.0
 
 
 def test_clip_bound_is_the_largest_normalised_token_norm_rounded_up():

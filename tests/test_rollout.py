@@ -207,7 +207,7 @@ def _bid_candidates(policy, spec, key, res, w):
     keys = jax.random.split(jax.random.fold_in(rollout.split_episode_key(key)[1], w), spec.bid_samples)
 
     def one(k):
-        x0 = rollout._noise(spec, k, (N, DZ), DA)
+        x0 = rollout._noise(spec, k, (N, DZ), DA, 1.0)
         return rollout._sample(policy, spec, none, cond, constraints, delay, x0, None, None, committed).x
 
     return jax.vmap(one)(keys)
@@ -406,3 +406,39 @@ def test_the_model_is_told_the_delay_only_under_state_feedback():
     expect = np.array([0, 0, 8, 4, 8, 0], np.float32)[:, None] * (np.arange(shift.shape[1]) > 0)[None]
     np.testing.assert_allclose(shift, np.broadcast_to(expect[..., None, None], shift.shape), atol=1e-5)
     assert res.waves.a_hat.shape[1] >= 3  # several guided waves are checked
+
+
+def test_temperature_scales_the_initial_noise_of_every_chunk_in_one_compile():
+    """A field with zero velocity leaves every chunk at its initial noise x0 = temperature * N(0, I) (mode NONE),
+    and the chunk keys depend on the episode and the wave only, not on the states: a_hat(T) = T * a_hat(1) in
+    every wave. T = 1 is the default, bitwise; T = 0 makes every chunk exactly zero; changing T does not
+    retrace; a negative T is refused by name and range."""
+
+    def field(x, tau, cond):
+        return jax.tree.map(jnp.zeros_like, x)
+
+    policy = rollout.JointPolicy(field=field, decode_action=lambda a: a, action_size=DA)
+    temps = [1.0, 0.5, 0.0, 2.0]
+    f = jax.jit(lambda p, k: rollout.evaluate(policy, _env(), _spec(), p, k))
+    keys = jnp.stack([jax.random.PRNGKey(11)] * len(temps))
+    default = _params([masks.Mode.NONE] * len(temps))
+    scaled = jax.tree.map(lambda *x: jnp.stack(x), *[
+        rollout.rollout_params(H, mode=masks.Mode.NONE, temperature=t) for t in temps])
+    with count_traces() as traces:
+        res = f(scaled, keys)
+        ref = f(default, keys)
+        jax.block_until_ready((res, ref))
+    assert traces["n"] == 1
+    a = np.asarray(res.waves.a_hat)  # [T, W, H, d_a]
+    np.testing.assert_array_equal(a[0], np.asarray(ref.waves.a_hat[0]))
+    assert np.abs(a[0]).max() > 0.5  # the noise is there to be scaled
+    np.testing.assert_array_equal(a[2], np.zeros_like(a[2]))
+    for i, t in enumerate(temps):
+        np.testing.assert_allclose(a[i], np.float32(t) * a[0], rtol=1e-6, atol=0)
+    # T = 1 draws bitwise the noise drawn before the temperature existed (1.0 * x is x in IEEE arithmetic).
+    spec, key = _spec(), jax.random.PRNGKey(3)
+    kz, ka = jax.random.split(key)
+    x0 = rollout._noise(spec, key, (N, DZ), DA, jnp.float32(1.0))
+    assert tree_equal(x0, JointChunk(jax.random.normal(kz, (N, DZ)), jax.random.normal(ka, (H, DA))))
+    with pytest.raises(ValueError, match=r"temperature must lie in \[0.0, 10.0\]"):
+        rollout.rollout_params(H, temperature=-0.1)

@@ -14,6 +14,7 @@ from typing import ClassVar, Literal
 
 from fbfm_jax.apps import flags, wiring
 from fbfm_jax.apps import methods as M
+from fbfm_jax.rollout import MAX_TEMPERATURE  # the initial noise's largest scale
 
 # Literal so that --help lists the choices; tests check them against sim.registry, fbfm_jax.clock and METHODS.
 Task = Literal["push", "ball_stop", "push_sequence"]  # sim.registry.AGENT_TASKS: the tasks with an agent
@@ -63,6 +64,10 @@ class RunFlags:
     """integral gain of the PID feedback across solver steps (fbfm_jax.pid): a finite number >= 0"""
     kd: float = 0.0
     """derivative gain of the PID feedback across solver steps (fbfm_jax.pid): a finite number >= 0"""
+    temperature: float = 1.0
+    """scale of every chunk's initial noise: a number in [0, 10]; 1 samples the model's distribution, 0 runs
+    the flow from the noise's mean (a chunk is then a deterministic function of its condition), between is
+    low-temperature sampling"""
     num_steps: int = 10
     """solver steps (stage-wise: of the state flow): an integer in [1, 1000]"""
     action_steps: int = 10
@@ -104,6 +109,7 @@ class RunFlags:
             "kp": (0, None, {"lo_open": True}), "p_a": (0, None, {"lo_open": True}),
             "beta": (0, None, {"lo_open": True}), "rho": (0, None, {"lo_open": True}),
             "clip": (0, None, {}), "ki": (0, None, {}), "kd": (0, None, {}),
+            "temperature": (0, MAX_TEMPERATURE, {}),
             "num_steps": (1, MAX_STEPS, {"integer": True}),
             "action_steps": (self.MIN_ACTION_STEPS, MAX_STEPS, {"integer": True}),
             "encoder_stride": (0, None, {"integer": True}),

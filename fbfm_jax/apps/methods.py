@@ -88,10 +88,12 @@ def resolve_p_z(p_z: str, delay: int, horizon: int, stride: int, d_z: int, d_a: 
 
 
 def method_params(name: str, horizon: int, *, delay: int, execution: int, kp: float, p_z: float,
-                  p_a: float, beta: float, encoder_stride: int = 0, **guard) -> rollout.RolloutParams:
+                  p_a: float, beta: float, encoder_stride: int = 0, temperature: float = 1.0,
+                  **guard) -> rollout.RolloutParams:
     """RolloutParams of one method (`encoder_stride`: the rolling state target's e, fbfm_jax.feedback;
-    `guard`: safeguard, rho, clip, ki, kd of `rollout.rollout_params`, absent: compiled out)."""
+    `temperature`: the initial noise's scale; `guard`: safeguard, rho, clip, ki, kd of `rollout.rollout_params`,
+    absent: compiled out)."""
     m = METHODS[name]
     return rollout.rollout_params(horizon, mode=m.mode, delay=0 if m.synchronous else delay, execution=execution,
                                   schedule=m.schedule, kp=kp, p_z=p_z, p_a=p_a, beta=beta,
-                                  encoder_stride=encoder_stride, told=m.told, **guard)
+                                  encoder_stride=encoder_stride, told=m.told, temperature=temperature, **guard)

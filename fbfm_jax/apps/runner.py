@@ -151,7 +151,7 @@ def run_cell(cfg: C.EvalConfig, cell: wiring.Cell, cell_dir: pathlib.Path, progr
     task, arch, ck = cell.task, cell.arch, cell.ckpt.config
     p_z = M.resolve_p_z(cfg.p_z, cfg.delay, ck.horizon, ck.state_stride, ck.d_z, ck.d_a)
     kw = dict(delay=cfg.delay, execution=cfg.s, kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta,
-              encoder_stride=cfg.encoder_stride, **cfg.guard())
+              encoder_stride=cfg.encoder_stride, temperature=cfg.temperature, **cfg.guard())
     keys_all = episode_keys(cfg.seed, task, cfg.episodes)
     per_method: dict[str, dict[str, list]] = {m: {} for m in cfg.methods}
     timing = {"compile_s": 0.0, "run_s": 0.0}

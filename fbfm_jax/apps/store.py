@@ -60,7 +60,7 @@ def resume_key(cfg) -> dict:
     resumes, and a retrained model never does)."""
     key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("progress", "out")}
     for flag, before in (("clock_stages", "both"), ("encoder_stride", 0), ("safeguard", "none"), ("rho", 1.0),
-                         ("clip", 0.0), ("ki", 0.0), ("kd", 0.0)):  # flags added later: at their
+                         ("clip", 0.0), ("ki", 0.0), ("kd", 0.0), ("temperature", 1.0)):  # flags added later: at their
         if key.get(flag, before) == before:  # defaults the program is the one before them, so older stores resume
             key.pop(flag, None)
     if key.get("action_steps") == 0 and key.get("param") != "num_steps":

@@ -29,7 +29,7 @@ from fbfm_jax.apps import eval as ev
 from fbfm_jax.apps import flags, provenance, reporting, sharding, wiring
 from fbfm_jax.apps import methods as M
 
-PARAMS = ("kp", "p_z", "beta", "delay", "encoder_stride", "rho", "clip", "ki", "kd", "num_steps")
+PARAMS = ("kp", "p_z", "beta", "delay", "encoder_stride", "rho", "clip", "ki", "kd", "num_steps", "temperature")
 INT_AXES = ("delay", "encoder_stride")
 LOG_AXES = ("kp", "p_z", "beta", "rho", "clip")
 NONNEG_AXES = ("ki", "kd")  # PID gains: 0 is the proportional law
@@ -47,12 +47,13 @@ class SweepConfig(ev.RunFlags):
     """model architecture"""
     method: ev.config.Method = "fbfm"
     """the method whose parameter is swept (see fbfm eval --help)"""
-    param: Literal["kp", "p_z", "beta", "delay", "encoder_stride", "rho", "clip", "ki", "kd", "num_steps"] = "kp"
+    param: Literal["kp", "p_z", "beta", "delay", "encoder_stride", "rho", "clip", "ki", "kd", "num_steps",
+                   "temperature"] = "kp"
     """the swept parameter (num_steps: solver steps K per chunk, a static shape: one compile per distinct K)"""
     values: tuple[str, ...] = ("0.01", "0.1", "1", "10")
     """grid values, one or more: finite numbers > 0 for kp, p_z, beta, rho and clip (p_z also takes 1 / rms /
     l1), numbers >= 0 for ki and kd, integers >= 0 for delay and encoder_stride, integers in [1, 1000] for
-    num_steps"""
+    num_steps, numbers in [0, 10] for temperature"""
     action_steps: int = 0
     """solver steps of the stage-wise action flow: 0 (follow the state flow: with --param num_steps both flows
     take each swept K; with another --param, 10 as in fbfm eval) or an integer in [1, 1000], fixed (with
@@ -114,6 +115,8 @@ def parse_values(param: str, values) -> list[tuple[str, float | str]]:
             allowed = f"integers in [1, {ev.config.MAX_STEPS}] for num_steps (solver steps per chunk)"
         elif param in NONNEG_AXES:
             allowed = f"finite numbers >= 0 for {param}"
+        elif param == "temperature":
+            allowed = f"numbers in [0, {ev.config.MAX_TEMPERATURE}] for temperature (the initial noise's scale)"
         else:
             allowed = f"finite numbers > 0 for {param} (a log axis)" + (", or 1 / rms / l1" if param == "p_z" else "")
         try:
@@ -122,7 +125,8 @@ def parse_values(param: str, values) -> list[tuple[str, float | str]]:
             raise flags.FlagError("values", allowed, v) from None
         if not math.isfinite(x) or (param in LOG_AXES and not x > 0) or (param in NONNEG_AXES and x < 0) or (
                 param in INT_AXES and (x != int(x) or x < 0)) or (
-                param == "num_steps" and (x != int(x) or not 1 <= x <= ev.config.MAX_STEPS)):
+                param == "num_steps" and (x != int(x) or not 1 <= x <= ev.config.MAX_STEPS)) or (
+                param == "temperature" and not 0 <= x <= ev.config.MAX_TEMPERATURE):
             raise flags.FlagError("values", allowed, v)
         out.append((v, x))
     return out
@@ -169,6 +173,7 @@ def _row_params(cfg: SweepConfig, cell, value) -> tuple:
                         ck.state_stride, ck.d_z, ck.d_a)
     kw = dict(delay=delay, execution=_execution(cfg, delay), kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta,
               encoder_stride=int(value) if cfg.param == "encoder_stride" else cfg.encoder_stride,
+              temperature=float(value) if cfg.param == "temperature" else cfg.temperature,
               **cfg.guard(pid=cfg.param in ("ki", "kd"), safeguard=cfg.param in ("rho", "clip")))
     if cfg.param in ("kp", "beta", "rho", "ki", "kd"):
         kw[cfg.param] = float(value)
