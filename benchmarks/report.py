@@ -322,18 +322,21 @@ def _layouts_section(gpu: pathlib.Path, breakdowns: list) -> list[str]:
                 "|---|---|---|"]
         out += [f"| {_layout_name(sfx, r)} | {ms['sampler' + sfx]:.2f} | {ms['sampler_world' + sfx]:.2f} |"
                 for sfx in _LAYOUTS if "sampler_world" + sfx in ms]
-        out += ["", "The 10-evaluation scans (joint model), ms per chunk:", "",
-                "| batch | layout | unguided ms | guided ms | guided / unguided | guided: largest change vs default |",
-                "|---|---|---|---|---|---|"]
+        scans = []
         for batch, v in r.get("variants_ms_per_chunk", {}).items():
             change = r.get("variants_max_abs_change", {}).get(batch, {})
             for sfx in _LAYOUTS:
                 if "guided" + sfx in v and "unguided" + sfx in v:
                     c = change.get("guided" + sfx)
                     u, g = v['unguided' + sfx], v['guided' + sfx]
-                    out += [f"| {batch} | {_layout_name(sfx, r)} | {u:.2f} | {g:.2f} | {g / u:.2f} | "
-                            f"{'' if c is None else f'{c:.1e}'} |"]
+                    scans += [f"| {batch} | {_layout_name(sfx, r)} | {u:.2f} | {g:.2f} | {g / u:.2f} | "
+                              f"{'' if c is None else f'{c:.1e}'} |"]
         out += [""]
+        if not scans:  # a record that timed the batch-1 chunk only
+            continue
+        out += ["The 10-evaluation scans (joint model), ms per chunk:", "",
+                "| batch | layout | unguided ms | guided ms | guided / unguided | guided: largest change vs default |",
+                "|---|---|---|---|---|---|"] + scans + [""]
         if "gpu" in r["provenance"]["device"]:
             out += ["On a GPU the largest change is far above the layout's rounding on the CPU (1e-5 at batch 64): "
                     "float32 matmuls there run at JAX's default precision, which allows TF32 on an H100 "

@@ -230,10 +230,11 @@ def safeguard_reading(root: pathlib.Path) -> list[str]:
     if not study:
         return []
     out = [f"Per cell and safeguard ({link('results/gains/safeguards_study.json', 'safeguards_study')}, "
-           f"`python -m benchmarks.sweep_study safeguards --campaign results/gains --baseline results/headline`): the "
-           f"gains whose success falls more than {100 * study['collapse_points']:.0f} points below the smallest "
+           f"`python -m benchmarks.sweep_study safeguards --campaign results/gains --baseline {study['baseline']}`): "
+           f"the gains whose success falls more than {100 * study['collapse_points']:.0f} points below the smallest "
            "gain's, the largest 95th-percentile executed action norm over the grid, the best gain, and that gain "
-           "against RTC and NONE of the headline grid (its first episodes, the sweep's) and against the best "
+           "against RTC and NONE of the same checkpoint's evaluation (its first episodes, the sweep's; a cell "
+           "named with a directory is a model other than the shipped one) and against the best "
            "unguarded gain, each with the exact McNemar p. The best gain is picked on these episodes, so these p "
            "are optimistic; the confirmations below are on episodes it was not picked on.", "",
            "| cell | safeguard | collapses at kp | max p95 norm | best kp | best % | clipped % | vs RTC | vs NONE | "
@@ -316,12 +317,16 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "kp 1000 without a safeguard wins with its executed actions in range, but its state error (the table of "
      "`confirm_ball_stop_stagewise_seed2_kp1000`) shows the state flow driven far off its range: the action flow "
      "then reads a broken context, a gain that is not the guided field tracking the observations, and the trust "
-     "region, which keeps the state flow in range, gives it up. `*_flat` is the flat ball_stop joint model shipped "
-     "since (section 'ball_stop: which variance...'), on the CPU."),
+     "region, which keeps the state flow in range, gives it up. `*_joint_flat` is the flat ball_stop joint model "
+     "shipped since (section 'ball_stop: which variance...'), on the CPU; `*_stagewise_flat` the flat stage-wise "
+     "ball_stop model trained on calm chunks on a GPU (`results/recipe_ab_gpu/checkpoints/`, section 'ball_stop: "
+     "the recipe A/B on a GPU'), on the CPU: its native actions already have a 95th-percentile norm of 1.8."),
     ("pid", "P, PI and PID feedback at the bisected gains",
      "`bash benchmarks/gpu.sh OUT followup`: at each cell's bisected kp, ki swept over 0 to 1 (ki = 0 is the "
      "proportional law), then kd at the best ki, 1000 paired episodes (fbfm_jax/pid.py derives the terms). "
-     "vs_best_p in each row is the exact McNemar p against the sweep's best point."),
+     "vs_best_p in each row is the exact McNemar p against the sweep's best point. `*_flat_tr31.6` are the flat "
+     "ball_stop models of section 'Gains' (`*_joint_flat`, `*_stagewise_flat`) at their best guarded gain, the "
+     "trust region at kp 31.6, on the CPU (a tie for the best ki goes to the value nearest 1, as in the sweeps)."),
     ("steps", "Fewer model evaluations per chunk",
      "`bash benchmarks/gpu.sh OUT followup`: `fbfm sweep --param num_steps` over K = 2 to 10 for RTC and FBFM, with "
      "Euler and AB2, and FBFM with the Jacobian reused every second step (`--native-every 2`), 500 paired "
@@ -344,7 +349,10 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "learn to imagine. Disturbed, delay 8, kp 1, 1000 paired episodes. `flat_k*` and `flatgpu_bs_*` are the "
      "`flat_gpu` joint model at other solver steps, undisturbed, and replanning after every action; `shipped_bs_off` "
      "the step-layout joint model undisturbed. The `calm0` joint model is now the shipped "
-     "`checkpoints/ball_stop_joint.ckpt`; the step-layout one it replaced is in `results/grid/checkpoints/`."),
+     "`checkpoints/ball_stop_joint.ckpt`; the step-layout one it replaced is in `results/grid/checkpoints/`. "
+     "`calm0_stagewise` is the stage-wise model on `calm0`'s chunks (width 256, one core, 48 minutes): its delayed "
+     "methods beat the shipped step-layout stage-wise model's, its synchronous chunk does not (at temperature 0, "
+     "section 'Low-temperature sampling', it comes close), so that model stays shipped."),
     ("observed", "ball_stop: observed windows, a model told what the sampler will observe",
      "The calm recipe (`calm0` of the section before) buys open-loop competence and no coupling: nothing in a calm "
      "chunk depends on its states beyond the history. Observed windows (`fbfm data --observe-fraction 0.5`, "
@@ -363,6 +371,42 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "and the state feedback does not win it back, at any gain of the trust-region grids; the synchronous success "
      "falls below `calm0`'s in all three. The fresh actions read their states more (the Jacobian screens) without "
      "moving towards the delay-free replan (the oracle distances). The shipped model stays `calm0`."),
+    ("recipe_ab_gpu", "ball_stop: the recipe A/B on a GPU",
+     "Four flat ball_stop models trained from scratch as concurrent processes on one H200 in one device call "
+     "(`benchmarks/gpu_recipe_ab.sh`, 3000 episodes of demonstrations per set, batch 512, about 6 minutes each; "
+     "`recipe_ab_gpu.json` has the data commands): `calm0` (stage-wise; forks without kicks or stale prefixes, the "
+     "recipe of the shipped joint model), `calm` (joint and stage-wise; 30% of the forks with a stale committed "
+     "prefix and the expert's correction after it, no kicks) and `obsk2` (joint; the observed windows of section "
+     "'observed windows' with a kick in a fifth of them, told o). Each is evaluated at temperature 1 (`ab_*`, the "
+     "script's evaluation) and 0 (`*_t0`, section 'Low-temperature sampling'), 1000 paired disturbed episodes, "
+     "delay 8, kp 1. `calm0_stagewise` in section 'ball_stop: which variance...' is the same recipe trained on one "
+     "CPU core for 48 minutes on 2000 episodes. None of these models lets FBFM beat RTC; stale prefixes cost the "
+     "synchronous chunk without moving the delayed methods. The `calm0` stage-wise checkpoint is kept in "
+     "`results/recipe_ab_gpu/checkpoints/` for the safeguard grids of section 'Gains'."),
+    ("temperature", "Low-temperature sampling: the initial noise's scale",
+     "`--temperature T` scales every chunk's initial noise (T = 1 samples the model's distribution; T = 0 runs the "
+     "flow from the noise's mean, so a chunk is a deterministic function of its condition); it is a traced value, "
+     "so `fbfm sweep --param temperature` is one compile. `temp_*` sweep it for sync, NONE, RTC and FBFM on the "
+     "shipped ball_stop joint model (1000 paired disturbed episodes, delay 8, kp 1); `ball_stop_joint_t0*` are "
+     "its grid and its delay curve at T = 0 (BID's candidates are then one chunk, so BID is NONE); "
+     "`calm0_stagewise_t0` the CPU-trained calm stage-wise model at T = 0. The reading: the synchronous chunk's "
+     "failures at T = 1 are mostly sampled variance (success up and the clipped fraction below 1% as T falls), "
+     "and every delayed method gains a few points with it, all alike: the noise is not what keeps FBFM from "
+     "beating RTC on ball_stop. Against the delay (the curve beside its T = 1 twin in section 'ball_stop: "
+     "success against the delay'), RTC's committed prefix is worth 20 points over NONE at d = 2 and 11 at d = 4, "
+     "nothing at d = 8."),
+    ("delays", "ball_stop: success against the delay, and the open-loop horizon",
+     "The shipped ball_stop joint model at delays 1, 2 and 4 (execution s = d; `ball_stop_joint_d*`, with d = 8 "
+     "from the headline grid's CPU record) and two synchronous controls: chunks executed 4 actions at a time "
+     "without delay (`ball_stop_joint_sync_s4`), and at d = 8 an execution horizon of 16 (`ball_stop_joint_d8_s16`: "
+     "sync runs 16 actions of each chunk open loop, the delayed methods the chunk's actions 8 to 23). 1000 paired "
+     "disturbed episodes, kp 1, temperature 1. The reading: replanning every 1 or 4 steps solves almost every "
+     "episode, 16 actions open loop about half: what the delayed methods lose at d = 8 is the model's open-loop "
+     "accuracy deep into its chunk (their fresh actions are its actions 8 to 15) and a committed prefix that the "
+     "new chunk's own plan disagrees with (the prefix error), which neither RTC's nor FBFM's guidance repairs "
+     "here. RTC beats NONE at d = 2 by 21.5 points and at d = 4 by 2.3, and is level with it at d = 8: the prefix "
+     "it commits is the previous chunk's far half, the least accurate part of it, and the longer the delay the "
+     "more of it there is."),
     ("grid", "The grid on the earlier checkpoints (the A/B baseline)",
      "Every method on the checkpoints shipped before the push models were retrained (the push ones are kept in "
      "`results/grid/checkpoints/`, trained on windows of the noisy trajectory), delay 8, execution horizon 8, "

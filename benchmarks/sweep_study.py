@@ -14,8 +14,9 @@ the campaign.
 * `safeguards`: per cell, the kp grids under each safeguard (`kp_<safeguard>_<task>_<arch>`): whether a gain
   collapses (success below the smallest kp's minus 3 points), the largest p95 action norm, the best gain, and
   the best guarded gain against the best unguarded one on the same episodes (exact McNemar p), and with
-  `--baseline CAMPAIGN` each best gain against RTC and NONE of that campaign's eval store of the cell (its first
-  episodes, which are the sweep's: episode i is drawn from (seed, task, i)).
+  `--baseline CAMPAIGN ...` each best gain against RTC and NONE of the first eval store of the same checkpoint
+  (by digest) in those campaigns (its first episodes, which are the sweep's: episode i is drawn from (seed,
+  task, i)). A sweep on a checkpoint other than the shipped one is its own cell, named with its directory.
 """
 
 from __future__ import annotations
@@ -82,21 +83,38 @@ def steps_study(campaign: pathlib.Path) -> dict:
             "cells": sorted({f"{s['task']}/{s['arch']}" for s in default})}
 
 
-def _baseline(baseline: pathlib.Path, task: str, arch: str, cfg: dict, method: str) -> np.ndarray | None:
-    """Per-episode successes of `method` in the eval store of (task, arch) under `baseline` that pairs with a
-    sweep of config `cfg` (same seed, disturbances, delay; at least as many episodes), truncated to the sweep's."""
+def _digest(store: pathlib.Path, task: str, arch: str) -> str | None:
+    """The checkpoint digest a store was made with (its config.json's resume key)."""
+    conf = store / "config.json"
+    return json.loads(conf.read_text()).get("checkpoints", {}).get(f"{task}_{arch}") if conf.is_file() else None
+
+
+def _baseline(baselines, task: str, arch: str, cfg: dict, method: str, digest: str | None) -> np.ndarray | None:
+    """Per-episode successes of `method` in the first eval store of (task, arch) under the `baselines` campaigns
+    that pairs with a sweep of config `cfg` (same checkpoint by digest, seed, disturbances, delay, temperature; at
+    least as many episodes), truncated to the sweep's."""
     from benchmarks.report_records import store_outcomes
 
-    for conf in sorted(baseline.glob("*/config.json")):
+    for conf in sorted(c for baseline in baselines for c in baseline.glob("*/config.json")):
         c = json.loads(conf.read_text())
         if task in c.get("tasks", ()) and arch in c.get("archs", ()) and method in c.get("methods", ()) and all(
                 c.get(k) == cfg.get(k) for k in ("seed", "disturb", "delay", "execution")) \
-                and c["episodes"] >= cfg["episodes"]:
+                and c.get("temperature", 1.0) == cfg.get("temperature", 1.0) \
+                and c["checkpoints"].get(f"{task}_{arch}") == digest and c["episodes"] >= cfg["episodes"]:
             return store_outcomes(conf.parent, f"{task}/{arch}", method)[: cfg["episodes"]]
     return None
 
 
-def safeguard_study(campaign: pathlib.Path, baseline: pathlib.Path | None = None) -> dict:
+def cell_name(cfg: dict) -> str:
+    """task/arch, and the checkpoint directory when it is not the shipped one (one cell per model)."""
+    from fbfm_jax.apps import wiring
+
+    shipped = pathlib.Path(cfg.get("checkpoints", wiring.DEFAULT_CHECKPOINTS)).resolve() == \
+        pathlib.Path(wiring.DEFAULT_CHECKPOINTS).resolve()
+    return f"{cfg['task']}/{cfg['arch']}" + ("" if shipped else f" ({cfg['checkpoints']})")
+
+
+def safeguard_study(campaign: pathlib.Path, baselines=()) -> dict:
     cells = {}
     recs = _records(campaign, "kp_")
     for run, r in recs.items():
@@ -115,13 +133,13 @@ def safeguard_study(campaign: pathlib.Path, baseline: pathlib.Path | None = None
                  "max_p95_action_norm": max(row["p95_action_norm"] for row in rows),
                  "best_kp": best["value"], "best_label": best["label"], "best_success": best["success"],
                  "best_clipped_fraction": best["clipped_fraction"], "best_p95_action_norm": best["p95_action_norm"]}
-        for m in ("rtc", "none") if baseline is not None else ():
-            ref = _baseline(baseline, c["task"], c["arch"], c, m)
+        for m in ("rtc", "none") if baselines else ():
+            ref = _baseline(baselines, c["task"], c["arch"], c, m, _digest(campaign / run, c["task"], c["arch"]))
             if ref is not None:
                 ps = stats.paired_summary(ref, _success(campaign, run, best["label"]))
                 entry[f"best_vs_{m}"] = {"baseline": ps.rate_a, "gap": ps.rate_b - ps.rate_a, "p": ps.p_value,
                                          "only_best": ps.b_only, "only_baseline": ps.a_only}
-        cells.setdefault(f"{c['task']}/{c['arch']}", {})[c["safeguard"]] = entry
+        cells.setdefault(cell_name(c), {})[c["safeguard"]] = entry
     for cell in cells.values():
         if "none" not in cell:
             continue
@@ -132,7 +150,7 @@ def safeguard_study(campaign: pathlib.Path, baseline: pathlib.Path | None = None
             ps = stats.paired_summary(ref, _success(campaign, e["run"], e["best_label"]))
             e["best_vs_unguarded_best"] = {"gap": ps.rate_b - ps.rate_a, "p": ps.p_value, "only_guarded": ps.b_only,
                                            "only_unguarded": ps.a_only}
-    return {"collapse_points": COLLAPSE, "baseline": str(baseline) if baseline else None, "cells": cells}
+    return {"collapse_points": COLLAPSE, "baseline": " ".join(map(str, baselines)) or None, "cells": cells}
 
 
 def _pyplot():
@@ -195,11 +213,11 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("study", choices=("steps", "safeguards"))
     p.add_argument("--campaign", required=True, help="a results/ campaign holding the sweeps and their stores")
-    p.add_argument("--baseline", default="", help="safeguards: a campaign of eval stores holding RTC and NONE")
+    p.add_argument("--baseline", nargs="*", default=[],
+                   help="safeguards: campaigns of eval stores holding RTC and NONE (paired by checkpoint digest)")
     a = p.parse_args(argv)
     camp = pathlib.Path(a.campaign)
-    study = steps_study(camp) if a.study == "steps" else safeguard_study(camp, pathlib.Path(a.baseline)
-                                                                          if a.baseline else None)
+    study = steps_study(camp) if a.study == "steps" else safeguard_study(camp, [pathlib.Path(b) for b in a.baseline])
     name = f"{a.study}_study"
     write(camp / f"{name}.json", {"study": a.study, **study}, "benchmarks.sweep_study")
     (plot_steps if a.study == "steps" else plot_safeguards)(study, camp / f"{name}.png")

@@ -342,3 +342,30 @@ def test_safeguard_study_counts_collapses_against_the_smallest_gain(tmp_path):
     vs = cells["trust_region"]["best_vs_unguarded_best"]
     assert (vs["only_guarded"], vs["only_unguarded"]) == (0, 3) and vs["gap"] == pytest.approx(-0.03)
     assert "best_vs_unguarded_best" not in cells["none"]
+
+
+def test_safeguard_study_pairs_baselines_by_checkpoint_and_names_other_models_cells(tmp_path):
+    """A sweep on another checkpoint directory is its own cell; its RTC baseline is the eval store made with the
+    same checkpoint (by digest), never the store of another model of the same task and architecture."""
+    import json
+
+    import numpy as np
+
+    from benchmarks import sweep_study
+
+    camp, base = tmp_path / "gains", tmp_path / "evals"
+    camp.mkdir()
+    cfg = {"task": "push", "arch": "joint", "episodes": 4, "safeguard": "none", "seed": 0, "disturb": "default",
+           "delay": 8, "execution": 0, "checkpoints": "elsewhere/ck"}
+    _fake_sweep(camp, "kp_none_push_joint_other", cfg, {"1": np.ones(4)})
+    (camp / "kp_none_push_joint_other" / "config.json").write_text(json.dumps({"checkpoints": {"push_joint": "B"}}))
+    for name, digest, solved in (("shipped", "A", [0, 0, 0, 0]), ("other", "B", [1, 0, 0, 0])):
+        (base / name).mkdir(parents=True)
+        (base / name / "config.json").write_text(json.dumps(
+            {"tasks": ["push"], "archs": ["joint"], "methods": ["rtc"], "seed": 0, "disturb": "default", "delay": 8,
+             "execution": 0, "episodes": 4, "checkpoints": {"push_joint": digest}}))
+        np.savez(base / name / "push_joint_rtc_000000.npz", **{"rtc/success": np.asarray(solved, bool)})
+    cells = sweep_study.safeguard_study(camp, [base])["cells"]
+    assert list(cells) == ["push/joint (elsewhere/ck)"]
+    vs = cells["push/joint (elsewhere/ck)"]["none"]["best_vs_rtc"]
+    assert vs["baseline"] == pytest.approx(0.25) and (vs["only_best"], vs["only_baseline"]) == (3, 0)
