@@ -400,7 +400,11 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "over NONE at d = 2 and 11 at d = 4, nothing at d = 8. On push T = 0 is no free gain: NONE rises (joint "
      "33.0% to 40.4%), RTC falls (33.7% to 30.2%), and FBFM's trust-region gain no longer helps (the best of its "
      "grid is 37.2% against 46.6% at T = 1): FBFM's advantage at large gains there comes with sampling at T = 1 "
-     "(why is not measured here). The default stays T = 1, the model's own distribution."),
+     "(why is not measured here). On the shipped stage-wise ball_stop model without a safeguard "
+     "(`kp_none_ball_stop_stagewise_t0`) kp 316 and 1000 solve more, with the state flow driven off its range "
+     "(state error 2e7 and 2e9) and the executed actions shrunk: the broken-context regime of section 'Gains', "
+     "not the guided field tracking the observations; the trust region keeps it out, and gains nothing. The "
+     "default stays T = 1, the model's own distribution."),
     ("delays", "ball_stop: success against the delay, and the open-loop horizon",
      "The shipped ball_stop joint model at delays 1, 2 and 4 (execution s = d; `ball_stop_joint_d*`, with d = 8 "
      "from the headline grid's CPU record) and two synchronous controls: chunks executed 4 actions at a time "
