@@ -91,7 +91,7 @@ def test_sweep_lists_its_params_in_the_help():
     assert typing.get_type_hints(sweep.SweepConfig)["param"].__args__ == sweep.PARAMS
     assert "num_steps" in sweep.PARAMS and set(sweep.STATIC_AXES) <= set(sweep.PARAMS)
     text = " ".join(_help("sweep").split())
-    assert "{" + ",".join(sweep.PARAMS) + "}" in text
+    assert "{" + ",".join(sweep.PARAMS) + "}" in text.replace(", ", ",")  # the help may wrap inside the braces
     entries = _entries(_help("sweep"))
     for flag in ("--values", "--action-steps", "--bisect"):
         assert "num_steps" in entries[flag], flag
