@@ -403,8 +403,9 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "(why is not measured here). On the shipped stage-wise ball_stop model without a safeguard "
      "(`kp_none_ball_stop_stagewise_t0`) kp 316 and 1000 solve more, with the state flow driven off its range "
      "(state error 2e7 and 2e9) and the executed actions shrunk: the broken-context regime of section 'Gains', "
-     "not the guided field tracking the observations; the trust region keeps it out, and gains nothing. The "
-     "default stays T = 1, the model's own distribution."),
+     "not the guided field tracking the observations; the trust region keeps it out, and gains nothing. On "
+     "push_sequence T = 0 costs the synchronous chunk most of its success (section 'push_sequence: the calm "
+     "recipe'). The default stays T = 1, the model's own distribution."),
     ("delays", "ball_stop: success against the delay, and the open-loop horizon",
      "The shipped ball_stop joint model at delays 1, 2 and 4 (execution s = d; `ball_stop_joint_d*`, with d = 8 "
      "from the headline grid's CPU record) and two synchronous controls: chunks executed 4 actions at a time "
@@ -417,6 +418,15 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "here. RTC beats NONE at d = 2 by 21.5 points and at d = 4 by 2.3, and is level with it at d = 8: the prefix "
      "it commits is the previous chunk's far half, the least accurate part of it, and the longer the delay the "
      "more of it there is."),
+    ("push_sequence_calm", "push_sequence: the calm recipe",
+     "A flat joint push_sequence model trained from scratch on one CPU core (42 minutes, batch 256) on calm "
+     "self-consistent chunks (forks without kicks or stale prefixes, the recipe of the shipped ball_stop joint "
+     "model; `push_sequence_calm.json` has the data command), against the shipped step-layout model's 88.4% "
+     "synchronous and 4.1% / 3.2% / 3.5% for NONE / RTC / FBFM (section 'The grid'). 1000 paired disturbed "
+     "episodes, delay 8, kp 1, at temperature 1 and 0. It is below the shipped model in every method, so the "
+     "shipped one stays; at temperature 0 its synchronous success falls from 83% to 36% (its episodes then run "
+     "305 steps on average against 164; why, not examined), the one task here where T = 0 costs the synchronous "
+     "chunk."),
     ("grid", "The grid on the earlier checkpoints (the A/B baseline)",
      "Every method on the checkpoints shipped before the push models were retrained (the push ones are kept in "
      "`results/grid/checkpoints/`, trained on windows of the noisy trajectory), delay 8, execution horizon 8, "
