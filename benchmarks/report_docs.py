@@ -467,7 +467,9 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "slots. A third arm, inpaint, sets the observed slots on their straight path to the observation before every "
      "state evaluation instead of guiding them: if it stays near FBFM instant, the state flow does not read "
      "in-chunk states as conditions at all, and only a model trained to (or the history, as the replan does) "
-     "carries them."),
+     "carries them. Runs ending in `_t0` screen at `--temperature 0` (section 'Low-temperature sampling'): "
+     "the replan is then one chunk (seed spread 0), so every distance is the method's own systematic gap from "
+     "the delay-free replan."),
     ("models_listen", "Self-consistent chunks: the shipped joint models fine-tuned",
      "The shipped joint checkpoints, warm-started and trained further on self-consistent chunks (`fbfm data`'s "
      "default recipe: forks of the simulator at visited states, stale-prefix forks), against the shipped ones on "

@@ -156,6 +156,27 @@ def test_oracle_distance_of_fbfm_tends_to_rtc_as_the_gain_vanishes(ckpts):
     assert len(cell["jacobian"]["tau"]) == len(cell["jacobian"]["fresh_from_prefix"]) == 10
 
 
+def test_temperature_scales_the_launch_noise_and_zero_makes_the_replans_one_chunk(ckpts):
+    """The screen's chunk noise is the closed loop's: scaled by --temperature (bitwise the unscaled draw at 1);
+    at 0 the two delay-free replans from the same state are one chunk, so the seed spread is exactly 0."""
+    from models import checkpoint
+
+    ck = checkpoint.load(ckpts / "push_joint.ckpt", task="push", arch="joint")
+    key = jax.random.PRNGKey(4)
+    one = coupling._Model(coupling.CouplingConfig(tasks=("push",), archs=("joint",)), ck).noise(key)
+    half = coupling._Model(coupling.CouplingConfig(tasks=("push",), archs=("joint",), temperature=0.5), ck).noise(key)
+    kz, ka = jax.random.split(key)
+    assert np.array_equal(one[0], jax.random.normal(kz, one[0].shape)) and np.array_equal(
+        one[1], jax.random.normal(ka, one[1].shape))
+    np.testing.assert_array_equal(half[1], np.float32(0.5) * one[1])
+    cfg = coupling.CouplingConfig(tasks=("push",), archs=("joint",), episodes=1, delay=4, num_steps=4,
+                                  checkpoints=str(ckpts), temperature=0.0)
+    cell = coupling.analyse_cell(cfg, "push", "joint")
+    assert cell["temperature"] == 0.0 and cell["oracle_seed_spread"] == 0.0
+    with pytest.raises(ValueError, match=r"--temperature: a finite number in \[0, 10.0\]; got -1.0"):
+        coupling.CouplingConfig(temperature=-1.0)
+
+
 def test_config_refuses_bad_values():
     with pytest.raises(ValueError, match="--kp: a finite number; got inf"):
         coupling.CouplingConfig(kp=float("inf"))

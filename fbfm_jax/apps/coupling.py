@@ -111,6 +111,9 @@ class CouplingConfig:
     """std of the driving expert's AR(1) action noise (sim.data's default): a finite number in [0, 1]"""
     kick_in_delay: bool = False
     """give every launch a kick of the task's magnitude at a uniform step within its delay (d)"""
+    temperature: float = 1.0
+    """scale of every chunk's initial noise, as `fbfm eval --temperature`: a number in [0, 10] (at 0 the two
+    delay-free replans are one chunk and the seed spread is 0)"""
     seed: int = 0
     """seed of the rollouts and the chunk noise: an integer in [0, 2^31 - 8]"""
     name: str = "coupling"
@@ -128,6 +131,7 @@ class CouplingConfig:
                              "execution": (0, None, {"integer": True}), "kp": (0, None, {"lo_open": True}),
                              "beta": (0, None, {"lo_open": True}), "num_steps": (1, 1000, {"integer": True}),
                              "action_steps": (1, 1000, {"integer": True}), "action_noise": (0, 1, {}),
+                             "temperature": (0, rollout.MAX_TEMPERATURE, {}),
                              "seed": (0, 2**31 - 8, {"integer": True})})
         flags.plain_name("name", self.name)
 
@@ -166,9 +170,11 @@ class _Model:
                 samplers.make_schedule(solvers.flow_times(self.cfg.action_steps), ra))
 
     def noise(self, key):
+        """A chunk's initial noise (states, actions), scaled by the temperature as in the closed loop."""
         kz, ka = jax.random.split(key)
-        return (jax.random.normal(kz, (self.mc.n_slots, self.mc.d_z)),
-                jax.random.normal(ka, (self.mc.horizon, self.mc.d_a)))
+        t = self.cfg.temperature
+        return (t * jax.random.normal(kz, (self.mc.n_slots, self.mc.d_z)),
+                t * jax.random.normal(ka, (self.mc.horizon, self.mc.d_a)))
 
     def sample(self, method: str, cond, noise, target, launch, future):
         """The chunk of `method` (an arm of ARMS) from `noise`: committed `target` [H, d_a], realised `future`
@@ -359,6 +365,7 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
     return {
         "task": task, "arch": arch, "checkpoint": str(wiring.checkpoint_path(cfg.checkpoints, task, arch)),
         "launches": int(n), "delay": d, "execution": s, "kp": cfg.kp, "kick_in_delay": cfg.kick_in_delay,
+        "temperature": cfg.temperature,
         "oracle_distance": {m: dist[m][0] for m in METHODS},
         "oracle_distance_se": {m: dist[m][1] for m in METHODS},
         "oracle_seed_spread": mean_se(flat["spread"])[0],
