@@ -270,11 +270,12 @@ def _schedules(spec: RolloutSpec, delay):
     return one(spec.num_steps, rz), one(spec.action_steps, ra)
 
 
-def _noise(spec: RolloutSpec, key, slot_shape, d_a, temperature) -> JointChunk:
-    """The chunk's initial noise x0 ~ N(0, temperature^2 I), states [n_slots, d_z] and actions [H, d_a]."""
+def initial_noise(key, slot_shape, action_shape, temperature=1.0) -> JointChunk:
+    """A chunk's initial noise x0 ~ N(0, temperature^2 I): states `slot_shape` [n_slots, d_z], actions
+    `action_shape` [H, d_a]. The closed loop and `fbfm coupling` both draw their chunks from it."""
     kz, ka = jax.random.split(key)
     return JointChunk(temperature * jax.random.normal(kz, slot_shape),
-                      temperature * jax.random.normal(ka, (spec.horizon, d_a)))
+                      temperature * jax.random.normal(ka, action_shape))
 
 
 def _sample(policy, spec: RolloutSpec, gparams, cond, constraints, delay, x0: JointChunk, world, world_state, overlap):
@@ -303,7 +304,7 @@ def _sample_bid(policy, spec: RolloutSpec, gparams, cond, constraints, delay, ke
     """
     none = dataclasses.replace(gparams, mode=jnp.asarray(masks.Mode.NONE, jnp.int32))
     keys = jax.random.split(key, spec.bid_samples)
-    x0s = jax.vmap(lambda k: _noise(spec, k, constraints.feedback.target.shape, overlap.shape[-1], temperature))(keys)
+    x0s = jax.vmap(lambda k: initial_noise(k, constraints.feedback.target.shape, overlap.shape, temperature))(keys)
     cands = jax.vmap(lambda x0: _sample(policy, spec, none, cond, constraints, delay, x0, None, None, overlap))(x0s)
     w = constraints.action_weight[:, None]
     loss = jax.vmap(lambda a: jnp.sum(w * jnp.square(a - constraints.action_target)))(cands.x.a)
@@ -377,7 +378,7 @@ def _wave(policy, env: EnvFns, spec: RolloutSpec, params: RolloutParams, carry: 
         res = _sample_bid(policy, spec, gparams, cond, constraints, delay, key, world, carry.world, y_a,
                           params.temperature)
     else:
-        x0 = _noise(spec, key, constraints.feedback.target.shape, y_a.shape[-1], params.temperature)
+        x0 = initial_noise(key, constraints.feedback.target.shape, y_a.shape, params.temperature)
         res = _sample(policy, spec, gparams, cond, constraints, delay, x0, world, carry.world, y_a)
     # The sampler's chunk becomes the next wave's carry: the same [n_slots, d_z] and [H, d_a] as it was launched with.
     chex.assert_shape([res.x.z, res.x.a], [constraints.feedback.target.shape, y_a.shape])

@@ -207,7 +207,7 @@ def _bid_candidates(policy, spec, key, res, w):
     keys = jax.random.split(jax.random.fold_in(rollout.split_episode_key(key)[1], w), spec.bid_samples)
 
     def one(k):
-        x0 = rollout._noise(spec, k, (N, DZ), DA, 1.0)
+        x0 = rollout.initial_noise(k, (N, DZ), (H, DA))
         return rollout._sample(policy, spec, none, cond, constraints, delay, x0, None, None, committed).x
 
     return jax.vmap(one)(keys)
@@ -436,9 +436,9 @@ def test_temperature_scales_the_initial_noise_of_every_chunk_in_one_compile():
     for i, t in enumerate(temps):
         np.testing.assert_allclose(a[i], np.float32(t) * a[0], rtol=1e-6, atol=0)
     # T = 1 draws bitwise the noise drawn before the temperature existed (1.0 * x is x in IEEE arithmetic).
-    spec, key = _spec(), jax.random.PRNGKey(3)
+    key = jax.random.PRNGKey(3)
     kz, ka = jax.random.split(key)
-    x0 = rollout._noise(spec, key, (N, DZ), DA, jnp.float32(1.0))
+    x0 = rollout.initial_noise(key, (N, DZ), (H, DA), jnp.float32(1.0))
     assert tree_equal(x0, JointChunk(jax.random.normal(kz, (N, DZ)), jax.random.normal(ka, (H, DA))))
     with pytest.raises(ValueError, match=r"temperature must lie in \[0.0, 10.0\]"):
         rollout.rollout_params(H, temperature=-0.1)

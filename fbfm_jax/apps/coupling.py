@@ -169,12 +169,10 @@ class _Model:
         return (samplers.make_schedule(solvers.flow_times(self.cfg.num_steps), rz),
                 samplers.make_schedule(solvers.flow_times(self.cfg.action_steps), ra))
 
-    def noise(self, key):
-        """A chunk's initial noise (states, actions), scaled by the temperature as in the closed loop."""
-        kz, ka = jax.random.split(key)
-        t = self.cfg.temperature
-        return (t * jax.random.normal(kz, (self.mc.n_slots, self.mc.d_z)),
-                t * jax.random.normal(ka, (self.mc.horizon, self.mc.d_a)))
+    def noise(self, key) -> JointChunk:
+        """A chunk's initial noise (states, actions), drawn as the closed loop draws it."""
+        return rollout.initial_noise(key, (self.mc.n_slots, self.mc.d_z), (self.mc.horizon, self.mc.d_a),
+                                     self.cfg.temperature)
 
     def sample(self, method: str, cond, noise, target, launch, future):
         """The chunk of `method` (an arm of ARMS) from `noise`: committed `target` [H, d_a], realised `future`

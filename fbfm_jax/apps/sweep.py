@@ -173,9 +173,9 @@ def _row_params(cfg: SweepConfig, cell, value) -> tuple:
                         ck.state_stride, ck.d_z, ck.d_a)
     kw = dict(delay=delay, execution=_execution(cfg, delay), kp=cfg.kp, p_z=p_z, p_a=cfg.p_a, beta=cfg.beta,
               encoder_stride=int(value) if cfg.param == "encoder_stride" else cfg.encoder_stride,
-              temperature=float(value) if cfg.param == "temperature" else cfg.temperature,
+              temperature=cfg.temperature,
               **cfg.guard(pid=cfg.param in ("ki", "kd"), safeguard=cfg.param in ("rho", "clip")))
-    if cfg.param in ("kp", "beta", "rho", "ki", "kd"):
+    if cfg.param in ("kp", "beta", "rho", "ki", "kd", "temperature"):
         kw[cfg.param] = float(value)
     if cfg.param == "clip":
         kw["clip"] = float(value)
