@@ -70,6 +70,7 @@ class Batch(NamedTuple):
     z: jax.Array  # [B, n_slots, d_z]
     a: jax.Array  # [B, H, d_a]
     state_weight: jax.Array | None = None  # [B] weight of the window's state loss (None: 1 for every window)
+    observed: jax.Array | None = None  # [B] int32: the window's observed-window length o (0: none; sim.data)
 
 
 def window_index(n_episodes: int, n_steps: int, horizon: int, disturb_time: np.ndarray | None = None) -> np.ndarray:
@@ -142,7 +143,7 @@ def window(demos: Demos, cfg: WAMConfig, e, t) -> Batch:
     hist_t = jnp.maximum(t - cfg.hist_stride * (cfg.n_hist - 1 - jnp.arange(cfg.n_hist)), 0)
     weight = None if demos.state_weight is None else demos.state_weight[e]
     task = cmap.with_observed(demos.c[e, t], observed, cfg.observe_max)
-    return Batch(history=ze[hist_t], task=task, z=future, a=a, state_weight=weight)
+    return Batch(history=ze[hist_t], task=task, z=future, a=a, state_weight=weight, observed=observed)
 
 
 def sample(demos: Demos, cfg: WAMConfig, key: jax.Array, batch_size: int) -> Batch:

@@ -4,7 +4,13 @@ X^tau = (1 - tau) eps + tau X (tau = 0 noise, tau = 1 data) and the target
 velocity X - eps; tau is sampled uniformly or logit-normally. The stage-wise
 action flow is trained on the clean future states as its context, perturbed
 by a little noise so that it tolerates generated (and feedback-refreshed)
-states at inference.
+states at inference. With ``later_noise`` > 0 the slots a sampler would not
+have observed (offset beyond the window's observed-window length o) get more:
+each window draws u ~ U(0, 1) and adds u * later_noise * N(0, 1) there, the
+conditioning augmentation of cascaded generators. At inference those slots
+are the state flow's own predictions while the observed ones are refreshed
+with measurements (eq. state-context-refresh), so the action flow learns to
+take what an observed slot reveals over what a predicted one implies.
 
 A batch may weight each window's state loss (``Batch.state_weight``): windows
 of weight 0 train the actions only, so chunks whose states the history cannot
@@ -49,8 +55,24 @@ def _state_mse(v, u, weight):
     return jnp.sum(weight * per_window) / jnp.maximum(jnp.sum(weight), 1e-6)
 
 
+def action_context(key: jax.Array, batch: Batch, offsets: jax.Array, context_noise: float,
+                   later_noise: float = 0.0) -> jax.Array:
+    """The stage-wise action flow's training context [B, n_slots, d_z]: the clean future states plus
+    context_noise * N(0, 1) everywhere and, at the slots whose offset exceeds the window's o (`batch.observed`,
+    0 when absent), u * later_noise * N(0, 1) more with u ~ U(0, 1) per window. `offsets` [n_slots]: each slot's
+    control steps after the window's start."""
+    ctx = batch.z + context_noise * jax.random.normal(key, batch.z.shape)
+    if not later_noise:  # the same draw as before this option existed
+        return ctx
+    k_later, k_u = jax.random.split(jax.random.fold_in(key, 1))
+    o = jnp.zeros(batch.z.shape[:1], jnp.int32) if batch.observed is None else batch.observed
+    later = (offsets[None, :] > o[:, None])[..., None]  # [B, n_slots, 1]
+    u = jax.random.uniform(k_u, batch.z.shape[:1] + (1, 1))
+    return ctx + jnp.where(later, u * later_noise * jax.random.normal(k_later, batch.z.shape), 0.0)
+
+
 def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "uniform",
-         context_noise: float = 0.05) -> jax.Array:
+         context_noise: float = 0.05, later_noise: float = 0.0) -> jax.Array:
     """Mean-squared velocity error of `model` on `batch` (scalar)."""
     k_tau, k_z, k_a, k_ctx = jax.random.split(key, 4)
     tau = sample_tau(k_tau, batch.z.shape[:1], tau_sampling)
@@ -64,7 +86,9 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
         # Per-coordinate mean over the whole joint chunk.
         return (_state_mse(v_z, u_z, batch.state_weight) * n_z + _mse(v_a, u_a) * n_a) / (n_z + n_a)
     if arch == "stagewise":
-        ctx = batch.z + context_noise * jax.random.normal(k_ctx, batch.z.shape)
+        cfg = model.cfg
+        offsets = cfg.state_stride * (1 + jnp.arange(cfg.n_slots))
+        ctx = action_context(k_ctx, batch, offsets, context_noise, later_noise)
         # Independent flow times for the two flows: they are separate models.
         tau_a = sample_tau(jax.random.fold_in(k_tau, 1), batch.z.shape[:1], tau_sampling)
         a_t, u_a = _path(k_a, batch.a, tau_a)

@@ -51,6 +51,9 @@ class TrainConfig:
     ema_decay: float = 0.999  # decay of the parameters' moving average (the saved model), in [0, 1)
     tau_sampling: str = "uniform"  # uniform | logit_normal
     context_noise: float = 0.05  # stage-wise action-context noise (normalised units)
+    # stage-wise: extra noise u * later_noise * N(0, 1), u ~ U(0, 1) per window, on the action context's slots past
+    # the window's observed-window length o (models.objective.action_context): >= 0, 0 = off
+    later_noise: float = 0.0
     exclude_kick_futures: bool = True  # leave out windows whose future holds the episode's kick
     init: str = ""  # warm start from this checkpoint (same task, arch and config)
     val_fraction: float = 0.1  # fraction of episodes held out for the validation loss
@@ -80,6 +83,9 @@ class TrainConfig:
         for name in ("steps", "batch_size", "val_every", "steps_per_call", "episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
+        if self.later_noise < 0 or (self.later_noise and self.arch != "stagewise"):
+            raise ValueError(f"later_noise must be >= 0, and 0 unless arch is 'stagewise'; got {self.later_noise} "
+                             f"for arch {self.arch!r}")
         if self.action_only_data and self.arch == "world":
             raise ValueError("action_only_data needs an arch with actions (joint or stagewise); got arch 'world'")
         if self.action_only_data and not self.data:
@@ -176,7 +182,8 @@ def make_step_fn(cfg: TrainConfig, mcfg: WAMConfig, graphdef, tx, demos: dataset
     """`steps_per_call` optimiser steps in one jitted scan: (state, key, step, total) -> (state, losses)."""
 
     def loss_fn(params, batch, key):
-        return objective.loss(nnx.merge(graphdef, params), mcfg.arch, batch, key, cfg.tau_sampling, cfg.context_noise)
+        return objective.loss(nnx.merge(graphdef, params), mcfg.arch, batch, key, cfg.tau_sampling, cfg.context_noise,
+                              cfg.later_noise)
 
     def one(carry, key):
         (params, ema, opt_state), step, total = carry

@@ -595,6 +595,7 @@ def test_observed_windows_tell_the_model_o_and_the_policy_tells_it_the_same_way(
         w = dataset.window(demos, cfg, e, f)
         np.testing.assert_allclose(w.task[:2], norm.c(c[e]), atol=1e-6)
         assert float(w.task[2]) == observed[e, f] / 8
+        assert int(w.observed) == observed[e, f]  # the objective's later_noise reads o from here
         plain = dataset.window(demos, dataclasses.replace(cfg, observe_max=0), e, f)
         np.testing.assert_array_equal(plain.task, w.task[:2])
     without = dataset.to_demos(z, a, c, norm, cfg.horizon, forks=forks)  # no record of o: every window has o = 0
@@ -634,6 +635,36 @@ def test_observe_max_needs_observed_windows(tmp_path):
         train.TrainConfig(observe_max=-1)
     with pytest.raises(ValueError, match="observe_max must be >= 0"):
         WAMConfig(arch="world", d_z=4, d_a=0, d_c=0, observe_max=8)
+
+
+def test_later_noise_augments_only_the_context_slots_past_o():
+    """models.objective.action_context: later_noise 0 is the old draw bitwise; with context_noise 0 the slots at
+    offsets <= o are the clean states exactly and those past o move; u ~ U(0, 1) per window makes the added noise's
+    RMS later_noise / sqrt(3) (E[u^2] = 1/3) over many windows; a batch without o (None) counts as o = 0; and the
+    option is refused for architectures without an action context."""
+    from models import objective
+
+    n, n_slots = 4000, 4
+    rng = np.random.default_rng(0)
+    z = jnp.asarray(rng.normal(size=(n, n_slots, 3)), jnp.float32)
+    o = jnp.asarray(rng.integers(0, 9, size=n), jnp.int32)
+    batch = dataset.Batch(history=z[:, :1], task=z[:, 0, :1], z=z, a=z[:, :, :2], observed=o)
+    offsets, key = 2 * (1 + jnp.arange(n_slots)), jax.random.PRNGKey(3)
+    old = batch.z + 0.05 * jax.random.normal(key, batch.z.shape)
+    np.testing.assert_array_equal(objective.action_context(key, batch, offsets, 0.05), old)
+    ctx = objective.action_context(key, batch, offsets, 0.0, later_noise=0.6)
+    later = np.asarray(offsets)[None, :] > np.asarray(o)[:, None]  # [n, n_slots]
+    assert 0.2 < later.mean() < 0.8
+    np.testing.assert_array_equal(np.asarray(ctx)[~later], np.asarray(z)[~later])
+    added = (np.asarray(ctx) - np.asarray(z))[later]
+    assert np.all(np.any(added != 0, axis=-1))
+    np.testing.assert_allclose(np.sqrt(np.mean(added**2)), 0.6 / np.sqrt(3), rtol=0.03)
+    untold = objective.action_context(key, batch._replace(observed=None), offsets, 0.0, later_noise=0.6)
+    assert np.all(np.any(np.asarray(untold) != np.asarray(z), axis=-1))
+    with pytest.raises(ValueError, match="later_noise must be >= 0, and 0 unless arch is 'stagewise'"):
+        train.TrainConfig(arch="joint", later_noise=0.5)
+    with pytest.raises(ValueError, match="later_noise must be >= 0"):
+        train.TrainConfig(arch="stagewise", later_noise=-1.0)
 
 
 @pytest.mark.parametrize("arch,layout", [("joint", "flat"), ("stagewise", "flat"), ("joint", "slot"),
