@@ -427,6 +427,28 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "shipped one stays; at temperature 0 its synchronous success falls from 83% to 36% (its episodes then run "
      "305 steps on average against 164; why, not examined), the one task here where T = 0 costs the synchronous "
      "chunk."),
+    ("later_noise", "ball_stop: the stage-wise action flow taught to weigh measured states",
+     "The coupling screens of the stage-wise models put FBFM's shortfall between the states and the actions: given "
+     "the realised observed slots and the delay-free replan's later slots as its context, the action flow lands "
+     "near the replan (exact context); given the realised slots and its own state flow's later ones, no nearer than "
+     "NONE (inpaint). In training both kinds of slot are the clean truth, and the later ones, which already hold the "
+     "expert's reaction, predict the actions best. `fbfm train --later-noise S` noises only the context slots past "
+     "the window's o (u S N(0, 1), u ~ U(0, 1) per window: the conditioning augmentation of cascaded generators), "
+     "so that the action flow learns what a measured slot reveals. Flat stage-wise models from scratch on one CPU "
+     "core each (48 and 45 minutes, batch 256; `later_noise.json` has the data): `obs_ln1` and `obs_ln3` are "
+     "`observed/obs_stagewise` (S = 0) with S = 1 and 3; `split_ln0` and `split_ln3` train the state flow on "
+     "observed windows without kicks only and the action flow also on windows that all reveal a kick "
+     "(`--action-only-data`), so that the state flow, told o, has nothing to imagine. Their screens are "
+     "`ball_stop_stagewise_obs*` and `ball_stop_stagewise_split*` in section 'Coupling', with a kick in every "
+     "delay (`_kicked`) and without. The reading: the augmentation does what it is for on kicked launches, in both "
+     "data sets: FBFM's oracle distance falls from 1.05 and 1.02 times RTC's at S = 0 to 0.81 and 0.80 at S = 3 "
+     "(the issue's bar is 0.7), with inpainting at the same place, because the state flow still does not carry "
+     "what the measured slots reveal. On calm launches, most of the closed loop, the told model under FBFM stays "
+     "farther from the replan than RTC: 2.65, 2.20 and 1.70 times RTC's at S = 0, 1, 3 on the observed-window "
+     "data, 1.47 and 1.33 with the state flow kept calm. The closed loop follows the calm launches: FBFM trails RTC "
+     "in every model (-4.5, -2.3 and -5.7 points; split -5.7 and -5.7; at temperature 0 split_ln3 is level, -0.7), "
+     "and the observed windows' stale prefixes cost these models the synchronous chunk (25% to 42% at T = 1, "
+     "against 80% for the shipped stage-wise model), so none is shipped."),
     ("grid", "The grid on the earlier checkpoints (the A/B baseline)",
      "Every method on the checkpoints shipped before the push models were retrained (the push ones are kept in "
      "`results/grid/checkpoints/`, trained on windows of the noisy trajectory), delay 8, execution horizon 8, "
