@@ -435,7 +435,7 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "expert's reaction, predict the actions best. `fbfm train --later-noise S` noises only the context slots past "
      "the window's o (u S N(0, 1), u ~ U(0, 1) per window: the conditioning augmentation of cascaded generators), "
      "so that the action flow learns what a measured slot reveals. Flat stage-wise models from scratch on one CPU "
-     "core each (48 and 45 minutes, batch 256; `later_noise.json` has the data): `obs_ln1` and `obs_ln3` are "
+     "core each (48 and 43 minutes, batch 256; `later_noise.json` has the data): `obs_ln1` and `obs_ln3` are "
      "`observed/obs_stagewise` (S = 0) with S = 1 and 3; `split_ln0` and `split_ln3` train the state flow on "
      "observed windows without kicks only and the action flow also on windows that all reveal a kick "
      "(`--action-only-data`), so that the state flow, told o, has nothing to imagine. Their screens are "
