@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fbfm_jax.clock import slot_offsets
 from fbfm_jax.io import atomic_write
 from models import condition_map as cmap
 from models.config import WAMConfig
@@ -129,7 +130,7 @@ def to_demos(z: np.ndarray, a: np.ndarray, c: np.ndarray, norm: Normalizer, hori
 
 def window(demos: Demos, cfg: WAMConfig, e, t) -> Batch:
     """The (unbatched) window of episode e at time t (with forks: at fork t, time fork_every * t)."""
-    offsets = cfg.state_stride * (1 + jnp.arange(cfg.n_slots))
+    offsets = slot_offsets(cfg.n_slots, cfg.state_stride)
     ze = demos.z[e]
     observed = jnp.zeros((), jnp.int32)
     if demos.fork_z is not None:

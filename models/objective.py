@@ -23,6 +23,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from fbfm_jax.clock import slot_offsets
 from models.dataset import Batch
 
 TAU_SAMPLING = ("uniform", "logit_normal")
@@ -86,8 +87,7 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
         # Per-coordinate mean over the whole joint chunk.
         return (_state_mse(v_z, u_z, batch.state_weight) * n_z + _mse(v_a, u_a) * n_a) / (n_z + n_a)
     if arch == "stagewise":
-        cfg = model.cfg
-        offsets = cfg.state_stride * (1 + jnp.arange(cfg.n_slots))
+        offsets = slot_offsets(model.cfg.n_slots, model.cfg.state_stride)
         ctx = action_context(k_ctx, batch, offsets, context_noise, later_noise)
         # Independent flow times for the two flows: they are separate models.
         tau_a = sample_tau(jax.random.fold_in(k_tau, 1), batch.z.shape[:1], tau_sampling)
