@@ -19,22 +19,21 @@ import pathlib
 import sys
 
 from fbfm_jax.apps import provenance
+from fbfm_jax.apps.store import setting
 from fbfm_jax.io import atomic_write_text
 
 METHOD_ORDER = ("sync", "none", "rtc", "rtc_exp", "bid", "fbfm", "fbfm_exp")
 
 
-# Settings that must agree across the records of one curve (only the delay and the execution horizon vary);
-# their values before the flag existed.
-SHARED = {"temperature": 1.0, "kp": 1.0, "num_steps": 10, "solver": "euler", "clock": "lockstep",
-          "disturb": "default"}
+# Settings that must agree across the records of one curve (only the delay and the execution horizon vary).
+SHARED = ("temperature", "kp", "num_steps", "solver", "clock", "disturb")
 
 
 def shared_settings(records: list[dict]) -> dict:
     """The settings of SHARED the records agree on; ValueError naming the first that differs."""
     out = {}
-    for key, before in SHARED.items():
-        values = {r["config"].get(key, before) for r in records}
+    for key in SHARED:
+        values = {setting(r["config"], key) for r in records}
         if len(values) > 1:
             raise ValueError(f"the records differ in {key} ({', '.join(map(str, sorted(values, key=str)))}): "
                              "one curve varies the delay only")

@@ -193,6 +193,8 @@ def cells_of(record: dict, rows: list[dict]) -> dict[tuple[str, str], dict[str, 
 
 
 def eval_table(camp: Campaign, run: str) -> list[str]:
+    from fbfm_jax.apps.store import ADDED_LATER, setting  # jax; the table module itself is numpy only
+
     record = camp.runs[run]
     rows = camp.csv_rows(run) or record["rows"]
     out = ["| task | model | method | success % [95% CI] | vs RTC | vs NONE | state error | prefix error | "
@@ -205,7 +207,7 @@ def eval_table(camp: Campaign, run: str) -> list[str]:
     cfg = record.get("config", {})
     shown = {k: cfg[k] for k in ("delay", "execution", "disturb", "kp", "p_z", "num_steps", "solver", "clock",
                                  "native_every", "seed") if k in cfg}
-    if cfg.get("temperature", 1.0) != 1.0:  # shown only off the model's own distribution (records before it: 1)
+    if setting(cfg, "temperature") != ADDED_LATER["temperature"]:  # shown only off the model's own distribution
         shown["temperature"] = cfg["temperature"]
     if shown.get("execution") == 0:  # 0 means s = delay (the paper's protocol)
         shown["execution"] = f"0 (= delay {cfg.get('delay')})"

@@ -94,12 +94,13 @@ def _baseline(baselines, task: str, arch: str, cfg: dict, method: str, digest: s
     that pairs with a sweep of config `cfg` (same checkpoint by digest, seed, disturbances, delay, temperature; at
     least as many episodes), truncated to the sweep's."""
     from benchmarks.report_records import store_outcomes
+    from fbfm_jax.apps.store import setting
 
     for conf in sorted(c for baseline in baselines for c in baseline.glob("*/config.json")):
         c = json.loads(conf.read_text())
         if task in c.get("tasks", ()) and arch in c.get("archs", ()) and method in c.get("methods", ()) and all(
                 c.get(k) == cfg.get(k) for k in ("seed", "disturb", "delay", "execution")) \
-                and c.get("temperature", 1.0) == cfg.get("temperature", 1.0) \
+                and setting(c, "temperature") == setting(cfg, "temperature") \
                 and c["checkpoints"].get(f"{task}_{arch}") == digest and c["episodes"] >= cfg["episodes"]:
             return store_outcomes(conf.parent, f"{task}/{arch}", method)[: cfg["episodes"]]
     return None

@@ -54,14 +54,23 @@ def _file_digest(path: pathlib.Path) -> str:
     return "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+# Flags added after the first stores and records, at the value that runs the program from before them.
+ADDED_LATER = {"clock_stages": "both", "encoder_stride": 0, "safeguard": "none", "rho": 1.0, "clip": 0.0,
+               "ki": 0.0, "kd": 0.0, "temperature": 1.0}
+
+
+def setting(config: dict, name: str):
+    """A recorded config's `name`; a flag added later reads as its earlier default in records made before it."""
+    return config.get(name, ADDED_LATER.get(name))
+
+
 def resume_key(cfg) -> dict:
     """The configuration that results are reused for: everything but the progress lines and the output
     location (the store's own place), with the checkpoints named by content (so a clone elsewhere
     resumes, and a retrained model never does)."""
     key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("progress", "out")}
-    for flag, before in (("clock_stages", "both"), ("encoder_stride", 0), ("safeguard", "none"), ("rho", 1.0),
-                         ("clip", 0.0), ("ki", 0.0), ("kd", 0.0), ("temperature", 1.0)):  # flags added later: at their
-        if key.get(flag, before) == before:  # defaults the program is the one before them, so older stores resume
+    for flag, before in ADDED_LATER.items():  # at these the program is the one before them: older stores resume
+        if key.get(flag, before) == before:
             key.pop(flag, None)
     if key.get("action_steps") == 0 and key.get("param") != "num_steps":
         # A sweep's --action-steps 0 off num_steps runs fbfm eval's 10 (`sweep.steps`): keyed as the 10 it runs,
