@@ -35,9 +35,8 @@ declare -A SPEC=([calm0]="chunks 0.0 off 0.0 0.0 0.5" [calm]="chunks 0.0 off 0.3
                  [calmk]="chunks 0.25 off 0.3 0.0 0.5" [traj]="trajectory 0.0 inherit 0.3 0.0 0.5"
                  [obs]="chunks 0.0 off 0.0 0.5 0.5" [obsk2]="chunks 0.0 off 0.0 0.5 0.2")
 VARIANTS=$(for run in $RUNS; do echo "${run%%:*}"; done | sort -u)
-tag_of() {  # VARIANT[:ARCH[:LATER_NOISE]] -> VARIANT or VARIANT_lnX
-  local v=${1%%:*} rest=${1#*:}; local ln=${rest#*:}; [ "$ln" = "$rest" ] && ln=""
-  echo "$v${ln:+_ln$ln}"
+tag_of() {  # VARIANT:ARCH[:LATER_NOISE] -> VARIANT or VARIANT_lnX
+  local v arch ln; IFS=: read -r v arch ln <<< "$1"; echo "$v${ln:+_ln$ln}"
 }
 for v in $VARIANTS; do
   read -r recipe kick disturb stale observe okick <<< "${SPEC[$v]}"
@@ -53,7 +52,7 @@ cat "$G"/*.data.log | grep -v Warning
 BUDGET=$(( END_S - EVAL_S - ($(date +%s) - T0) ))
 echo "data done at $(( $(date +%s) - T0 )) s; training budget $BUDGET s"
 for run in $RUNS; do
-  v=${run%%:*}; rest=${run#*:}; arch=${rest%%:*}; ln=${rest#*:}; [ "$ln" = "$rest" ] && ln=""
+  IFS=: read -r v arch ln <<< "$run"
   width=384; [ "$arch" = stagewise ] && width=256
   observe=""; [[ "$v" == obs* ]] && observe="--observe-max 8"
   [ -n "$ln" ] && observe="$observe --later-noise $ln"
