@@ -74,10 +74,13 @@ class JointPolicy(NamedTuple):
 class StagewisePolicy(NamedTuple):
     """A stage-wise WAM: state flow, then action flow on a state context."""
 
-    state_field: Callable  # (z [n_slots, d_z], tau, cond) -> v
+    state_field: Callable  # (z [n_slots, d_z], tau, cond[, measured]) -> v
     action_field: Callable  # (a [H, d_a], tau, cond, context [n_slots, d_z]) -> v
     decode_action: Callable  # [d_a] model action -> environment action
     action_size: int  # d_a of the model's action coordinates
+    # True: state_field takes a fourth argument, the measured slots (y [n_slots, d_z], w [n_slots]) of the
+    # latest feedback (samplers.measured_slots; w = 0 in modes without state feedback)
+    reads_measured: bool = False
 
 
 class EnvFns(NamedTuple):
@@ -288,10 +291,17 @@ def _sample(policy, spec: RolloutSpec, gparams, cond, constraints, delay, x0: Jo
         return samplers.sample_joint(field, x0, constraints, gparams, _schedules(spec, delay), **common)
     sched_z, sched_a = _schedules(spec, delay)
     return samplers.sample_stagewise(
-        lambda z, tau: policy.state_field(z, tau, cond),
-        lambda a, tau, ctx: policy.action_field(a, tau, cond, ctx),
-        x0.z, x0.a, constraints, gparams, sched_z, sched_a, **common,
+        stagewise_state_field(policy, cond), lambda a, tau, ctx: policy.action_field(a, tau, cond, ctx),
+        x0.z, x0.a, constraints, gparams, sched_z, sched_a, measured=policy.reads_measured, **common,
     )
+
+
+def stagewise_state_field(policy: StagewisePolicy, cond) -> Callable:
+    """The state field `sample_stagewise` calls for `policy` under `cond`: (z, tau) -> v, or (z, tau, measured)
+    -> v for a policy that reads measured slots (pass `measured=policy.reads_measured` beside it)."""
+    if policy.reads_measured:
+        return lambda z, tau, measured: policy.state_field(z, tau, cond, measured)
+    return lambda z, tau: policy.state_field(z, tau, cond)
 
 
 def _sample_bid(policy, spec: RolloutSpec, gparams, cond, constraints, delay, key, world, world_state, overlap,

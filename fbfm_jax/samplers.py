@@ -377,6 +377,7 @@ def sample_stagewise(
     window: int = 1,
     reuse: bool = False,
     release_all: bool = True,
+    measured: bool = False,
 ) -> SampleResult:
     """Stage-wise FBFM (Q = Z, then Q = A), Section 3.3.
 
@@ -387,7 +388,8 @@ def sample_stagewise(
     ended refreshes the action context; it does not restart the state flow.
 
     Args:
-      state_field: `state_field(z [n_slots, d_z], tau) -> v`.
+      state_field: `state_field(z [n_slots, d_z], tau) -> v`; with `measured`, `state_field(z, tau,
+        (y, w)) -> v`, (y, w) the latest feedback's measured slots (`measured_slots`).
       action_field: `action_field(a [H, d_a], tau, context [n_slots, d_z]) -> v`.
       z0, a0: noise for the two flows.
       state_schedule, action_schedule: the two flows' schedules; their `released`
@@ -400,7 +402,7 @@ def sample_stagewise(
     """
     _check_chunk(JointChunk(z0, a0), constraints)
     gates = masks.mode_gates(params.mode)
-    state_stage = _state_stage(state_field, params, gates.state)
+    state_stage = _state_stage(state_field, params, gates.state, measured)
     run, ex0 = _start(constraints, world, world_state, overlap_actions, window)
     z_hat, ex, diag_z = _guided_scan(state_stage, solver, z0, state_schedule, params, reuse, run, ex0)
 
@@ -419,10 +421,23 @@ def sample_stagewise(
     return SampleResult(x=JointChunk(z=z_hat, a=a_hat), exec=ex, diagnostics=diags, context=context(ex.feedback))
 
 
-def _state_stage(state_field: Callable, params: GuidanceParams, gate) -> _Stage:
-    """The state flow: guided by the dynamic state mask and the state preconditioner kp * p_z."""
+def measured_slots(snap: fb.FeedbackState, confidence, gate) -> tuple[jax.Array, jax.Array]:
+    """The measured slots of a feedback snapshot as a state flow trained on them reads them
+    (models.config.WAMConfig.state_measured): the target Y [n_slots, d_z] and the slot weights of the dynamic
+    state mask [n_slots] (eq. dynamic-state-mask), 0 where nothing is observed and in modes without state
+    feedback (`gate` 0), so NONE and RTC see the model's unconditioned prior."""
+    return snap.target, fb.slot_weights(snap, confidence) * gate
+
+
+def _state_stage(state_field: Callable, params: GuidanceParams, gate, measured: bool = False) -> _Stage:
+    """The state flow: guided by the dynamic state mask and the state preconditioner kp * p_z; with `measured`
+    the field also reads the snapshot's measured slots."""
+    if measured:
+        field = lambda z, tau, snap: state_field(z, tau, measured_slots(snap, params.confidence, gate))  # noqa: E731
+    else:
+        field = lambda z, tau, snap: state_field(z, tau)  # noqa: E731
     return _Stage(
-        field=lambda z, tau, snap: state_field(z, tau),
+        field=field,
         constraint=lambda snap: (
             snap.target, (fb.slot_weights(snap, params.confidence) * gate)[:, None], params.kp * params.p_z
         ),

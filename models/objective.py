@@ -12,6 +12,14 @@ are the state flow's own predictions while the observed ones are refreshed
 with measurements (eq. state-context-refresh), so the action flow learns to
 take what an observed slot reveals over what a predicted one implies.
 
+A stage-wise model with ``state_measured`` (models.config) trains its state
+flow on the slots that a sampler would have measured as well: per window
+r = o at probability 1/2, else r ~ U{0, ..., o} (the clock releases the
+observed slots one by one during the solve), and the slots at offsets <= r
+enter as W Y with W = 1 (Y the clean states plus context_noise), the rest as
+zeros. The flow then learns p(Z | H, measured slots), where inference-time
+guidance (eq. fbfm-guided-field) can only pull a prior towards them.
+
 A batch may weight each window's state loss (``Batch.state_weight``): windows
 of weight 0 train the actions only, so chunks whose states the history cannot
 foresee (a kick inside the chunk) teach the actions to read those states
@@ -72,6 +80,18 @@ def action_context(key: jax.Array, batch: Batch, offsets: jax.Array, context_noi
     return ctx + jnp.where(later, u * later_noise * jax.random.normal(k_later, batch.z.shape), 0.0)
 
 
+def measured_slots(key: jax.Array, batch: Batch, offsets: jax.Array, context_noise: float):
+    """What a `state_measured` state flow is shown in training: (y [B, n_slots, d_z], w [B, n_slots]), w = 1 at
+    the slots of offset <= r, r = o (`batch.observed`, 0 when absent) at probability 1/2 and uniform on
+    {0, ..., o} otherwise, y the clean states plus context_noise * N(0, 1)."""
+    k_y, k_full, k_r = jax.random.split(key, 3)
+    o = jnp.zeros(batch.z.shape[:1], jnp.int32) if batch.observed is None else batch.observed
+    partial = jnp.floor(jax.random.uniform(k_r, o.shape) * (o + 1)).astype(jnp.int32)
+    r = jnp.where(jax.random.bernoulli(k_full, 0.5, o.shape), o, partial)
+    w = (offsets[None, :] <= r[:, None]).astype(jnp.float32)
+    return batch.z + context_noise * jax.random.normal(k_y, batch.z.shape), w
+
+
 def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "uniform",
          context_noise: float = 0.05, later_noise: float = 0.0) -> jax.Array:
     """Mean-squared velocity error of `model` on `batch` (scalar)."""
@@ -92,7 +112,10 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
         # Independent flow times for the two flows: they are separate models.
         tau_a = sample_tau(jax.random.fold_in(k_tau, 1), batch.z.shape[:1], tau_sampling)
         a_t, u_a = _path(k_a, batch.a, tau_a)
-        return _state_mse(model.state(z_t, tau, batch.history, batch.task), u_z, batch.state_weight) + _mse(
+        measured = (measured_slots(jax.random.fold_in(k_ctx, 2), batch, offsets, context_noise)
+                    if model.cfg.state_measured else None)
+        v_z = model.state(z_t, tau, batch.history, batch.task, measured)
+        return _state_mse(v_z, u_z, batch.state_weight) + _mse(
             model.action(a_t, tau_a, batch.history, batch.task, ctx), u_a
         )
     raise ValueError(f"arch must be one of ('joint', 'stagewise', 'world'); got {arch!r}")

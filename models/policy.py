@@ -66,14 +66,17 @@ def policy(graphdef, params: nnx.State, norm: Normalizer, attention: str = "auto
 
         return JointPolicy(field=field, decode_action=decode, action_size=cfg.d_a)
     if cfg.arch == "stagewise":
-        def state_field(z, tau, cond: Condition):
-            return model.state(z, tau, cond.history, _task(norm, cond, cfg))
+        def state_field(z, tau, cond: Condition, measured=None):
+            # measured (y, w): the feedback's target and slot weights (fbfm_jax.samplers.measured_slots), read
+            # only by a state flow trained on them (WAMConfig.state_measured).
+            y_w = None if measured is None or not cfg.state_measured else measured
+            return model.state(z, tau, cond.history, _task(norm, cond, cfg), y_w)
 
         def action_field(a, tau, cond: Condition, context):
             return model.action(a, tau, cond.history, _task(norm, cond, cfg), context)
 
         return StagewisePolicy(state_field=state_field, action_field=action_field, decode_action=decode,
-                               action_size=cfg.d_a)
+                               action_size=cfg.d_a, reads_measured=cfg.state_measured)
     raise ValueError(f"a policy needs a joint or stage-wise checkpoint; got arch {cfg.arch!r}")
 
 

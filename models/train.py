@@ -54,6 +54,9 @@ class TrainConfig:
     # stage-wise: extra noise u * later_noise * N(0, 1), u ~ U(0, 1) per window, on the action context's slots past
     # the window's observed-window length o (models.objective.action_context): >= 0, 0 = off
     later_noise: float = 0.0
+    # stage-wise, flat layout: the state flow also reads the slots a sampler measured (models.config
+    # WAMConfig.state_measured); needs data with observed windows
+    state_measured: bool = False
     exclude_kick_futures: bool = True  # leave out windows whose future holds the episode's kick
     init: str = ""  # warm start from this checkpoint (same task, arch and config)
     val_fraction: float = 0.1  # fraction of episodes held out for the validation loss
@@ -86,6 +89,9 @@ class TrainConfig:
         if self.later_noise < 0 or (self.later_noise and self.arch != "stagewise"):
             raise ValueError(f"later_noise must be >= 0, and 0 unless arch is 'stagewise'; got {self.later_noise} "
                              f"for arch {self.arch!r}")
+        if self.state_measured and (self.arch != "stagewise" or self.token_layout != "flat"):
+            raise ValueError(f"state_measured needs arch 'stagewise' and token_layout 'flat'; got arch "
+                             f"{self.arch!r}, token_layout {self.token_layout!r}")
         if self.action_only_data and self.arch == "world":
             raise ValueError("action_only_data needs an arch with actions (joint or stagewise); got arch 'world'")
         if self.action_only_data and not self.data:
@@ -116,7 +122,7 @@ def model_config(cfg: TrainConfig, d_z: int, d_a: int, d_c: int) -> WAMConfig:
     horizon = cfg.horizon or (120 if cfg.arch == "world" else 24)
     return WAMConfig(arch=cfg.arch, d_z=d_z, d_a=0 if cfg.arch == "world" else d_a, d_c=d_c, horizon=horizon,
                      condition_map=cfg.condition_map or "identity", token_layout=cfg.token_layout,
-                     observe_max=cfg.observe_max, **size)
+                     observe_max=cfg.observe_max, state_measured=cfg.state_measured, **size)
 
 
 def optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
@@ -267,10 +273,14 @@ def _load_demos(cfg: TrainConfig, load_source=latent_source):
 
 
 def _check_observed(cfg: TrainConfig, forks) -> None:
-    """An observation-conditioned model needs observed windows, each no longer than `observe_max`."""
+    """An observation-conditioned model needs observed windows, each no longer than `observe_max`; a state flow
+    that reads measured slots needs observed windows too (they are what it is shown as measured)."""
+    largest = 0 if forks is None else int(np.max(forks.lengths))
+    if cfg.state_measured and largest == 0:
+        raise ValueError(f"state_measured needs data with observed windows (sim.data observe_fraction > 0); the "
+                         f"data {cfg.data!r} has none")
     if not cfg.observe_max:
         return
-    largest = 0 if forks is None else int(np.max(forks.lengths))
     if largest == 0:
         raise ValueError(f"observe_max={cfg.observe_max} needs data with observed windows (sim.data "
                          f"observe_fraction > 0); the data {cfg.data!r} has none")

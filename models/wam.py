@@ -154,7 +154,8 @@ class StateFlow(nnx.Module):
         self.cfg = cfg
         if cfg.token_layout == "flat":
             n_z = cfg.n_slots * cfg.d_z
-            self.net = _FlatNet(cfg, _n_prefix(cfg) + n_z, n_z, cfg.depth, rngs=rngs)
+            n_measured = cfg.n_slots * (cfg.d_z + 1) if cfg.state_measured else 0  # W Y and W per slot
+            self.net = _FlatNet(cfg, _n_prefix(cfg) + n_z + n_measured, n_z, cfg.depth, rngs=rngs)
             return
         self.prefix = _Prefix(cfg, rngs=rngs)
         self.z_in = nnx.Linear(cfg.d_z, cfg.width, rngs=rngs)
@@ -162,10 +163,17 @@ class StateFlow(nnx.Module):
         self.backbone = Backbone(cfg.width, cfg.depth, cfg.heads, cfg.mlp_ratio, n, rngs=rngs, dtype=_dtype(cfg))
         self.z_out = _head(cfg.width, cfg.d_z, rngs)
 
-    def __call__(self, z, tau, history, task):
-        """z [..., n_slots, d_z] -> v_z."""
+    def __call__(self, z, tau, history, task, measured=None):
+        """z [..., n_slots, d_z] -> v_z. `measured` (models with `state_measured`): (y [..., n_slots, d_z],
+        w [..., n_slots]), the measured slots and their weights; None: nothing measured (w = 0)."""
+        if measured is not None and not self.cfg.state_measured:
+            raise ValueError("this state flow does not read measured slots (WAMConfig.state_measured is False)")
         if self.cfg.token_layout == "flat":
-            y = self.net(_flat((history, 2), _task_part(self.cfg, task), (z, 2)), tau)
+            parts = [(history, 2), _task_part(self.cfg, task), (z, 2)]
+            if self.cfg.state_measured:
+                y, w = (jnp.zeros_like(z), jnp.zeros(z.shape[:-1], z.dtype)) if measured is None else measured
+                parts += [(w[..., None] * y, 2), (w, 1)]
+            y = self.net(_flat(*parts), tau)
             return y.reshape(*y.shape[:-1], self.cfg.n_slots, self.cfg.d_z)
         h = self.backbone(_broadcast(self.prefix(history, task) + [self.z_in(z)]), tau)
         return self.z_out(h[..., self.prefix.n_tokens :, :])

@@ -191,8 +191,8 @@ class _Model:
             field = lambda x, t: self.pol.field(x, t, cond)  # noqa: E731
             return samplers.sample_joint(field, JointChunk(*noise), cons, gp, schedule, **world)
         return samplers.sample_stagewise(
-            lambda z, t: self.pol.state_field(z, t, cond), lambda a, t, ctx: self.pol.action_field(a, t, cond, ctx),
-            noise[0], noise[1], cons, gp, *schedule, **world)
+            rollout.stagewise_state_field(self.pol, cond), lambda a, t, ctx: self.pol.action_field(a, t, cond, ctx),
+            noise[0], noise[1], cons, gp, *schedule, measured=self.pol.reads_measured, **world)
 
     def native(self, cond, key):
         """A synchronous (unconstrained) chunk."""
