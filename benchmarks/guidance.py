@@ -238,8 +238,8 @@ def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: 
         rz, ra = samplers.split_clock(clock.lockstep_clock(2 * k, 8), k)
         sz = samplers.make_schedule(solvers.flow_times(k), rz, native)
         sa = samplers.make_schedule(solvers.flow_times(k), ra, native)
-        return samplers.sample_stagewise(lambda z, t: p.state_field(z, t, cond), lambda a, t, ctx: p.action_field(
-            a, t, cond, ctx), x.z, x.a, cons, gp, sz, sa, **common).x
+        return samplers.sample_stagewise(rollout.stagewise_state_field(p, cond), lambda a, t, ctx: p.action_field(
+            a, t, cond, ctx), x.z, x.a, cons, gp, sz, sa, measured=p.reads_measured, **common).x
 
     return chunk, (params, x, cond, stream)
 

@@ -697,3 +697,68 @@ def test_a_widened_model_is_the_old_one_for_every_o(arch, layout):
                                        atol=1e-6)
     with pytest.raises(ValueError, match="widen_for_observed widens a model with observe_max 0"):
         wam.widen_for_observed(params, dataclasses.replace(old_cfg, width=64), new_cfg)
+
+
+def test_a_state_flow_that_reads_measurements_reads_them_only_where_weighted():
+    """WAMConfig.state_measured (stage-wise, flat): no measurement is the measurement of weight 0 (bitwise);
+    the measured values at weight-0 slots change nothing, those at weighted slots change the field; the policy
+    passes them on and says it reads them; and the option is refused where it has no input to go to."""
+    cfg = WAMConfig(arch="stagewise", token_layout="flat", state_measured=True, **TINY)
+    graphdef, params = nnx.split(wam.build(cfg, 0), nnx.Param)
+    params = randomize_heads(nnx.to_pure_dict(params), seed=5)
+    model = nnx.merge(graphdef, params)
+    key = jax.random.split(jax.random.PRNGKey(6), 4)
+    z, hist, task = (jax.random.normal(key[0], (3, 2, 4)), jax.random.normal(key[1], (3, 2, 4)),
+                     jax.random.normal(key[2], (3, 2)))
+    y = jax.random.normal(key[3], (3, 2, 4))
+    none = model.state(z, 0.3, hist, task)
+    np.testing.assert_array_equal(model.state(z, 0.3, hist, task, (y, jnp.zeros((3, 2)))), none)
+    w = jnp.array([1.0, 0.0])
+    one = model.state(z, 0.3, hist, task, (y, w))
+    np.testing.assert_array_equal(model.state(z, 0.3, hist, task, (y.at[:, 1].set(9.0), w)), one)
+    assert float(jnp.abs(model.state(z, 0.3, hist, task, (y.at[:, 0].add(1.0), w)) - one).max()) > 1e-3
+    norm = normalize.Normalizer(-jnp.ones(4), jnp.ones(4), -jnp.ones(2), jnp.ones(2), -jnp.ones(2), jnp.ones(2))
+    pol = policy.policy(graphdef, params, norm)
+    assert pol.reads_measured
+    cond = Condition(hist, task)
+    np.testing.assert_array_equal(pol.state_field(z, 0.3, cond, (norm.z(y), w)),
+                                  model.state(z, 0.3, hist, norm.c(task), (norm.z(y), w)))
+    plain_cfg = dataclasses.replace(cfg, state_measured=False)
+    plain = nnx.merge(*nnx.split(wam.build(plain_cfg, 0), nnx.Param))
+    assert not policy.policy(*nnx.split(plain, nnx.Param), norm).reads_measured
+    with pytest.raises(ValueError, match="does not read measured slots"):
+        plain.state(z, 0.3, hist, task, (y, w))
+    for bad in (dict(arch="joint", token_layout="flat"), dict(arch="stagewise", token_layout="slot")):
+        with pytest.raises(ValueError, match="state_measured needs arch 'stagewise' and token_layout 'flat'"):
+            WAMConfig(state_measured=True, **(TINY | bad))
+        with pytest.raises(ValueError, match="state_measured needs arch 'stagewise' and token_layout 'flat'"):
+            train.TrainConfig(state_measured=True, **bad)
+    with pytest.raises(ValueError, match="state_measured needs data with observed windows"):
+        train._check_observed(train.TrainConfig(arch="stagewise", token_layout="flat", state_measured=True), None)
+
+
+def test_measured_slots_in_training_are_the_revealed_ones():
+    """models.objective.measured_slots: only slots at offsets <= o are ever measured, none where o = 0 or o is
+    absent; r = o at probability 1/2 and uniform on {0..o} otherwise, so with o = 8 and stride 4 both slots are
+    measured at probability 1/2 + 1/18 and the first at 1/2 + 5/18; with context_noise 0 the values are the
+    clean states."""
+    from models import objective
+
+    n, n_slots = 20000, 4
+    rng = np.random.default_rng(1)
+    z = jnp.asarray(rng.normal(size=(n, n_slots, 3)), jnp.float32)
+    o = jnp.asarray(rng.integers(0, 9, size=n), jnp.int32)
+    batch = dataset.Batch(history=z[:, :1], task=z[:, 0, :1], z=z, a=z[:, :, :2], observed=o)
+    offsets, key = 4 * (1 + jnp.arange(n_slots)), jax.random.PRNGKey(2)
+    y, w = objective.measured_slots(key, batch, offsets, 0.0)
+    np.testing.assert_array_equal(y, z)
+    w, o = np.asarray(w), np.asarray(o)
+    assert set(np.unique(w)) <= {0.0, 1.0}
+    assert not np.any(w[np.asarray(offsets)[None, :] > o[:, None]])
+    eight = o == 8
+    np.testing.assert_allclose(w[eight, 1].mean(), 0.5 + 1 / 18, atol=0.03)
+    np.testing.assert_allclose(w[eight, 0].mean(), 0.5 + 5 / 18, atol=0.03)
+    _, w_none = objective.measured_slots(key, batch._replace(observed=None), offsets, 0.0)
+    assert not np.any(np.asarray(w_none))
+    y_noisy, _ = objective.measured_slots(key, batch, offsets, 0.1)
+    np.testing.assert_allclose(np.std(np.asarray(y_noisy - z)), 0.1, rtol=0.02)

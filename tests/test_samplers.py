@@ -322,3 +322,40 @@ def test_bad_params_raise():
         samplers.guidance_params(confidence=jnp.array([1.0, -0.1]))
     with pytest.raises(ValueError, match="released must have shape"):
         samplers.make_schedule(solvers.flow_times(4), jnp.zeros(3, jnp.int32))
+
+
+def test_a_state_flow_that_reads_measurements_sees_the_feedback_of_its_mode(problem):
+    """`sample_stagewise(measured=True)` hands the state field the snapshot's target and slot weights
+    (`measured_slots`): under NONE and RTC the weights are 0, so a field that adds c W (Y - z) answers bitwise
+    as the field without it; under FBFM with every transition released before the first evaluation, it equals
+    the plain sampler run on that field with the final feedback's Y and W fixed in."""
+    _, x0, committed, latents = problem
+    base, action_field = _stagewise_fields()
+    c = 0.7
+
+    def with_measured(z, tau, measured):
+        y, w = measured
+        return base(z, tau) + c * w[:, None] * (y - z)
+
+    kz = ka = 4
+    common = dict(world=world.replay_world(), world_state=(latents, 0), overlap_actions=committed)
+
+    def run(field, mode, measured, clock_total):
+        rz, ra = samplers.split_clock(clock_total, kz)
+        sz, sa = samplers.make_schedule(solvers.flow_times(kz), rz), samplers.make_schedule(solvers.flow_times(ka), ra)
+        return samplers.sample_stagewise(field, action_field, x0.z, x0.a, _constraints(committed),
+                                         samplers.guidance_params(mode=mode), sz, sa, measured=measured, **common)
+
+    lockstep, instant = clock.lockstep_clock(kz + ka, 8), jnp.full((kz + ka + 1,), 8, jnp.int32)
+    for clock_total in (lockstep, instant):
+        for mode in (masks.Mode.NONE, masks.Mode.RTC):
+            chex.assert_trees_all_equal(run(with_measured, mode, True, clock_total).x,
+                                        run(base, mode, False, clock_total).x)
+    # The instant clock releases all 8 transitions before the first evaluation: Y and W are fixed.
+    fbfm = run(with_measured, masks.Mode.FBFM, True, instant)
+    y, w = samplers.measured_slots(fbfm.exec.feedback, 1.0, 1.0)
+    np.testing.assert_array_equal(w, jnp.array([1.0, 1.0, 0.0, 0.0]))
+    fixed = run(lambda z, tau: with_measured(z, tau, (y, w)), masks.Mode.FBFM, False, instant)
+    np.testing.assert_allclose(fbfm.x.z, fixed.x.z, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(fbfm.x.a, fixed.x.a, rtol=0, atol=1e-6)
+    assert float(jnp.abs(fbfm.x.z - run(base, masks.Mode.FBFM, False, instant).x.z).max()) > 1e-3

@@ -128,8 +128,8 @@ def stagewise_analysis(cfg: MechanismConfig, ckpt, w) -> dict:
 
         def full(gp):
             return samplers.sample_stagewise(
-                lambda z, t: pol.state_field(z, t, cond), lambda a, t, ctx: pol.action_field(a, t, cond, ctx),
-                z0, a0, cons, gp, sz, sa, world=replay_world(),
+                rollout.stagewise_state_field(pol, cond), lambda a, t, ctx: pol.action_field(a, t, cond, ctx),
+                z0, a0, cons, gp, sz, sa, measured=pol.reads_measured, world=replay_world(),
                 world_state=(wi["future"], jnp.zeros((), jnp.int32)), overlap_actions=wi["actions"])
 
         r_rtc, r_fbfm = full(rtc), full(fbfm)
