@@ -177,6 +177,29 @@ def test_temperature_scales_the_launch_noise_and_zero_makes_the_replans_one_chun
         coupling.CouplingConfig(temperature=-1.0)
 
 
+def test_state_clock_schedules_are_the_closed_loops(ckpts):
+    """--clock-stages state gives the stage-wise lockstep arm the schedules `fbfm eval --clock-stages state` runs
+    (rollout._schedules): the clock over the state flow's evaluations, every transition before the action flow's;
+    'both' keeps the split clock, and a run without a stage-wise cell refuses 'state'."""
+    from models import checkpoint
+
+    ckpt = checkpoint.load(wiring.checkpoint_path(ckpts, "push", "stagewise"))
+    for stages in ("both", "state"):
+        cfg = coupling.CouplingConfig(tasks=("push",), archs=("stagewise",), delay=8, clock_stages=stages,
+                                      checkpoints=str(ckpts))
+        mc = ckpt.config
+        spec = rollout.RolloutSpec(arch="stagewise", horizon=mc.horizon, state_stride=mc.state_stride,
+                                   n_hist=mc.n_hist, hist_stride=mc.hist_stride, episode_length=64, min_execution=8,
+                                   num_steps=cfg.num_steps, action_steps=cfg.action_steps, clock_stages=stages)
+        ours, loop = coupling._Model(cfg, ckpt).schedules["lockstep"], rollout._schedules(spec, 8)
+        for a, b in zip(ours, loop, strict=True):
+            np.testing.assert_array_equal(a.released, b.released)
+            np.testing.assert_array_equal(a.taus, b.taus)
+    assert int(ours[0].released[4]) == 4 and int(ours[1].released[0]) == 8
+    with pytest.raises(ValueError, match="--clock-stages"):
+        coupling.CouplingConfig(archs=("joint",), clock_stages="state")
+
+
 def test_config_refuses_bad_values():
     with pytest.raises(ValueError, match="--kp: a finite number; got inf"):
         coupling.CouplingConfig(kp=float("inf"))

@@ -111,6 +111,9 @@ class CouplingConfig:
     """std of the driving expert's AR(1) action noise (sim.data's default): a finite number in [0, 1]"""
     kick_in_delay: bool = False
     """give every launch a kick of the task's magnitude at a uniform step within its delay (d)"""
+    clock_stages: str = "both"
+    """stage-wise cells, as `fbfm eval --clock-stages`: 'both' spreads the lockstep clock over the state and action
+    flows, 'state' over the state flow only (the action flow then has every observation)"""
     temperature: float = 1.0
     """scale of every chunk's initial noise, as `fbfm eval --temperature`: a number in [0, 10] (at 0 the two
     delay-free replans are one chunk and the seed spread is 0)"""
@@ -127,6 +130,10 @@ class CouplingConfig:
         flags.finite_floats(self)
         flags.choice("tasks", self.tasks, TASKS)
         flags.choice("archs", self.archs, ("joint", "stagewise"))
+        flags.choice("clock_stages", self.clock_stages, ("both", "state"))
+        if self.clock_stages != "both" and "stagewise" not in self.archs:
+            raise flags.FlagError("clock_stages", "'both' unless --archs includes stagewise (the stage-wise "
+                                  f"cells' option); --archs is {' '.join(self.archs)}", self.clock_stages)
         flags.numbers(self, {"episodes": (1, 10**5, {"integer": True}), "delay": (1, None, {"integer": True}),
                              "execution": (0, None, {"integer": True}), "kp": (0, None, {"lo_open": True}),
                              "beta": (0, None, {"lo_open": True}), "num_steps": (1, 1000, {"integer": True}),
@@ -158,7 +165,12 @@ class _Model:
         self.offsets = clock.slot_offsets(self.mc.n_slots, self.mc.state_stride)
         self.weight = masks.action_weights(d, cfg.s, h, "zeros")
         n_evals = cfg.num_steps + (0 if self.mc.arch == "joint" else cfg.action_steps)
-        self.schedules = {"lockstep": self._schedule(clock.lockstep_clock(n_evals, d)),
+        if self.mc.arch == "stagewise" and cfg.clock_stages == "state":  # as fbfm_jax.rollout's schedules
+            lockstep = self._schedule(jnp.concatenate([clock.lockstep_clock(cfg.num_steps, d),
+                                                       jnp.full((cfg.action_steps,), d, jnp.int32)]))
+        else:
+            lockstep = self._schedule(clock.lockstep_clock(n_evals, d))
+        self.schedules = {"lockstep": lockstep,
                           "instant": self._schedule(clock.custom_clock(jnp.full((n_evals + 1,), d), d))}
 
     def _schedule(self, released):
