@@ -173,12 +173,13 @@ MAX_TEMPERATURE = 10.0  # far above any use: a typo's 1e3 would only sample nois
 def rollout_params(horizon: int, *, mode=masks.Mode.FBFM, delay=8, execution=8, schedule="zeros",
                    kp=1.0, p_z=1.0, p_a=1.0, beta=10.0, confidence=1.0, encoder_stride=0,
                    safeguard=None, rho=None, clip=None, ki=None, kd=None, told=None,
-                   temperature=1.0) -> RolloutParams:
+                   temperature=1.0, refresh=1.0) -> RolloutParams:
     """RolloutParams from Python values, validated (names and allowed ranges in errors).
 
     `safeguard`, `rho`, `clip`, `ki`, `kd` go to `samplers.guidance_params` (None: compiled out).
     `told`: whether the model is told that the delay's states are observed (None: under state feedback only).
     `temperature`: the initial noise's scale, in [0, MAX_TEMPERATURE] (1: the model's distribution).
+    `refresh`: the stage-wise action context's refresh weight in [0, 1] (`samplers.guidance_params`).
     Rows stacked into one `evaluate` must agree on which of the two groups they carry: give
     every row of a sweep a safeguard ("none" included) or none, ki/kd (0 included) or none.
     """
@@ -187,7 +188,7 @@ def rollout_params(horizon: int, *, mode=masks.Mode.FBFM, delay=8, execution=8, 
     validation.check_in_range("temperature", temperature, 0.0, MAX_TEMPERATURE)
     code = masks.schedule_code(schedule) if isinstance(schedule, str) else schedule
     g = samplers.guidance_params(mode=mode, kp=kp, p_z=p_z, p_a=p_a, beta=beta, confidence=confidence,
-                                 safeguard=safeguard, rho=rho, clip=clip, ki=ki, kd=kd)
+                                 safeguard=safeguard, rho=rho, clip=clip, ki=ki, kd=kd, refresh=refresh)
     i32 = lambda v: jnp.asarray(v, jnp.int32)  # noqa: E731
     told = masks.mode_gates(mode).state > 0 if told is None else told
     return RolloutParams(mode=i32(mode), delay=i32(delay), execution=i32(execution), schedule=i32(code),

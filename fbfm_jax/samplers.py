@@ -68,13 +68,16 @@ class GuidanceParams:
     p_a: jax.Array  # []: action modality balance
     beta: jax.Array  # []: clip of the guidance weight
     confidence: jax.Array  # [n_slots] or []: state-slot confidence weights in [0, 1]
+    # []: weight of the stage-wise action context's refresh (eq. state-context-refresh) in [0, 1]: 1 the paper's,
+    # 0 the action flow on the state flow's own endpoint (the ablation `fbfm_own_context`)
+    refresh: jax.Array
     # None: compiled out (the paper's field); else traced (rows of one vmap must all have it or all not)
     safeguard: guards.SafeguardParams | None = None  # code, rho, clip: each []
     pid: pid_law.PIDGains | None = None  # ki, kd: each []
 
 
 def guidance_params(mode=masks.Mode.FBFM, kp=1.0, p_z=1.0, p_a=1.0, beta=10.0, confidence=1.0, *,
-                    safeguard=None, rho=None, clip=None, ki=None, kd=None) -> GuidanceParams:
+                    safeguard=None, rho=None, clip=None, ki=None, kd=None, refresh=1.0) -> GuidanceParams:
     """GuidanceParams from Python or array values, validated where concrete.
 
     Args (beyond the gains of App. E):
@@ -83,10 +86,13 @@ def guidance_params(mode=masks.Mode.FBFM, kp=1.0, p_z=1.0, p_a=1.0, beta=10.0, c
         "clip"); all None leaves the safeguards out of the program.
       ki, kd: integral and derivative gains (>= 0, the other defaults to 0) of `fbfm_jax.pid`;
         both None leaves the law proportional, compiled out.
+      refresh: weight in [0, 1] of the stage-wise action context's refresh from the feedback (1: eq.
+        state-context-refresh; 0: the state flow's own endpoint).
     """
     for name, value in (("kp", kp), ("p_z", p_z), ("p_a", p_a), ("beta", beta)):
         validation.check_positive(name, value)
     validation.check_unit_interval("confidence", confidence)
+    validation.check_unit_interval("refresh", refresh)
     masks.mode_gates(mode)  # validates the mode
     guard = None
     if not (safeguard is None and rho is None and clip is None):
@@ -97,7 +103,7 @@ def guidance_params(mode=masks.Mode.FBFM, kp=1.0, p_z=1.0, p_a=1.0, beta=10.0, c
     f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
     return GuidanceParams(
         mode=jnp.asarray(mode, jnp.int32), kp=f32(kp), p_z=f32(p_z), p_a=f32(p_a), beta=f32(beta),
-        confidence=f32(confidence), safeguard=guard, pid=gains,
+        confidence=f32(confidence), refresh=f32(refresh), safeguard=guard, pid=gains,
     )
 
 
@@ -406,7 +412,7 @@ def sample_stagewise(
     run, ex0 = _start(constraints, world, world_state, overlap_actions, window)
     z_hat, ex, diag_z = _guided_scan(state_stage, solver, z0, state_schedule, params, reuse, run, ex0)
 
-    context = lambda snap: refreshed_context(z_hat, snap, params.confidence, gates.state)  # noqa: E731
+    context = lambda snap: refreshed_context(z_hat, snap, params.confidence, gates.state * params.refresh)  # noqa: E731
     action_stage = _Stage(
         field=lambda a, tau, snap: action_field(a, tau, context(snap)),
         constraint=lambda snap: (

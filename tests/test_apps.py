@@ -116,7 +116,8 @@ def test_eval_records_the_attention_layout(push_eval):
         (["eval", "--delay", "-1"], "--delay: an integer >= 0; got -1"),
         (["eval", "--tasks", "juggle"], "--tasks: one of push, ball_stop, push_sequence; got juggle"),
         (["eval", "--methods", "magic"],
-         "--methods: one of sync, none, rtc, rtc_exp, bid, fbfm, fbfm_exp, rtc_told, fbfm_untold; got magic"),
+         "--methods: one of sync, none, rtc, rtc_exp, bid, fbfm, fbfm_exp, rtc_told, fbfm_untold, fbfm_own_context; "
+         "got magic"),
         (["eval", "--disturb", "sometimes"], "--disturb: 'default', 'off' or 'key=number,...'"),
         (["eval", "--beta", "0"], "--beta: a finite number > 0; got 0.0"),
         (["eval", "--kp", "inf"], "--kp: a finite number; got inf"),

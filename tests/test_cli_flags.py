@@ -74,9 +74,10 @@ def test_named_fields_list_their_choices_in_the_help():
     assert C.Task.__args__ == registry.AGENT_TASKS
     assert set(C.Method.__args__) == set(M.METHODS)
     assert C.ClockName.__args__ == tuple(clock.CLOCKS)
-    text = " ".join(_help("eval").split())
+    # Without spaces and box borders: a long list of choices wraps onto the next line of the help's box.
+    text = "".join(_help("eval").replace("\u2502", " ").split())
     for choices in ("{push,ball_stop,push_sequence}", "{joint,stagewise}",
-                    "{sync,none,rtc,rtc_exp,bid,fbfm,fbfm_exp,rtc_told,fbfm_untold}", "{euler,ab2}",
+                    "{sync,none,rtc,rtc_exp,bid,fbfm,fbfm_exp,rtc_told,fbfm_untold,fbfm_own_context}", "{euler,ab2}",
                     "{lockstep,uniform,block}", "{float32,bfloat16}", "{both,state}"):
         assert choices in text
     hints = typing.get_type_hints(C.EvalConfig)

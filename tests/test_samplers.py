@@ -359,3 +359,29 @@ def test_a_state_flow_that_reads_measurements_sees_the_feedback_of_its_mode(prob
     np.testing.assert_allclose(fbfm.x.z, fixed.x.z, rtol=0, atol=1e-6)
     np.testing.assert_allclose(fbfm.x.a, fixed.x.a, rtol=0, atol=1e-6)
     assert float(jnp.abs(fbfm.x.z - run(base, masks.Mode.FBFM, False, instant).x.z).max()) > 1e-3
+
+
+def test_refresh_zero_runs_the_action_flow_on_the_state_flows_own_endpoint(problem):
+    """guidance_params(refresh=0) (the ablation fbfm_own_context): the same guided state flow, bitwise; the action
+    context is that flow's endpoint, unrefreshed, so the chunk equals the plain sampler's action flow on the fixed
+    context Z_hat; and refresh outside [0, 1] is refused by name."""
+    _, x0, committed, latents = problem
+    state_field, action_field = _stagewise_fields()
+    rz, ra = samplers.split_clock(clock.lockstep_clock(2 * K, 8), K)
+    sz, sa = samplers.make_schedule(solvers.flow_times(K), rz), samplers.make_schedule(solvers.flow_times(K), ra)
+
+    def run(refresh, afield=action_field):
+        return samplers.sample_stagewise(
+            state_field, afield, x0.z, x0.a, _constraints(committed),
+            samplers.guidance_params(mode=masks.Mode.FBFM, refresh=refresh), sz, sa, world=world.replay_world(),
+            world_state=(latents, 0), overlap_actions=committed)
+
+    paper, own = run(1.0), run(0.0)
+    chex.assert_trees_all_equal(own.x.z, paper.x.z)
+    np.testing.assert_array_equal(own.context, own.x.z)
+    np.testing.assert_array_equal(paper.context[:2], jnp.stack([latents[3], latents[7]]))
+    fixed = run(0.0, lambda a, tau, ctx: action_field(a, tau, jax.lax.stop_gradient(own.x.z)))
+    np.testing.assert_allclose(own.x.a, fixed.x.a, rtol=0, atol=1e-6)
+    assert float(jnp.abs(own.x.a - paper.x.a).max()) > 1e-3
+    with pytest.raises(ValueError, match="refresh"):
+        samplers.guidance_params(refresh=1.5)

@@ -20,7 +20,7 @@ from fbfm_jax.rollout import MAX_TEMPERATURE  # the initial noise's largest scal
 Task = Literal["push", "ball_stop", "push_sequence"]  # sim.registry.AGENT_TASKS: the tasks with an agent
 Arch = Literal["joint", "stagewise"]
 Method = Literal["sync", "none", "rtc", "rtc_exp", "bid", "fbfm", "fbfm_exp", "rtc_told",
-                 "fbfm_untold"]  # methods.METHODS
+                 "fbfm_untold", "fbfm_own_context"]  # methods.METHODS
 Solver = Literal["euler", "ab2"]
 ClockName = Literal["lockstep", "uniform", "block"]  # fbfm_jax.clock.CLOCKS
 DType = Literal["float32", "bfloat16"]
@@ -159,7 +159,8 @@ class EvalConfig(RunFlags):
     """methods, one or more: sync (no delay), none (naive asynchronous), rtc (real-time chunking, committed
     prefix), rtc_exp (RTC's soft prefix), bid (bidirectional decoding), fbfm (feedback flow matching),
     fbfm_exp (FBFM with the soft prefix); on a model trained with --observe-max, rtc_told (RTC with the model
-    told the delay's states are observed) and fbfm_untold (FBFM with it told none are)"""
+    told the delay's states are observed) and fbfm_untold (FBFM with it told none are); fbfm_own_context
+    (stage-wise: FBFM's action flow on the state flow's own endpoint, no state-context refresh)"""
     episodes: int = 30
     """paired episodes per task, architecture and method: an integer in [1, 10^7]"""
     bid_samples: int = 8

@@ -26,6 +26,9 @@ class Method(NamedTuple):
     # whether an observation-conditioned model is told the delay's states are observed (None: exactly under state
     # feedback; models.condition_map.with_observed); other models ignore it
     told: bool | None = None
+    # weight of the stage-wise action context's refresh from the feedback (eq. state-context-refresh); 1 but in
+    # the ablation that runs the action flow on the state flow's own endpoint
+    refresh: float = 1.0
 
 
 METHODS = {
@@ -46,6 +49,10 @@ METHODS = {
                        "are observed (no state feedback)", told=True),
     "fbfm_untold": Method(masks.Mode.FBFM, "zeros", False, False, "FBFM with the model told that nothing is "
                           "observed", told=False),
+    # Stage-wise: the state flow guided as in FBFM, the action flow on its endpoint as generated (no refresh of
+    # the observed slots by their measurements), so a context never splices measured and predicted slots.
+    "fbfm_own_context": Method(masks.Mode.FBFM, "zeros", False, False, "FBFM with the action flow on the state "
+                               "flow's own endpoint (stage-wise: no state-context refresh)", refresh=0.0),
 }
 
 DESCRIPTIONS = {name: m.description for name, m in METHODS.items()}
@@ -96,4 +103,5 @@ def method_params(name: str, horizon: int, *, delay: int, execution: int, kp: fl
     m = METHODS[name]
     return rollout.rollout_params(horizon, mode=m.mode, delay=0 if m.synchronous else delay, execution=execution,
                                   schedule=m.schedule, kp=kp, p_z=p_z, p_a=p_a, beta=beta,
-                                  encoder_stride=encoder_stride, told=m.told, temperature=temperature, **guard)
+                                  encoder_stride=encoder_stride, told=m.told, temperature=temperature,
+                                  refresh=m.refresh, **guard)
