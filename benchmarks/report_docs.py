@@ -449,6 +449,36 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "in every model (-4.5, -2.3 and -5.7 points; split -5.7 and -5.7; at temperature 0 split_ln3 is level, -0.7), "
      "and the observed windows' stale prefixes cost these models the synchronous chunk (25% to 42% at T = 1, "
      "against 80% for the shipped stage-wise model), so none is shipped."),
+    ("measured", "ball_stop: a state flow that reads the measured slots, and the cost of the context refresh",
+     "The later-noise models left FBFM's shortfall in the state flow: it does not carry what the measured slots "
+     "reveal into the later ones, guided or inpainted. `fbfm train --state-measured` gives the flat stage-wise state "
+     "flow the measured slots as an input (W Y and W per slot, the feedback's target and slot weights; zero under "
+     "NONE and RTC, which have no state feedback), trained on the slots each observed window reveals, released one "
+     "by one at random as the clock releases them: it learns p(Z | H, measured slots) instead of being pulled "
+     "towards them. `sm_told` and `sm_untold` are `observed/obs_stagewise` (the arm without the input) with it, told "
+     "o and not (one CPU core each, 45 minutes, about 75k steps against obs_stagewise's 121k; `measured.json` has "
+     "the data). Their screens are `ball_stop_stagewise_sm_*` in section 'Coupling' (`_state_clock`: "
+     "`--clock-stages state`, the clock spread over the state flow alone). `fbfm_own_context` is an ablation: FBFM's "
+     "state flow, and the action flow on its endpoint as generated, without the refresh of eq. "
+     "state-context-refresh; it is also run on `recipe_ab/calm0_stagewise` and on the shipped stage-wise model, "
+     "beside FBFM at kp 0.001 (the refresh with next to no state guidance). Disturbed, delay 8, 1000 paired "
+     "episodes. The reading: the input works where the observations reach the state flow in time: with every "
+     "transition released before the first evaluation, FBFM's oracle distance is 0.51 and 0.62 times RTC's on "
+     "kicked launches (obs_stagewise: 0.93) and 0.92 and 0.72 on calm ones (obs_stagewise: 2.1), the first "
+     "ball_stop ratios under the issue's 0.7. But no clock a robot can run gets there: under the default lockstep "
+     "clock the state flow sees slot 0 only from tau 0.8 and slot 1 never (1.06 and 0.98 kicked; 3.0 and 1.0 calm), "
+     "and spreading the clock over the state flow alone reaches 0.78 kicked for sm_told. In the closed loop FBFM "
+     "trails RTC in both (-4.1 and -6.3 points), and at kp 0.001 as well. The ablation says why every flat ball_stop "
+     "stage-wise model has lost 4 to 6 points to RTC: the refresh. On calm0, FBFM at kp 0.001 loses 5.8 points with "
+     "a state error at RTC's, and FBFM without the refresh ties RTC (27.8 and, with the state clock, 29.0 against "
+     "28.8), while with it FBFM's actions are larger and clipped more often (max norm 2.22 against 1.73). A context "
+     "that splices measured slots into slots predicted without them is one the action flow never saw in training, "
+     "so it answers with actions no chunk of the data holds (on the shipped step-layout model, whose actions stay "
+     "small, it costs 1.1 points: 20.6 against 21.7 without it). On the shipped push stage-wise model the refresh "
+     "is all of FBFM's gain: +2.8 points over RTC (p 0.005) with 5.5% of the action coordinates clipped against "
+     "2.2%, and +0.2 without it. Neither measured model is shipped: the observed windows cost them the synchronous "
+     "chunk (26% and 21%), and trained for fewer steps than obs_stagewise they trail it in every method (the paired "
+     "rows under 'Paired checks across stores')."),
     ("grid", "The grid on the earlier checkpoints (the A/B baseline)",
      "Every method on the checkpoints shipped before the push models were retrained (the push ones are kept in "
      "`results/grid/checkpoints/`, trained on windows of the noisy trajectory), delay 8, execution horizon 8, "
@@ -692,6 +722,8 @@ def with_headline(readme: str, root: pathlib.Path) -> str:
 # Paired comparisons of two stores on the same episodes, as `fbfm compare --a A --b B --cell C --method M`
 # computes them: (A, B, cell, method, what B changes against A); A and B are campaign/run.
 FINDINGS_PAIRS = [
+    *(("observed/obs_stagewise", "measured/sm_told_stagewise", "ball_stop/stagewise", method,
+       "state flow reads the measured slots") for method in ("sync", "none", "rtc", "fbfm")),
     *(("models_listen/finetuned_joint", "fork_kicks/kicked_joint", f"{task}/joint", method, "fork kicks")
       for task in ("push", "ball_stop") for method in ("sync", "none", "rtc", "fbfm")),
     *(("models_listen/finetuned_joint", "flat_cpu/flat_joint", f"{task}/joint", method, "flat, CPU-trained")

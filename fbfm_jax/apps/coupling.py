@@ -65,6 +65,7 @@ from __future__ import annotations
 import dataclasses
 import pathlib
 import time
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -111,7 +112,7 @@ class CouplingConfig:
     """std of the driving expert's AR(1) action noise (sim.data's default): a finite number in [0, 1]"""
     kick_in_delay: bool = False
     """give every launch a kick of the task's magnitude at a uniform step within its delay (d)"""
-    clock_stages: str = "both"
+    clock_stages: Literal["both", "state"] = "both"
     """stage-wise cells, as `fbfm eval --clock-stages`: 'both' spreads the lockstep clock over the state and action
     flows, 'state' over the state flow only (the action flow then has every observation)"""
     temperature: float = 1.0
