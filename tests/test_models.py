@@ -762,3 +762,45 @@ def test_measured_slots_in_training_are_the_revealed_ones():
     assert not np.any(np.asarray(w_none))
     y_noisy, _ = objective.measured_slots(key, batch, offsets, 0.1)
     np.testing.assert_allclose(np.std(np.asarray(y_noisy - z)), 0.1, rtol=0.02)
+
+
+def test_spliced_context_keeps_the_clean_slots_up_to_r_and_predicts_the_rest():
+    """models.objective.spliced_context: about half the windows are spliced; in a spliced window a prefix of the
+    slots is the given context exactly and the rest is the state flow's prediction from noise plus the same
+    noise (so with no context noise, the prediction itself); the state flow gets no gradient through it; and
+    context_splice 0 leaves the training loss what it was, bitwise."""
+    from models import objective
+
+    cfg = WAMConfig(arch="stagewise", token_layout="flat", **TINY)
+    model = _randomize_heads(wam.build(cfg, 0), seed=7)
+    n = 4000
+    rng = np.random.default_rng(2)
+    z = jnp.asarray(rng.normal(size=(n, cfg.n_slots, 4)), jnp.float32)
+    batch = dataset.Batch(history=jnp.asarray(rng.normal(size=(n, 2, 4)), jnp.float32),
+                          task=jnp.asarray(rng.normal(size=(n, 2)), jnp.float32), z=z, a=jnp.zeros((n, 8, 2)))
+    offsets = 4 * (1 + jnp.arange(cfg.n_slots))  # 4, 8
+    key = jax.random.PRNGKey(9)
+    ctx = objective.spliced_context(key, model.state, batch, offsets, z, splice=8)
+    same = np.all(np.asarray(ctx == z), axis=-1)  # [n, n_slots]: slot kept
+    # Kept slots form a prefix; a spliced window changes every slot after it.
+    assert np.all(same[:, 1] <= same[:, 0])
+    np.testing.assert_allclose(1 - same[:, 1].mean(), 0.5 * 8 / 9, atol=0.03)  # slot 1 (offset 8) predicted iff r < 8
+    np.testing.assert_allclose(1 - same[:, 0].mean(), 0.5 * 4 / 9, atol=0.03)  # slot 0 (offset 4) iff r < 4
+    eps = jax.random.normal(jax.random.split(key, 3)[0], z.shape)
+    predicted = eps + model.state(eps, jnp.zeros(n), batch.history, batch.task)
+    np.testing.assert_allclose(np.asarray(ctx)[~same], np.asarray(predicted)[~same], atol=1e-6)
+    graphdef, params = nnx.split(model, nnx.Param)
+
+    def through(p):
+        m = nnx.merge(graphdef, p)
+        return jnp.sum(objective.spliced_context(key, m.state, batch, offsets, z, splice=8))
+
+    grads = jax.grad(through)(params)
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads))
+    full = batch._replace(a=jnp.asarray(rng.normal(size=(n, 8, 2)), jnp.float32))
+    np.testing.assert_array_equal(objective.loss(model, "stagewise", full, key),
+                                  objective.loss(model, "stagewise", full, key, context_splice=0))
+    assert float(objective.loss(model, "stagewise", full, key, context_splice=8)) != float(
+        objective.loss(model, "stagewise", full, key))
+    with pytest.raises(ValueError, match="context_splice must be >= 0, and 0 unless arch is 'stagewise'"):
+        train.TrainConfig(arch="joint", context_splice=8)
