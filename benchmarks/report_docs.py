@@ -478,7 +478,13 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "is all of FBFM's gain: +2.8 points over RTC (p 0.005) with 5.5% of the action coordinates clipped against "
      "2.2%, and +0.2 without it. Neither measured model is shipped: the observed windows cost them the synchronous "
      "chunk (26% and 21%), and trained for fewer steps than obs_stagewise they trail it in every method (the paired "
-     "rows under 'Paired checks across stores')."),
+     "rows under 'Paired checks across stores'). `calm0_splice` and `listen_splice` train the action flow on such "
+     "contexts (`fbfm train --context-splice 8`: half the windows keep the clean states up to a random offset "
+     "r <= 8 and take the state flow's own prediction from noise after it), on calm0's data and on it plus "
+     "kicked forks as action-only windows (37 minutes, about 70k steps each). The splice removes most of the "
+     "refresh's cost (calm0_splice: FBFM 25.2 against RTC 25.9, p 0.30, and 26.0 without the refresh; "
+     "listen_splice: -3.2 and -1.3), but it costs the model itself: the synchronous chunk falls from calm0's 63.7% "
+     "to 41.2% and 32.3%, and RTC from 28.8% to 25.9% and 19.3%. Neither is shipped."),
     ("grid", "The grid on the earlier checkpoints (the A/B baseline)",
      "Every method on the checkpoints shipped before the push models were retrained (the push ones are kept in "
      "`results/grid/checkpoints/`, trained on windows of the noisy trajectory), delay 8, execution horizon 8, "
@@ -724,6 +730,8 @@ def with_headline(readme: str, root: pathlib.Path) -> str:
 FINDINGS_PAIRS = [
     *(("observed/obs_stagewise", "measured/sm_told_stagewise", "ball_stop/stagewise", method,
        "state flow reads the measured slots") for method in ("sync", "none", "rtc", "fbfm")),
+    *(("recipe_ab/calm0_stagewise", "measured/calm0_splice_stagewise", "ball_stop/stagewise", method,
+       "action flow trained on spliced contexts") for method in ("sync", "none", "rtc", "fbfm")),
     *(("models_listen/finetuned_joint", "fork_kicks/kicked_joint", f"{task}/joint", method, "fork kicks")
       for task in ("push", "ball_stop") for method in ("sync", "none", "rtc", "fbfm")),
     *(("models_listen/finetuned_joint", "flat_cpu/flat_joint", f"{task}/joint", method, "flat, CPU-trained")
