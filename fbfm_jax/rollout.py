@@ -266,12 +266,17 @@ def _schedules(spec: RolloutSpec, delay):
         return samplers.make_schedule(solvers.flow_times(k), released, native)
     if spec.arch == "joint":
         return one(spec.num_steps, clock(spec.num_steps, delay))
-    if spec.clock_stages == "state":
-        rz = clock(spec.num_steps, delay)
-        ra = jnp.full((spec.action_steps + 1,), delay, jnp.int32)
-    else:
-        rz, ra = samplers.split_clock(clock(spec.num_steps + spec.action_steps, delay), spec.num_steps)
+    rz, ra = stagewise_clocks(clock, spec.num_steps, spec.action_steps, delay, spec.clock_stages)
     return one(spec.num_steps, rz), one(spec.action_steps, ra)
+
+
+def stagewise_clocks(clock, num_steps: int, action_steps: int, delay, clock_stages: str = "both"):
+    """The released counts of the two stage-wise flows ([K_Z + 1], [K_A + 1]) for a `fbfm_jax.clock` function:
+    "both" spreads it over the K_Z + K_A evaluations, "state" over the state flow's alone, with every
+    transition released before the action flow's first evaluation."""
+    if clock_stages == "state":
+        return clock(num_steps, delay), jnp.full((action_steps + 1,), delay, jnp.int32)
+    return samplers.split_clock(clock(num_steps + action_steps, delay), num_steps)
 
 
 def initial_noise(key, slot_shape, action_shape, temperature=1.0) -> JointChunk:

@@ -442,11 +442,14 @@ def _state_stage(state_field: Callable, params: GuidanceParams, gate, measured: 
         field = lambda z, tau, snap: state_field(z, tau, measured_slots(snap, params.confidence, gate))  # noqa: E731
     else:
         field = lambda z, tau, snap: state_field(z, tau)  # noqa: E731
+
+    def constraint(snap):
+        target, weight = measured_slots(snap, params.confidence, gate)  # the guidance's Y and W, per slot
+        return target, weight[:, None], params.kp * params.p_z
+
     return _Stage(
         field=field,
-        constraint=lambda snap: (
-            snap.target, (fb.slot_weights(snap, params.confidence) * gate)[:, None], params.kp * params.p_z
-        ),
+        constraint=constraint,
         split=lambda t: (t, None),
     )
 

@@ -69,8 +69,7 @@ def policy(graphdef, params: nnx.State, norm: Normalizer, attention: str = "auto
         def state_field(z, tau, cond: Condition, measured=None):
             # measured (y, w): the feedback's target and slot weights (fbfm_jax.samplers.measured_slots), read
             # only by a state flow trained on them (WAMConfig.state_measured).
-            y_w = None if measured is None or not cfg.state_measured else measured
-            return model.state(z, tau, cond.history, _task(norm, cond, cfg), y_w)
+            return model.state(z, tau, cond.history, _task(norm, cond, cfg), measured if cfg.state_measured else None)
 
         def action_field(a, tau, cond: Condition, context):
             return model.action(a, tau, cond.history, _task(norm, cond, cfg), context)

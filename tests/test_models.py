@@ -637,6 +637,14 @@ def test_observe_max_needs_observed_windows(tmp_path):
         WAMConfig(arch="world", d_z=4, d_a=0, d_c=0, observe_max=8)
 
 
+def _observed_batch(n: int, n_slots: int, seed: int) -> dataset.Batch:
+    """n windows of random states [n, n_slots, 3] with observed-window lengths o uniform on {0, ..., 8}."""
+    rng = np.random.default_rng(seed)
+    z = jnp.asarray(rng.normal(size=(n, n_slots, 3)), jnp.float32)
+    o = jnp.asarray(rng.integers(0, 9, size=n), jnp.int32)
+    return dataset.Batch(history=z[:, :1], task=z[:, 0, :1], z=z, a=z[:, :, :2], observed=o)
+
+
 def test_later_noise_augments_only_the_context_slots_past_o():
     """models.objective.action_context: later_noise 0 is the old draw bitwise; with context_noise 0 the slots at
     offsets <= o are the clean states exactly and those past o move; u ~ U(0, 1) per window makes the added noise's
@@ -644,12 +652,9 @@ def test_later_noise_augments_only_the_context_slots_past_o():
     option is refused for architectures without an action context."""
     from models import objective
 
-    n, n_slots = 4000, 4
-    rng = np.random.default_rng(0)
-    z = jnp.asarray(rng.normal(size=(n, n_slots, 3)), jnp.float32)
-    o = jnp.asarray(rng.integers(0, 9, size=n), jnp.int32)
-    batch = dataset.Batch(history=z[:, :1], task=z[:, 0, :1], z=z, a=z[:, :, :2], observed=o)
-    offsets, key = 2 * (1 + jnp.arange(n_slots)), jax.random.PRNGKey(3)
+    batch = _observed_batch(4000, 4, seed=0)
+    z, o = batch.z, batch.observed
+    offsets, key = 2 * (1 + jnp.arange(4)), jax.random.PRNGKey(3)
     old = batch.z + 0.05 * jax.random.normal(key, batch.z.shape)
     np.testing.assert_array_equal(objective.action_context(key, batch, offsets, 0.05), old)
     ctx = objective.action_context(key, batch, offsets, 0.0, later_noise=0.6)
@@ -744,12 +749,9 @@ def test_measured_slots_in_training_are_the_revealed_ones():
     clean states."""
     from models import objective
 
-    n, n_slots = 20000, 4
-    rng = np.random.default_rng(1)
-    z = jnp.asarray(rng.normal(size=(n, n_slots, 3)), jnp.float32)
-    o = jnp.asarray(rng.integers(0, 9, size=n), jnp.int32)
-    batch = dataset.Batch(history=z[:, :1], task=z[:, 0, :1], z=z, a=z[:, :, :2], observed=o)
-    offsets, key = 4 * (1 + jnp.arange(n_slots)), jax.random.PRNGKey(2)
+    batch = _observed_batch(20000, 4, seed=1)
+    z, o = batch.z, batch.observed
+    offsets, key = 4 * (1 + jnp.arange(4)), jax.random.PRNGKey(2)
     y, w = objective.measured_slots(key, batch, offsets, 0.0)
     np.testing.assert_array_equal(y, z)
     w, o = np.asarray(w), np.asarray(o)

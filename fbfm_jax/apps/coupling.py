@@ -166,11 +166,11 @@ class _Model:
         self.offsets = clock.slot_offsets(self.mc.n_slots, self.mc.state_stride)
         self.weight = masks.action_weights(d, cfg.s, h, "zeros")
         n_evals = cfg.num_steps + (0 if self.mc.arch == "joint" else cfg.action_steps)
-        if self.mc.arch == "stagewise" and cfg.clock_stages == "state":  # as fbfm_jax.rollout's schedules
-            lockstep = self._schedule(jnp.concatenate([clock.lockstep_clock(cfg.num_steps, d),
-                                                       jnp.full((cfg.action_steps,), d, jnp.int32)]))
-        else:
-            lockstep = self._schedule(clock.lockstep_clock(n_evals, d))
+        if self.mc.arch == "joint":
+            lockstep = samplers.make_schedule(solvers.flow_times(cfg.num_steps), clock.lockstep_clock(n_evals, d))
+        else:  # as the closed loop runs it (fbfm_jax.rollout)
+            lockstep = self._flows(*rollout.stagewise_clocks(clock.lockstep_clock, cfg.num_steps, cfg.action_steps,
+                                                             d, cfg.clock_stages))
         self.schedules = {"lockstep": lockstep,
                           "instant": self._schedule(clock.custom_clock(jnp.full((n_evals + 1,), d), d))}
 
@@ -178,7 +178,10 @@ class _Model:
         """The sampler schedule(s) of one clock over all evaluations (stage-wise: split over the two flows)."""
         if self.mc.arch == "joint":
             return samplers.make_schedule(solvers.flow_times(self.cfg.num_steps), released)
-        rz, ra = samplers.split_clock(released, self.cfg.num_steps)
+        return self._flows(*samplers.split_clock(released, self.cfg.num_steps))
+
+    def _flows(self, rz, ra):
+        """The stage-wise flows' schedules from their released counts."""
         return (samplers.make_schedule(solvers.flow_times(self.cfg.num_steps), rz),
                 samplers.make_schedule(solvers.flow_times(self.cfg.action_steps), ra))
 
