@@ -20,14 +20,14 @@ enter as W Y with W = 1 (Y the clean states plus context_noise), the rest as
 zeros. The flow then learns p(Z | H, measured slots), where inference-time
 guidance (eq. fbfm-guided-field) can only pull a prior towards them.
 
-With ``context_splice`` S > 0, half the windows' action contexts are
-spliced as FBFM's refresh splices them (eq. state-context-refresh): the clean
-states up to a random offset r ~ U{0, ..., S}, and after it the state flow's
-own prediction from noise, eps + v^Z(eps, 0; H) (its estimate of the chunk
-from the history alone, without gradient). The other half keep the clean
-states. Trained on clean contexts only, the action flow meets a measured
-slot beside predicted ones first at inference, and answers it with actions
-no chunk of the data holds.
+With ``context_splice`` S > 0, a fraction ``splice_fraction`` (default one
+half) of the windows' action contexts are spliced as FBFM's refresh splices
+them (eq. state-context-refresh): the clean states up to a random offset r ~
+U{0, ..., S}, and after it the state flow's own prediction from noise, eps +
+v^Z(eps, 0; H) (its estimate of the chunk from the history alone, without
+gradient). The other half keep the clean states. Trained on clean contexts
+only, the action flow meets a measured slot beside predicted ones first at
+inference, and answers it with actions no chunk of the data holds.
 
 A batch may weight each window's state loss (``Batch.state_weight``): windows
 of weight 0 train the actions only, so chunks whose states the history cannot
@@ -102,8 +102,8 @@ def measured_slots(key: jax.Array, batch: Batch, offsets: jax.Array, context_noi
 
 
 def spliced_context(key: jax.Array, state_flow, batch: Batch, offsets: jax.Array, ctx: jax.Array,
-                    splice: int) -> jax.Array:
-    """The action context `ctx` [B, n_slots, d_z] with half its windows spliced: slots at offsets <= r, r ~
+                    splice: int, fraction: float = 0.5) -> jax.Array:
+    """The action context `ctx` [B, n_slots, d_z] with a `fraction` of its windows spliced: slots at offsets <= r, r ~
     U{0, ..., splice} per window, keep `ctx`; the later ones take the state flow's prediction from noise,
     eps + v^Z(eps, 0; H) (stop-gradient), plus the same noise `ctx` adds to the clean states."""
     k_eps, k_r, k_half = jax.random.split(key, 3)
@@ -111,13 +111,14 @@ def spliced_context(key: jax.Array, state_flow, batch: Batch, offsets: jax.Array
     zeros = jnp.zeros(batch.z.shape[:1])
     predicted = jax.lax.stop_gradient(eps + state_flow(eps, zeros, batch.history, batch.task))
     r = jax.random.randint(k_r, batch.z.shape[:1], 0, splice + 1)
-    spliced = jax.random.bernoulli(k_half, 0.5, batch.z.shape[:1])
+    spliced = jax.random.bernoulli(k_half, fraction, batch.z.shape[:1])
     later = (offsets[None, :] > r[:, None]) & spliced[:, None]  # [B, n_slots]
     return jnp.where(later[..., None], predicted + (ctx - batch.z), ctx)
 
 
 def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "uniform",
-         context_noise: float = 0.05, later_noise: float = 0.0, context_splice: int = 0) -> jax.Array:
+         context_noise: float = 0.05, later_noise: float = 0.0, context_splice: int = 0,
+         splice_fraction: float = 0.5) -> jax.Array:
     """Mean-squared velocity error of `model` on `batch` (scalar)."""
     k_tau, k_z, k_a, k_ctx = jax.random.split(key, 4)
     tau = sample_tau(k_tau, batch.z.shape[:1], tau_sampling)
@@ -134,7 +135,8 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
         offsets = slot_offsets(model.cfg.n_slots, model.cfg.state_stride)
         ctx = action_context(k_ctx, batch, offsets, context_noise, later_noise)
         if context_splice:
-            ctx = spliced_context(jax.random.fold_in(k_ctx, 3), model.state, batch, offsets, ctx, context_splice)
+            ctx = spliced_context(jax.random.fold_in(k_ctx, 3), model.state, batch, offsets, ctx, context_splice,
+                                 splice_fraction)
         # Independent flow times for the two flows: they are separate models.
         tau_a = sample_tau(jax.random.fold_in(k_tau, 1), batch.z.shape[:1], tau_sampling)
         a_t, u_a = _path(k_a, batch.a, tau_a)

@@ -54,9 +54,11 @@ class TrainConfig:
     # stage-wise: extra noise u * later_noise * N(0, 1), u ~ U(0, 1) per window, on the action context's slots past
     # the window's observed-window length o (models.objective.action_context): >= 0, 0 = off
     later_noise: float = 0.0
-    # stage-wise: half the windows' action context clean up to a random offset r in [0, S] and the state flow's own
-    # prediction from noise after it, as FBFM's refresh splices them (models.objective.spliced_context): >= 0, 0 = off
+    # stage-wise: a fraction of the windows' action context clean up to a random offset r in [0, S] and the state
+    # flow's own prediction from noise after it, as FBFM's refresh splices them (models.objective.spliced_context):
+    # >= 0, 0 = off
     context_splice: int = 0
+    splice_fraction: float = 0.5  # the fraction of windows that context_splice splices, in (0, 1]
     # stage-wise, flat layout: the state flow also reads the slots a sampler measured (models.config
     # WAMConfig.state_measured); needs data with observed windows
     state_measured: bool = False
@@ -98,6 +100,9 @@ class TrainConfig:
         if self.context_splice < 0 or (self.context_splice and self.arch != "stagewise"):
             raise ValueError(f"context_splice must be >= 0, and 0 unless arch is 'stagewise'; got "
                              f"{self.context_splice} for arch {self.arch!r}")
+        if not 0 < self.splice_fraction <= 1 or (self.splice_fraction != 0.5 and not self.context_splice):
+            raise ValueError(f"splice_fraction must be in (0, 1], and is read only with context_splice > 0; got "
+                             f"{self.splice_fraction} with context_splice {self.context_splice}")
         if self.action_only_data and self.arch == "world":
             raise ValueError("action_only_data needs an arch with actions (joint or stagewise); got arch 'world'")
         if self.action_only_data and not self.data:
@@ -195,7 +200,7 @@ def make_step_fn(cfg: TrainConfig, mcfg: WAMConfig, graphdef, tx, demos: dataset
 
     def loss_fn(params, batch, key):
         return objective.loss(nnx.merge(graphdef, params), mcfg.arch, batch, key, cfg.tau_sampling, cfg.context_noise,
-                              cfg.later_noise, cfg.context_splice)
+                              cfg.later_noise, cfg.context_splice, cfg.splice_fraction)
 
     def one(carry, key):
         (params, ema, opt_state), step, total = carry

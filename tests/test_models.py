@@ -767,7 +767,8 @@ def test_measured_slots_in_training_are_the_revealed_ones():
 
 
 def test_spliced_context_keeps_the_clean_slots_up_to_r_and_predicts_the_rest():
-    """models.objective.spliced_context: about half the windows are spliced; in a spliced window a prefix of the
+    """models.objective.spliced_context: about half the windows are spliced (a quarter at fraction 0.25); in a
+    spliced window a prefix of the
     slots is the given context exactly and the rest is the state flow's prediction from noise plus the same
     noise (so with no context noise, the prediction itself); the state flow gets no gradient through it; and
     context_splice 0 leaves the training loss what it was, bitwise."""
@@ -788,6 +789,8 @@ def test_spliced_context_keeps_the_clean_slots_up_to_r_and_predicts_the_rest():
     assert np.all(same[:, 1] <= same[:, 0])
     np.testing.assert_allclose(1 - same[:, 1].mean(), 0.5 * 8 / 9, atol=0.03)  # slot 1 (offset 8) predicted iff r < 8
     np.testing.assert_allclose(1 - same[:, 0].mean(), 0.5 * 4 / 9, atol=0.03)  # slot 0 (offset 4) iff r < 4
+    quarter = np.all(np.asarray(objective.spliced_context(key, model.state, batch, offsets, z, 8, 0.25) == z), -1)
+    np.testing.assert_allclose(1 - quarter[:, 1].mean(), 0.25 * 8 / 9, atol=0.03)
     eps = jax.random.normal(jax.random.split(key, 3)[0], z.shape)
     predicted = eps + model.state(eps, jnp.zeros(n), batch.history, batch.task)
     np.testing.assert_allclose(np.asarray(ctx)[~same], np.asarray(predicted)[~same], atol=1e-6)
@@ -806,3 +809,7 @@ def test_spliced_context_keeps_the_clean_slots_up_to_r_and_predicts_the_rest():
         objective.loss(model, "stagewise", full, key))
     with pytest.raises(ValueError, match="context_splice must be >= 0, and 0 unless arch is 'stagewise'"):
         train.TrainConfig(arch="joint", context_splice=8)
+    for bad in ({"context_splice": 8, "splice_fraction": 0.0}, {"context_splice": 8, "splice_fraction": 1.5},
+                {"splice_fraction": 0.25}):
+        with pytest.raises(ValueError, match=r"splice_fraction must be in \(0, 1\], and is read only with"):
+            train.TrainConfig(arch="stagewise", **bad)
