@@ -25,7 +25,7 @@ half) of the windows' action contexts are spliced as FBFM's refresh splices
 them (eq. state-context-refresh): the clean states up to a random offset r ~
 U{0, ..., S}, and after it the state flow's own prediction from noise, eps +
 v^Z(eps, 0; H) (its estimate of the chunk from the history alone, without
-gradient). The other half keep the clean states. Trained on clean contexts
+gradient). The others keep the clean states. Trained on clean contexts
 only, the action flow meets a measured slot beside predicted ones first at
 inference, and answers it with actions no chunk of the data holds.
 
