@@ -369,3 +369,24 @@ def test_safeguard_study_pairs_baselines_by_checkpoint_and_names_other_models_ce
     assert list(cells) == ["push/joint (elsewhere/ck)"]
     vs = cells["push/joint (elsewhere/ck)"]["none"]["best_vs_rtc"]
     assert vs["baseline"] == pytest.approx(0.25) and (vs["only_best"], vs["only_baseline"]) == (3, 0)
+
+
+def test_splice_summary_gap_is_the_mean_paired_difference_and_its_interval(tmp_path):
+    """benchmarks.splice_summary: the gap and its half-width from the discordant counts equal the mean and
+    1.96 standard errors of the per-episode differences; the plain arm of p and L is p0 and L0 (fraction 0)."""
+    from benchmarks.splice_summary import paired_gap, summarise
+
+    rng = np.random.default_rng(0)
+    a, b = rng.random(1000) < 0.3, rng.random(1000) < 0.35
+    d = b.astype(float) - a.astype(float)
+    gap, half = paired_gap(int(np.sum(b & ~a)), int(np.sum(a & ~b)), d.size)
+    np.testing.assert_allclose(gap, d.mean(), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(half, 1.96 * d.std() / np.sqrt(d.size), rtol=1e-12)
+    row = {"episodes": 10, "vs_rtc_wins": 3, "vs_rtc_losses": 1, "vs_rtc_p": 0.6, "clipped_fraction": 0.0}
+    methods = [dict(row, method=m, success=s) for m, s in
+               (("sync", 0.9), ("rtc", 0.2), ("fbfm", 0.4), ("fbfm_own_context", 0.4))]
+    for tag in ("p0", "p_f50"):
+        (tmp_path / f"{tag}.json").write_text(json.dumps({"rows": methods}))
+    table = summarise(tmp_path)
+    assert [(r["run"], r["splice_fraction"]) for r in table] == [("p0", 0.0), ("p_f50", 0.5)]
+    assert table[0]["fbfm_minus_rtc"] == pytest.approx(0.2)
