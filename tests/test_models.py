@@ -768,10 +768,9 @@ def test_measured_slots_in_training_are_the_revealed_ones():
 
 def test_spliced_context_keeps_the_clean_slots_up_to_r_and_predicts_the_rest():
     """models.objective.spliced_context: about half the windows are spliced (a quarter at fraction 0.25); in a
-    spliced window a prefix of the
-    slots is the given context exactly and the rest is the state flow's prediction from noise plus the same
-    noise (so with no context noise, the prediction itself); the state flow gets no gradient through it; and
-    context_splice 0 leaves the training loss what it was, bitwise."""
+    spliced window a prefix of the slots is the given context exactly and the rest is the state flow's prediction
+    from noise plus the same noise (so with no context noise, the prediction itself); the state flow gets no
+    gradient through it; and context_splice 0 leaves the training loss what it was, bitwise."""
     from models import objective
 
     cfg = WAMConfig(arch="stagewise", token_layout="flat", **TINY)
