@@ -485,6 +485,39 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "refresh's cost (calm0_splice: FBFM 25.2 against RTC 25.9, p 0.30, and 26.0 without the refresh; "
      "listen_splice: -3.2 and -1.3), but it costs the model itself: the synchronous chunk falls from calm0's 63.7% "
      "to 41.2% and 32.3%, and RTC from 28.8% to 25.9% and 19.3%. Neither is shipped."),
+    ("splice", "ball_stop and push: the action flow trained on spliced contexts, against controls of the same budget",
+     "The splice of section 'measured' removed most of the refresh's cost but trained for 70k of calm0's 125k steps "
+     "and lost 22 points of synchronous success. Here every arm trains from scratch on one GPU with the same budget "
+     "(`benchmarks/gpu_splice.sh`: six concurrent processes per call, batch 256, 100k steps or as many as the call's "
+     "time allowed, 85k to 100k, as each `*_train.json` says; `splice.json` has the data), against its own control "
+     "at splice fraction 0 (`fbfm train --context-splice 8 --splice-fraction F`, F = 1/4 and 1/2): ball_stop calm0 "
+     "(`c0*`), ball_stop observed windows with the measured input of section 'measured' (`sm*`), ball_stop listen, "
+     "kicked forks as action-only windows (`L*`), and push on the shipped push models' recipe (`p*`). Evaluated on "
+     "the CPU, 1000 paired disturbed episodes, delay 8, kp 1; the screens are `*_gs_*_kicked` in section 'Coupling', "
+     "and [splice_gap.png](../results/splice/splice_gap.png) plots FBFM's paired gap to RTC and the synchronous "
+     "success against F. The reading: on calm0 the splice removes the refresh's cost and keeps the model: FBFM "
+     "against RTC goes from -4.9 points (p 8e-8) to -0.6 (p 0.48) and -1.5 (p 0.053), the synchronous chunk stays "
+     "(59.1%, 57.0%, 65.2%), and FBFM's largest action norm is unchanged (2.25), while RTC's and NONE's success is "
+     "unchanged or higher: the synchronous chunk lost in section 'measured' was the short schedule. A replicate on "
+     "the CPU (`cpu_calm0_f25`: a quarter spliced, calm0's own data and one core, 123k steps against its 125k) "
+     "agrees: synchronous 61.5% against 63.7%, FBFM against RTC -1.2 points against -4.6. The splice shrinks the "
+     "refresh's cost on listen (-6.1, -3.7, -2.4) but not on sm (-5.7, -2.9, -6.0); both recipes cost the "
+     "synchronous chunk 18 to 33 points against calm0 at the same fraction. But nowhere does FBFM beat RTC on "
+     "ball_stop: tied at best, FBFM's fresh actions are no nearer the delay-free replan than RTC's (0.98 to 0.99 of "
+     "RTC's oracle distance on kicked launches for c0*, 0.94 for the spliced listen models), also with the clock "
+     "spread over the state flow alone (`*_state_clock`: every measured slot is in the action context; c0_f50 FBFM "
+     "29.3 against RTC 31.7, oracle 0.98). The ceiling says where the information stops: with the true states in "
+     "every slot of its context the same action flow comes to 0.15 to 0.22 of the oracle distance (RTC: 0.53), so "
+     "the action flow reads its context; what it gets under FBFM is two measured slots beside later slots that a "
+     "calm state flow predicts without the kick they reveal. The state flow that reads the measured slots (sm*) "
+     "carries them (0.49 to 0.53 of RTC with every observation at once) but is the weaker model; with the state "
+     "clock sm_f25 comes to 0.77 of RTC's oracle distance on kicked launches, the nearest of any clock a robot can "
+     "run, and still trails RTC in the closed loop (22.5% against 25.8%, p 0.009, 4.8% of the action coordinates "
+     "clipped). On push the splice makes the action flow read the measured slots (oracle distance 0.98, 0.89, 0.83 "
+     "of RTC under lockstep; 0.91, 0.70, 0.60 at once), while FBFM's closed-loop gain over RTC stays within its "
+     "interval (+2.3 p 0.011, +0.9 p 0.40, +1.8 p 0.092; clipped 5.0%, 4.0%, 3.8% against RTC's 2.4% to 3.3%) and "
+     "without the refresh it is none (-0.3, -0.2, -1.2). None of these is shipped: none meets the issue's bars, and "
+     "the shipped step-layout ball_stop model keeps a better synchronous chunk."),
     ("grid", "The grid on the earlier checkpoints (the A/B baseline)",
      "Every method on the checkpoints shipped before the push models were retrained (the push ones are kept in "
      "`results/grid/checkpoints/`, trained on windows of the noisy trajectory), delay 8, execution horizon 8, "
@@ -732,6 +765,12 @@ FINDINGS_PAIRS = [
        "state flow reads the measured slots") for method in ("sync", "none", "rtc", "fbfm")),
     *(("recipe_ab/calm0_stagewise", "measured/calm0_splice_stagewise", "ball_stop/stagewise", method,
        "action flow trained on spliced contexts") for method in ("sync", "none", "rtc", "fbfm")),
+    *(("splice/c0", f"splice/c0_{f}", "ball_stop/stagewise", method, f"splice fraction {frac}, same budget")
+      for f, frac in (("f25", "1/4"), ("f50", "1/2")) for method in ("sync", "rtc", "fbfm")),
+    *(("recipe_ab/calm0_stagewise", "splice/cpu_calm0_f25", "ball_stop/stagewise", method,
+       "a quarter of the contexts spliced, CPU") for method in ("sync", "rtc", "fbfm")),
+    *(("splice/p0", f"splice/p_{f}", "push/stagewise", "fbfm", f"splice fraction {frac}, same budget")
+      for f, frac in (("f25", "1/4"), ("f50", "1/2"))),
     *(("models_listen/finetuned_joint", "fork_kicks/kicked_joint", f"{task}/joint", method, "fork kicks")
       for task in ("push", "ball_stop") for method in ("sync", "none", "rtc", "fbfm")),
     *(("models_listen/finetuned_joint", "flat_cpu/flat_joint", f"{task}/joint", method, "flat, CPU-trained")
