@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
-# The spliced-context action flow at equal steps, in one device call:
+# The spliced-context action flow against its control at one budget, in one device call:
 #   bash benchmarks/gpu_splice.sh OUTDIR END_S [EPISODES]
 # On the flat ball_stop stage-wise models FBFM's loss to RTC is the context refresh (eq. state-context-refresh):
 # measured slots spliced beside predicted ones, a context the action flow never saw in training. Trained with
 # --context-splice 8 on half its windows for 70k steps, the action flow removed most of that cost but lost 22
 # points of synchronous success against a model of 125k steps. This call trains, as concurrent processes on the
-# one GPU, from scratch and for the same STEPS each (default 100000, batch 256), on demonstration sets that
-# the call generates first (benchmarks.retrain.make_data; ball_stop EPISODES episodes each, default 3000, push
-# PUSH_EPISODES, default 2000):
+# one GPU, from scratch and for STEPS each (default 100000, batch 256; the call's time budget may end an arm
+# earlier, as its train.json says), on demonstration sets that the call generates first
+# (benchmarks.retrain.make_data; ball_stop EPISODES episodes each, default 3000, push PUSH_EPISODES, default 2000):
 #   calm0   ball_stop chunks, fork_disturb off, stale_fraction 0
 #   obs     calm0 plus half the forks observed windows (observe_fraction 0.5, a kick in half of them)
 #   kick05  calm0 with half the forks kicked in their first 8 steps (seed 1; the listen recipe's action-only set)
