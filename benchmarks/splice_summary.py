@@ -15,14 +15,10 @@ import json
 import math
 import pathlib
 
-FAMILIES = {"c0": "ball_stop calm0", "sm": "ball_stop observed, measured input", "L": "ball_stop listen",
-            "p": "push"}
+# run-name prefix -> (recipe, the control's run name); the spliced arms are PREFIX_f25 and PREFIX_f50
+FAMILIES = {"c0": ("ball_stop calm0", "c0"), "sm": ("ball_stop observed, measured input", "sm"),
+            "L": ("ball_stop listen", "L0"), "p": ("push", "p0")}
 FRACTIONS = {"": 0.0, "_f25": 0.25, "_f50": 0.5}
-
-
-def _tag(family: str, suffix: str) -> str:
-    # The plain arm of a family whose name ends in a letter is the name followed by 0 (p0, L0).
-    return family + (suffix or ("0" if family in ("p", "L") else ""))
 
 
 def paired_gap(wins: int, losses: int, n: int) -> tuple[float, float]:
@@ -34,9 +30,9 @@ def paired_gap(wins: int, losses: int, n: int) -> tuple[float, float]:
 
 def summarise(root: pathlib.Path) -> list[dict]:
     table = []
-    for family, label in FAMILIES.items():
+    for prefix, (label, control) in FAMILIES.items():
         for suffix, fraction in FRACTIONS.items():
-            path = root / f"{_tag(family, suffix)}.json"
+            path = root / f"{prefix + suffix if suffix else control}.json"
             if not path.is_file():
                 continue
             rows = {r["method"]: r for r in json.loads(path.read_text())["rows"]}
@@ -57,7 +53,7 @@ def plot(table: list[dict], path: pathlib.Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax_gap, ax_sync) = plt.subplots(1, 2, figsize=(11, 4))
-    for i, label in enumerate(FAMILIES.values()):
+    for i, (label, _) in enumerate(FAMILIES.values()):
         rows = [r for r in table if r["recipe"] == label]
         if not rows:
             continue

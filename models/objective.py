@@ -106,12 +106,12 @@ def spliced_context(key: jax.Array, state_flow, batch: Batch, offsets: jax.Array
     """The action context `ctx` [B, n_slots, d_z] with a `fraction` of its windows spliced: slots at offsets <= r, r ~
     U{0, ..., splice} per window, keep `ctx`; the later ones take the state flow's prediction from noise,
     eps + v^Z(eps, 0; H) (stop-gradient), plus the same noise `ctx` adds to the clean states."""
-    k_eps, k_r, k_half = jax.random.split(key, 3)
+    k_eps, k_r, k_spliced = jax.random.split(key, 3)
     eps = jax.random.normal(k_eps, batch.z.shape)
     zeros = jnp.zeros(batch.z.shape[:1])
     predicted = jax.lax.stop_gradient(eps + state_flow(eps, zeros, batch.history, batch.task))
     r = jax.random.randint(k_r, batch.z.shape[:1], 0, splice + 1)
-    spliced = jax.random.bernoulli(k_half, fraction, batch.z.shape[:1])
+    spliced = jax.random.bernoulli(k_spliced, fraction, batch.z.shape[:1])
     later = (offsets[None, :] > r[:, None]) & spliced[:, None]  # [B, n_slots]
     return jnp.where(later[..., None], predicted + (ctx - batch.z), ctx)
 

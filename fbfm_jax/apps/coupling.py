@@ -167,7 +167,7 @@ class _Model:
         self.weight = masks.action_weights(d, cfg.s, h, "zeros")
         n_evals = cfg.num_steps + (0 if self.mc.arch == "joint" else cfg.action_steps)
         if self.mc.arch == "joint":
-            lockstep = samplers.make_schedule(solvers.flow_times(cfg.num_steps), clock.lockstep_clock(n_evals, d))
+            lockstep = self._schedule(clock.lockstep_clock(n_evals, d))
         else:  # as the closed loop runs it (fbfm_jax.rollout)
             lockstep = self._flows(*rollout.stagewise_clocks(clock.lockstep_clock, cfg.num_steps, cfg.action_steps,
                                                              d, cfg.clock_stages))
