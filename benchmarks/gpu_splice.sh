@@ -12,6 +12,8 @@
 #   obs     calm0 plus half the forks observed windows (observe_fraction 0.5, a kick in half of them)
 #   kick05  calm0 with half the forks kicked in their first 8 steps (seed 1; the listen recipe's action-only set)
 #   push    push chunks, the shipped push models' first set;  pushk  the same with a quarter of the forks kicked
+#   obsc    obs with each observed window's prefix the expert's kick-free plan (--observe-prefix calm)
+#   obsc25  obsc with a quarter of the forks observed windows;  pusho  push plus 0.3 of the forks such windows
 # the arms of RUNS ("TAG:TASK:DATA:ACTION_ONLY:FLAGS", DATA and ACTION_ONLY variants joined by '+', ACTION_ONLY
 # the sets whose windows train the actions only (--action-only-data), FLAGS the extra `fbfm train` flags with ','
 # for ' '), by default:
@@ -34,19 +36,23 @@ FBFM='import sys; from fbfm_jax.apps.cli import main; sys.exit(main(sys.argv[1:]
 SPLICE25=--context-splice,8,--splice-fraction,0.25; SPLICE50=--context-splice,8; SM=--observe-max,8,--state-measured
 RUNS=${RUNS:-"c0:ball_stop:calm0:: c0_f25:ball_stop:calm0::$SPLICE25 c0_f50:ball_stop:calm0::$SPLICE50
 sm:ball_stop:obs::$SM sm_f25:ball_stop:obs::$SM,$SPLICE25 sm_f50:ball_stop:obs::$SM,$SPLICE50"}
-# task, episodes, seed, fork kick prob, fork disturb, stale fraction, observe fraction, observe kick prob
-declare -A SPEC=([calm0]="ball_stop $EPISODES 0 0.0 off 0.0 0.0 0.5" [obs]="ball_stop $EPISODES 0 0.0 off 0.0 0.5 0.5"
-                 [kick05]="ball_stop $EPISODES 1 0.5 off 0.0 0.0 0.5"
-                 [push]="push $PUSH_EPISODES 0 0.0 inherit 0.3 0.0 0.5"
-                 [pushk]="push $PUSH_EPISODES 0 0.25 inherit 0.3 0.0 0.5")
+# task, episodes, seed, fork kick prob, fork disturb, stale fraction, observe fraction, observe kick prob, prefix
+declare -A SPEC=([calm0]="ball_stop $EPISODES 0 0.0 off 0.0 0.0 0.5 stale"
+                 [obs]="ball_stop $EPISODES 0 0.0 off 0.0 0.5 0.5 stale"
+                 [obsc]="ball_stop $EPISODES 0 0.0 off 0.0 0.5 0.5 calm"
+                 [obsc25]="ball_stop $EPISODES 0 0.0 off 0.0 0.25 0.5 calm"
+                 [kick05]="ball_stop $EPISODES 1 0.5 off 0.0 0.0 0.5 stale"
+                 [push]="push $PUSH_EPISODES 0 0.0 inherit 0.3 0.0 0.5 stale"
+                 [pushk]="push $PUSH_EPISODES 0 0.25 inherit 0.3 0.0 0.5 stale"
+                 [pusho]="push $PUSH_EPISODES 0 0.0 inherit 0.3 0.3 0.5 calm")
 mkdir -p "$G/ck" "$G/s1"
 for v in $(for run in $RUNS; do IFS=: read -r _ _ data only _ <<< "$run"; echo "${data//+/ } ${only//+/ }"; done \
            | tr ' ' '\n' | sort -u); do
-  read -r task episodes seed kick disturb stale observe okick <<< "${SPEC[$v]}"
+  read -r task episodes seed kick disturb stale observe okick prefix <<< "${SPEC[$v]}"
   python -c "
 from benchmarks.retrain import make_data; import pathlib, json
 r = make_data('$task', pathlib.Path('$G'), $episodes, $seed, 'chunks', min(1000, $episodes), $kick, '$disturb', $stale,
-              $observe, $okick)
+              $observe, $okick, '$prefix')
 print(json.dumps(r)); pathlib.Path('$G/$v.latents').write_text(r['latents'])
 " > "$G/$v.data.log" 2>&1 &
 done

@@ -32,12 +32,12 @@ TRAIN_FLAGS = ("steps", "batch_size", "lr", "warmup", "width", "depth", "mlp_rat
 
 def make_data(task: str, out: pathlib.Path, episodes: int, seed: int, recipe: str, shard_size: int,
               fork_kick_prob: float = 0.0, fork_disturb: str = "inherit", stale_fraction: float = 0.3,
-              observe_fraction: float = 0.0, observe_kick_prob: float = 0.5) -> dict:
+              observe_fraction: float = 0.0, observe_kick_prob: float = 0.5, observe_prefix: str = "stale") -> dict:
     """The task's demonstrations (resumed if present) and their latent file; returns a record.
 
     The file name carries every recipe option that differs from the default (`_calm`: fork_disturb "off",
     `_stale0.1`: stale_fraction 0.1, `_kick0.25`: fork_kick_prob 0.25, `_obs0.5`: observe_fraction 0.5,
-    `_okick0.25`: observe_kick_prob 0.25)."""
+    `_okick0.25`: observe_kick_prob 0.25, `_ocalm`: observe_prefix "calm")."""
     from fbfm_jax.apps import demos
     from sim import data as sim_data
 
@@ -45,7 +45,8 @@ def make_data(task: str, out: pathlib.Path, episodes: int, seed: int, recipe: st
             + (f"_stale{stale_fraction:g}" if stale_fraction != 0.3 else "")
             + (f"_kick{fork_kick_prob:g}" if fork_kick_prob else "")
             + (f"_obs{observe_fraction:g}" if observe_fraction else "")
-            + (f"_okick{observe_kick_prob:g}" if observe_fraction and observe_kick_prob != 0.5 else ""))
+            + (f"_okick{observe_kick_prob:g}" if observe_fraction and observe_kick_prob != 0.5 else "")
+            + ("_ocalm" if observe_fraction and observe_prefix == "calm" else ""))
     root = out / "data" / name
     t0 = time.time()
     summary = sim_data.generate(sim_data.DataConfig(task=task, episodes=episodes, out=str(root), seed=seed,
@@ -53,13 +54,15 @@ def make_data(task: str, out: pathlib.Path, episodes: int, seed: int, recipe: st
                                                     fork_kick_prob=fork_kick_prob, fork_disturb=fork_disturb,
                                                     stale_fraction=stale_fraction,
                                                     observe_fraction=observe_fraction,
-                                                    observe_kick_prob=observe_kick_prob), progress=False)
+                                                    observe_kick_prob=observe_kick_prob,
+                                                    observe_prefix=observe_prefix), progress=False)
     latents = out / f"{name}.latents.npz"
     kick_flag = ((f" --fork-kick-prob {fork_kick_prob:g}" if fork_kick_prob else "")
                  + (f" --fork-disturb {fork_disturb}" if fork_disturb != "inherit" else "")
                  + (f" --stale-fraction {stale_fraction:g}" if stale_fraction != 0.3 else "")
                  + (f" --observe-fraction {observe_fraction:g}" if observe_fraction else "")
-                 + (f" --observe-kick-prob {observe_kick_prob:g}" if observe_fraction else ""))
+                 + (f" --observe-kick-prob {observe_kick_prob:g}" if observe_fraction else "")
+                 + (f" --observe-prefix {observe_prefix}" if observe_fraction and observe_prefix != "stale" else ""))
     if not latents.is_file():
         demos.export_latents(task, str(root), str(latents))
     return {"task": task, "recipe": recipe, "episodes": episodes, "seed": seed, "data": str(root),
@@ -67,6 +70,7 @@ def make_data(task: str, out: pathlib.Path, episodes: int, seed: int, recipe: st
             "expert_success": summary["success_rate"],
             "fork_kick_prob": fork_kick_prob, "fork_disturb": fork_disturb, "stale_fraction": stale_fraction,
             "observe_fraction": observe_fraction, "observe_kick_prob": observe_kick_prob,
+            "observe_prefix": observe_prefix,
             "command": f"fbfm data --task {task} --episodes {episodes} --seed {seed} --recipe {recipe} "
                        f"--shard-size {shard_size}" + kick_flag + f" --out {root}"}
 

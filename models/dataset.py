@@ -42,6 +42,7 @@ class Demos(NamedTuple):
     fork_every: int = 0  # control steps between forks (static)
     state_weight: jax.Array | None = None  # [E] 1: the window trains states and actions; 0: actions only
     fork_o: jax.Array | None = None  # [E, F] int32: the fork's observed-window length o (0: none; sim.data)
+    fork_kick: jax.Array | None = None  # [E, F] int32: fork step of the kick inside the fork (-1: none; sim.data)
 
 
 class Forked(NamedTuple):
@@ -51,6 +52,7 @@ class Forked(NamedTuple):
     a: np.ndarray  # [E, F, H_f, d_a]
     every: int  # control steps between forks
     observed: np.ndarray | None = None  # [E, F] int: observed-window length o of each fork (None: 0 everywhere)
+    kick: np.ndarray | None = None  # [E, F] int: fork step of the kick inside each fork, -1 none (None: unrecorded)
 
     @property
     def lengths(self) -> np.ndarray:
@@ -60,7 +62,8 @@ class Forked(NamedTuple):
     def take(self, episodes) -> Forked:
         """The forks of the episodes `episodes` (an index array)."""
         return Forked(self.z[episodes], self.a[episodes], self.every,
-                      None if self.observed is None else self.observed[episodes])
+                      None if self.observed is None else self.observed[episodes],
+                      None if self.kick is None else self.kick[episodes])
 
 
 class Batch(NamedTuple):
@@ -72,6 +75,7 @@ class Batch(NamedTuple):
     a: jax.Array  # [B, H, d_a]
     state_weight: jax.Array | None = None  # [B] weight of the window's state loss (None: 1 for every window)
     observed: jax.Array | None = None  # [B] int32: the window's observed-window length o (0: none; sim.data)
+    kick: jax.Array | None = None  # [B] int32: the step of the kick inside the window's chunk (-1: none; forks only)
 
 
 def window_index(n_episodes: int, n_steps: int, horizon: int, disturb_time: np.ndarray | None = None) -> np.ndarray:
@@ -125,26 +129,29 @@ def to_demos(z: np.ndarray, a: np.ndarray, c: np.ndarray, norm: Normalizer, hori
         return demos
     return demos._replace(fork_z=norm.z(jnp.asarray(forks.z, jnp.float32)),
                           fork_a=norm.a(jnp.asarray(forks.a, jnp.float32)), fork_every=int(forks.every),
-                          fork_o=jnp.asarray(forks.lengths))
+                          fork_o=jnp.asarray(forks.lengths),
+                          fork_kick=None if forks.kick is None else jnp.asarray(forks.kick, jnp.int32))
 
 
 def window(demos: Demos, cfg: WAMConfig, e, t) -> Batch:
     """The (unbatched) window of episode e at time t (with forks: at fork t, time fork_every * t)."""
     offsets = slot_offsets(cfg.n_slots, cfg.state_stride)
     ze = demos.z[e]
-    observed = jnp.zeros((), jnp.int32)
+    observed, kick = jnp.zeros((), jnp.int32), None
     if demos.fork_z is not None:
         f, t = t, t * demos.fork_every
         future, a = demos.fork_z[e, f, offsets], demos.fork_a[e, f, : cfg.horizon]
         if demos.fork_o is not None:
             observed = demos.fork_o[e, f]
+        if demos.fork_kick is not None:
+            kick = demos.fork_kick[e, f]
     else:
         future = ze[t + offsets]
         a = jax.lax.dynamic_slice_in_dim(demos.a[e], t, cfg.horizon, axis=0) if cfg.d_a else demos.a[e, : cfg.horizon]
     hist_t = jnp.maximum(t - cfg.hist_stride * (cfg.n_hist - 1 - jnp.arange(cfg.n_hist)), 0)
     weight = None if demos.state_weight is None else demos.state_weight[e]
     task = cmap.with_observed(demos.c[e, t], observed, cfg.observe_max)
-    return Batch(history=ze[hist_t], task=task, z=future, a=a, state_weight=weight, observed=observed)
+    return Batch(history=ze[hist_t], task=task, z=future, a=a, state_weight=weight, observed=observed, kick=kick)
 
 
 def sample(demos: Demos, cfg: WAMConfig, key: jax.Array, batch_size: int) -> Batch:
@@ -180,6 +187,8 @@ def save_latents(path, z: np.ndarray, label: np.ndarray, condition: np.ndarray, 
                                       "fork_a": np.asarray(forks.a, np.float32), "fork_every": int(forks.every)}
     if forks is not None and forks.observed is not None:
         extra["fork_observed"] = np.asarray(forks.observed, np.int32)
+    if forks is not None and forks.kick is not None:
+        extra["fork_kick"] = np.asarray(forks.kick, np.int32)
     atomic_write(path, lambda f: np.savez_compressed(
         f, z=np.asarray(z, np.float32), label=np.asarray(label, np.float32),
         condition=np.asarray(condition, np.float32), disturb_time=kick, format=LATENTS_FORMAT,
@@ -196,7 +205,8 @@ def load_latents(path) -> dict:
         forks = None
         if "fork_z" in f.files:
             observed = f["fork_observed"] if "fork_observed" in f.files else None
-            forks = Forked(f["fork_z"], f["fork_a"], int(f["fork_every"]), observed)
+            kick = f["fork_kick"] if "fork_kick" in f.files else None
+            forks = Forked(f["fork_z"], f["fork_a"], int(f["fork_every"]), observed, kick)
         return {"z": f["z"], "label": f["label"], "condition": f["condition"], "disturb_time": f["disturb_time"],
                 "meta": json.loads(str(f["meta"])), "forks": forks}
 
@@ -218,7 +228,8 @@ def truncate_latents(src: str, out: str, max_steps: int) -> dict:
     if forks is not None:  # the forks launched within the kept steps
         kept = -(-max_steps // forks.every)
         forks = Forked(forks.z[:, :kept], forks.a[:, :kept], forks.every,
-                       None if forks.observed is None else forks.observed[:, :kept])
+                       None if forks.observed is None else forks.observed[:, :kept],
+                       None if forks.kick is None else forks.kick[:, :kept])
     save_latents(out, lat["z"][:, : max_steps + 1], lat["label"][:, :max_steps], lat["condition"], meta,
                  disturb_time=lat["disturb_time"], forks=forks)
     return {"episodes": int(len(lat["z"])), "steps": int(max_steps), "out": out}

@@ -33,6 +33,16 @@ A batch may weight each window's state loss (``Batch.state_weight``): windows
 of weight 0 train the actions only, so chunks whose states the history cannot
 foresee (a kick inside the chunk) teach the actions to read those states
 without teaching the state flow to imagine them.
+
+With ``revealed_only`` that weight follows the kick itself (``Batch.kick``,
+recorded by sim.data): a window whose chunk holds a kick at step k trains
+the state flow only if a slot it is shown as measured reveals the kick, a
+slot at offset q > k (the state after q actions; `measured_slots`). What
+the state flow learns is then p(Z | H, measured slots) with the kick in Z
+only where the measurements carry it: it carries a measured kick into the
+later slots, and never imagines one that nothing measured shows. A flow
+without measured slots (joint, or stage-wise without ``state_measured``)
+trains its states on the calm windows only; the actions train on all.
 """
 
 from __future__ import annotations
@@ -116,10 +126,24 @@ def spliced_context(key: jax.Array, state_flow, batch: Batch, offsets: jax.Array
     return jnp.where(later[..., None], predicted + (ctx - batch.z), ctx)
 
 
+def revealed_weight(batch: Batch, offsets: jax.Array, w: jax.Array | None) -> jax.Array:
+    """The state-loss weight [B] of `revealed_only`: `batch.state_weight` (1 when None) times 1 where the window's
+    chunk holds no kick (`batch.kick` < 0) or a measured slot reveals it (offset q > kick step, w [B, n_slots] the
+    measured slots, None for none), else 0."""
+    if batch.kick is None:
+        raise ValueError("revealed_only needs the kick step of every window (sim.data fork_kick; data generated "
+                         "before it was recorded has none): regenerate the demonstrations")
+    reach = jnp.zeros(batch.kick.shape, offsets.dtype) if w is None else jnp.max(jnp.where(w > 0, offsets, 0), axis=1)
+    weight = ((batch.kick < 0) | (reach > batch.kick)).astype(jnp.float32)
+    return weight if batch.state_weight is None else weight * batch.state_weight
+
+
 def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "uniform",
          context_noise: float = 0.05, later_noise: float = 0.0, context_splice: int = 0,
-         splice_fraction: float = 0.5) -> jax.Array:
+         splice_fraction: float = 0.5, revealed_only: bool = False) -> jax.Array:
     """Mean-squared velocity error of `model` on `batch` (scalar)."""
+    if revealed_only and arch == "world":
+        raise ValueError("revealed_only needs an arch with actions (joint or stagewise); got arch 'world'")
     k_tau, k_z, k_a, k_ctx = jax.random.split(key, 4)
     tau = sample_tau(k_tau, batch.z.shape[:1], tau_sampling)
     z_t, u_z = _path(k_z, batch.z, tau)
@@ -129,8 +153,10 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
     if arch == "joint":
         v_z, v_a = model(z_t, a_t, tau, batch.history, batch.task)
         n_z, n_a = u_z[0].size, u_a[0].size
+        weight = (revealed_weight(batch, slot_offsets(model.cfg.n_slots, model.cfg.state_stride), None)
+                  if revealed_only else batch.state_weight)
         # Per-coordinate mean over the whole joint chunk.
-        return (_state_mse(v_z, u_z, batch.state_weight) * n_z + _mse(v_a, u_a) * n_a) / (n_z + n_a)
+        return (_state_mse(v_z, u_z, weight) * n_z + _mse(v_a, u_a) * n_a) / (n_z + n_a)
     if arch == "stagewise":
         offsets = slot_offsets(model.cfg.n_slots, model.cfg.state_stride)
         ctx = action_context(k_ctx, batch, offsets, context_noise, later_noise)
@@ -143,7 +169,9 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
         measured = (measured_slots(jax.random.fold_in(k_ctx, 2), batch, offsets, context_noise)
                     if model.cfg.state_measured else None)
         v_z = model.state(z_t, tau, batch.history, batch.task, measured)
-        return _state_mse(v_z, u_z, batch.state_weight) + _mse(
+        weight = (revealed_weight(batch, offsets, None if measured is None else measured[1])
+                  if revealed_only else batch.state_weight)
+        return _state_mse(v_z, u_z, weight) + _mse(
             model.action(a_t, tau_a, batch.history, batch.task, ctx), u_a
         )
     raise ValueError(f"arch must be one of ('joint', 'stagewise', 'world'); got {arch!r}")

@@ -62,6 +62,10 @@ class TrainConfig:
     # stage-wise, flat layout: the state flow also reads the slots a sampler measured (models.config
     # WAMConfig.state_measured); needs data with observed windows
     state_measured: bool = False
+    # the state loss of a window whose chunk holds a kick counts only where a measured slot reveals the kick
+    # (models.objective.revealed_weight; without state_measured: only the calm windows train the states); needs
+    # data that records each fork's kick (sim.data fork_kick)
+    revealed_only: bool = False
     exclude_kick_futures: bool = True  # leave out windows whose future holds the episode's kick
     init: str = ""  # warm start from this checkpoint (same task, arch and config)
     val_fraction: float = 0.1  # fraction of episodes held out for the validation loss
@@ -103,6 +107,8 @@ class TrainConfig:
         if not 0 < self.splice_fraction <= 1 or (self.splice_fraction != 0.5 and not self.context_splice):
             raise ValueError(f"splice_fraction must be in (0, 1], and is read only with context_splice > 0; got "
                              f"{self.splice_fraction} with context_splice {self.context_splice}")
+        if self.revealed_only and self.arch == "world":
+            raise ValueError("revealed_only needs an arch with actions (joint or stagewise); got arch 'world'")
         if self.action_only_data and self.arch == "world":
             raise ValueError("action_only_data needs an arch with actions (joint or stagewise); got arch 'world'")
         if self.action_only_data and not self.data:
@@ -200,7 +206,7 @@ def make_step_fn(cfg: TrainConfig, mcfg: WAMConfig, graphdef, tx, demos: dataset
 
     def loss_fn(params, batch, key):
         return objective.loss(nnx.merge(graphdef, params), mcfg.arch, batch, key, cfg.tau_sampling, cfg.context_noise,
-                              cfg.later_noise, cfg.context_splice, cfg.splice_fraction)
+                              cfg.later_noise, cfg.context_splice, cfg.splice_fraction, cfg.revealed_only)
 
     def one(carry, key):
         (params, ema, opt_state), step, total = carry
@@ -277,8 +283,10 @@ def _load_demos(cfg: TrainConfig, load_source=latent_source):
     if all(forked):
         if len({(p[4].z.shape[1:], p[4].every) for p in parts}) != 1:
             raise ValueError(f"data sources {sources} differ in their forks' count, horizon or spacing")
+        kicks = [p[4].kick for p in parts]  # known for all sources, or unknown
         forks = dataset.Forked(np.concatenate([p[4].z for p in parts]), np.concatenate([p[4].a for p in parts]),
-                               parts[0][4].every, np.concatenate([p[4].lengths for p in parts]))
+                               parts[0][4].every, np.concatenate([p[4].lengths for p in parts]),
+                               None if any(k is None for k in kicks) else np.concatenate(kicks))
     return (*arrays, forks, {"task": cfg.task, "sources": [{"source": s, "episodes": int(len(p[0])), "meta": p[5]}
                                                            for s, p in zip(sources, parts, strict=True)]})
 
@@ -311,6 +319,9 @@ def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None =
     out.mkdir(parents=True, exist_ok=True)
     z, a, c, kick, forks, data_meta, state_weight = _load_all(cfg, load_source)
     _check_observed(cfg, forks)
+    if cfg.revealed_only and (forks is None or forks.kick is None):
+        raise ValueError(f"revealed_only needs self-consistent chunks that record each fork's kick (sim.data "
+                         f"fork_kick, recipe 'chunks'); the data {cfg.data!r} has none: regenerate it")
     train_idx, val_idx = dataset.split_episodes(len(z), cfg.val_fraction, cfg.seed)
     mcfg = model_config(cfg, z.shape[-1], a.shape[-1], c.shape[-1])
     start = None
@@ -388,7 +399,9 @@ def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None =
                  "steps_per_episode": int(z.shape[1] - 1), "meta": data_meta,
                  "windows": "self-consistent forks" if forks is not None else "main trajectory",
                  "windows_train": int(demos.index.shape[0]),
-                 **({"observed_windows": float(np.mean(forks.lengths > 0))} if forks is not None else {})},
+                 **({"observed_windows": float(np.mean(forks.lengths > 0))} if forks is not None else {}),
+                 **({"kicked_windows": float(np.mean(forks.kick >= 0))}
+                    if forks is not None and forks.kick is not None else {})},
         "final_train_loss": history[-1]["train_loss"] if history else None,
         "final_val_loss": history[-1]["val_loss"] if history else None,
         "wall_s_this_session": wall, "compile_and_first_call_s": (t_warm or t_start) - t_start,

@@ -45,7 +45,16 @@ Two recipes cut the training chunks (``DataConfig.recipe``):
   ``observe_max`` > 0 reads it (models.condition_map.with_observed): told
   that the sampler will observe the first o states, the model may learn
   kicks there and the fresh actions' reaction to them, while a chunk told o =
-  0 (synchronous, or a method without state feedback) stays calm.
+  0 (synchronous, or a method without state feedback) stays calm. With
+  ``observe_prefix="calm"`` the committed prefix is instead the plan that
+  the expert makes at the fork's start from the true state without the kick
+  (a kick-free copy of the fork run o steps): what a synchronous plan would
+  have committed, so an observed window holds no staleness beyond the kick
+  it has not yet seen, and one without a kick is a calm chunk told o.
+  Every fork records the fork step of the kick that fires inside it in
+  ``fork_kick`` (-1 for none): a slot at offset q (the state after q
+  actions) reveals a kick at step k iff q > k (models.objective uses it to
+  train the state flow only on kicks its measured slots reveal).
 * ``"trajectory"``: windows of the noisy main trajectory, labelled with the
   clean expert actions at its states (the states of a window are then not the
   consequences of its labels); kept for the A/B.
@@ -58,7 +67,8 @@ Layout of ``out/``:
                          recipe "chunks" adds fork_obs [E, F, H+1, d_obs] (fork_obs[:, f, 0] =
                          obs[:, fork_every * f]), fork_action [E, F, H, d_a] (executed in the fork),
                          fork_prefix int32 [E, F] (stale prefix length, 0 for none),
-                         fork_observed int32 [E, F] (observed window's o, 0 for none)
+                         fork_observed int32 [E, F] (observed window's o, 0 for none),
+                         fork_kick int32 [E, F] (fork step of the kick inside the fork, -1 for none)
     meta.json            task, task config, data config, per-shard counts and keys,
                          format version, total episodes, success rate
 
@@ -89,9 +99,10 @@ from sim.rollout import ActionNoise, Forks, rollout
 
 FORMAT_VERSION = 1
 ARRAY_KEYS = ("obs", "action", "label", "condition", "success", "disturb_time", "noise_std")
-FORK_KEYS = ("fork_obs", "fork_action", "fork_prefix", "fork_observed")
+FORK_KEYS = ("fork_obs", "fork_action", "fork_prefix", "fork_observed", "fork_kick")
 RECIPES = ("chunks", "trajectory")
 FORK_DISTURB = ("inherit", "off")
+OBSERVE_PREFIX = ("stale", "calm")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,6 +131,9 @@ class DataConfig:
     observe_fraction: float = 0.0  # forks that are observed windows (committed prefix o, maybe a kick in it)
     observe_kick_prob: float = 0.5  # observed windows with a kick that an observed state slot reveals
     observe_stride: int = 4  # steps per state slot of the model to be trained: where the observed slots lie
+    # an observed window's committed prefix: stale (the previous fork's plan plus stale_noise) | calm (the expert's
+    # plan from the fork's start, made without the kick)
+    observe_prefix: str = "stale"
 
     def __post_init__(self):
         if self.task not in registry.ALL:
@@ -150,6 +164,8 @@ class DataConfig:
                              f"got {self.stale_fraction} + {self.observe_fraction}")
         validation.check_range("observe_kick_prob", self.observe_kick_prob, 0.0, 1.0)
         validation.check_int("observe_stride", self.observe_stride, 1)
+        if self.observe_prefix not in OBSERVE_PREFIX:
+            raise ValueError(f"observe_prefix must be one of {OBSERVE_PREFIX}; got {self.observe_prefix!r}")
         if self.fork_kick_within > self.fork_horizon:
             raise ValueError(f"fork_kick_within must lie in [1, fork_horizon] = [1, {self.fork_horizon}]; "
                              f"got {self.fork_kick_within}")
@@ -178,6 +194,8 @@ def _identity(cfg: DataConfig, env: MjxTask) -> dict[str, Any]:
     """Everything that determines the dataset's content (compared on resume)."""
     data_config = dataclasses.asdict(cfg)
     data_config.pop("out")  # a moved dataset is still the same dataset
+    if data_config["observe_prefix"] == "stale":  # the default: datasets from before the option are the same
+        data_config.pop("observe_prefix")
     return json.loads(
         json.dumps(
             {
@@ -207,7 +225,8 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
 
     The carry is the previous fork's executed actions [H, d_a] (its plan); the
     record holds the fork's observations [H+1, d_obs], executed actions
-    [H, d_a] and stale prefix length [].
+    [H, d_a], stale prefix length [], observed-window length [] and the fork
+    step of its kick [] (-1 for none).
     """
     horizon, every = cfg.fork_horizon, cfg.fork_every
     if cfg.fork_kick_prob > 0 and not hasattr(env.config, "disturb_magnitude"):
@@ -230,6 +249,7 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
         kind_key, length_key, noise_key = jax.random.split(key, 3)
         kick_key = jax.random.fold_in(key, 11)
         state = own_kick(state, jax.random.fold_in(key, 7))
+        calm_start = state.replace(info=disturbance.without_future_kick(state.info))
         # One uniform draw picks the fork's kind: stale prefix, observed window or neither (`bernoulli` is
         # this comparison, so datasets without observed windows are the ones generated before they existed).
         # The first fork has no earlier plan to be stale against.
@@ -248,6 +268,15 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
         # The earlier plan's actions at this fork's env steps: the previous fork began `every` steps ago.
         earlier = jnp.roll(plan, -every, axis=0)
         prefix = earlier + cfg.stale_noise * jax.random.normal(noise_key, plan.shape)
+        if cfg.observe_prefix == "calm" and cfg.observe_fraction > 0:
+            # The synchronous plan at the fork's start: the expert run on a copy without the kick to come.
+            def calm_step(current, _):
+                action = jnp.clip(expert(current), -1.0, 1.0)
+                return env.step(current, action), action
+
+            _, calm = jax.lax.scan(calm_step, calm_start, None, length=cfg.stale_max)
+            calm = jnp.concatenate([calm, jnp.zeros((horizon - cfg.stale_max, calm.shape[-1]), calm.dtype)])
+            prefix = jnp.where(observed, calm, prefix)
 
         def step(current, k):
             action = jnp.clip(jnp.where(k < prefix_length, prefix[k], expert(current)), -1.0, 1.0)
@@ -255,9 +284,13 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
             return following, (following.obs, action)
 
         _, (obs, actions) = jax.lax.scan(step, state, jnp.arange(horizon))
+        # A kick fires at the start of step disturb_time (sim.disturbance.apply): fork step k = that - start.
+        k = state.info["disturb_time"] - state.info["step"]
         record = {"fork_obs": jnp.concatenate([state.obs[None], obs]), "fork_action": actions,
                   "fork_prefix": prefix_length.astype(jnp.int32),
-                  "fork_observed": jnp.where(observed, prefix_length, 0).astype(jnp.int32)}
+                  "fork_observed": jnp.where(observed, prefix_length, 0).astype(jnp.int32),
+                  "fork_kick": jnp.where((state.info["disturb_time"] >= 0) & (k >= 0) & (k < horizon), k,
+                                         -1).astype(jnp.int32)}
         return actions, record
 
     return Forks(every=every, run=run, init=jnp.zeros((horizon, env.action_size), jnp.float32))
@@ -328,6 +361,7 @@ def _shard_is_complete(path: pathlib.Path, index: int, episodes: int, env: MjxTa
                     "fork_action": (episodes, forks, horizon, env.action_size),
                     "fork_prefix": (episodes, forks),
                     "fork_observed": (episodes, forks),
+                    "fork_kick": (episodes, forks),
                 }
             shapes_ok = all(shard[k].shape == shape for k, shape in expected.items())
             return shapes_ok and int(shard["shard_index"]) == index
@@ -433,7 +467,8 @@ def load(out: str | os.PathLike) -> dict[str, Any]:
       ``condition`` [N, d_c], ``success`` [N], ``disturb_time`` [N],
       ``noise_std`` [N] and ``meta`` (the parsed meta.json); recipe "chunks"
       adds ``fork_obs`` [N, F, H+1, d_obs], ``fork_action`` [N, F, H, d_a],
-      ``fork_prefix`` [N, F], ``fork_observed`` [N, F] and ``fork_every``.
+      ``fork_prefix`` [N, F], ``fork_observed`` [N, F], ``fork_kick`` [N, F] (absent
+      from datasets written before it was recorded) and ``fork_every``.
     """
     out = pathlib.Path(out)
     meta_path = out / "meta.json"
@@ -444,6 +479,10 @@ def load(out: str | os.PathLike) -> dict[str, Any]:
         raise ValueError(f"dataset in {out} is incomplete; rerun generate with the same config")
     chunks = meta["data_config"].get("recipe", "trajectory") == "chunks"
     keys = ARRAY_KEYS + (FORK_KEYS if chunks else ())
+    if chunks:
+        with np.load(shard_path(out, meta["shards"][0]["index"])) as first:
+            if "fork_kick" not in first.files:  # written before kicks were recorded: unknown, not "none"
+                keys = tuple(k for k in keys if k != "fork_kick")
     parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     for shard in meta["shards"]:
         with np.load(shard_path(out, shard["index"])) as arrays:

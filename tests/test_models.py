@@ -812,3 +812,59 @@ def test_spliced_context_keeps_the_clean_slots_up_to_r_and_predicts_the_rest():
                 {"splice_fraction": 0.25}):
         with pytest.raises(ValueError, match=r"splice_fraction must be in \(0, 1\], and is read only with"):
             train.TrainConfig(arch="stagewise", **bad)
+
+
+def test_revealed_only_trains_the_states_on_the_kicks_that_measured_slots_reveal(tmp_path):
+    """models.objective.revealed_weight: a window's state weight is 1 where its chunk holds no kick or a measured
+    slot at offset q > the kick step shows it, else 0, times Batch.state_weight; the loss with revealed_only is
+    the loss at that weight, bitwise (joint: nothing is measured, so the calm windows; stage-wise with measured
+    slots: the weight of the slots the loss itself draws); and data without recorded kicks is refused."""
+    from models import objective
+
+    offsets = jnp.array([4, 8])
+    kick = jnp.array([-1, 3, 3, 10, 7], jnp.int32)
+    w = jnp.array([[0, 0], [1, 0], [0, 0], [1, 1], [1, 1]], jnp.float32)
+    batch = dataset.Batch(history=None, task=None, z=None, a=None, kick=kick)
+    np.testing.assert_array_equal(objective.revealed_weight(batch, offsets, w), [1, 1, 0, 0, 1])
+    np.testing.assert_array_equal(objective.revealed_weight(batch, offsets, None), [1, 0, 0, 0, 0])
+    weighted = batch._replace(state_weight=jnp.array([1.0, 1.0, 1.0, 1.0, 0.0]))
+    np.testing.assert_array_equal(objective.revealed_weight(weighted, offsets, w), [1, 1, 0, 0, 0])
+
+    key = jax.random.PRNGKey(4)
+    rng = np.random.default_rng(3)
+    window = _window_batch(5)._replace(kick=jnp.asarray(rng.integers(-1, 8, size=6), jnp.int32),
+                                       observed=jnp.asarray(rng.integers(0, 9, size=6), jnp.int32))
+    joint = _randomize_heads(wam.build(WAMConfig(arch="joint", **TINY | {"token_layout": "flat"})), seed=3)
+    np.testing.assert_array_equal(
+        objective.loss(joint, "joint", window, key, revealed_only=True),
+        objective.loss(joint, "joint", window._replace(state_weight=(window.kick < 0).astype(jnp.float32)), key))
+    cfg = WAMConfig(arch="stagewise", token_layout="flat", state_measured=True, **TINY)
+    stagewise = _randomize_heads(wam.build(cfg, 0), seed=2)
+    k_ctx = jax.random.split(key, 4)[3]
+    _, drawn = objective.measured_slots(jax.random.fold_in(k_ctx, 2), window, 4 * (1 + jnp.arange(cfg.n_slots)),
+                                        0.05)
+    weight = objective.revealed_weight(window, 4 * (1 + jnp.arange(cfg.n_slots)), drawn)
+    assert 0 < float(weight.sum()) < 6  # some kicked windows are revealed, some not
+    np.testing.assert_array_equal(objective.loss(stagewise, "stagewise", window, key, revealed_only=True),
+                                  objective.loss(stagewise, "stagewise", window._replace(state_weight=weight), key))
+    with pytest.raises(ValueError, match="revealed_only needs the kick step of every window"):
+        objective.loss(joint, "joint", window._replace(kick=None), key, revealed_only=True)
+    with pytest.raises(ValueError, match="revealed_only needs an arch with actions"):
+        train.TrainConfig(arch="world", revealed_only=True)
+    z, a, c = _synthetic(n_ep=2, steps=40, seed=8)
+    src = tmp_path / "unrecorded.npz"
+    dataset.save_latents(src, z, a, c, {"task": "push"}, forks=_forked(2, 10, 24, 4, seed=9))
+    with pytest.raises(ValueError, match="revealed_only needs self-consistent chunks that record each fork's kick"):
+        train.train(train.TrainConfig(data=str(src), revealed_only=True, steps=1, progress=False,
+                                      out=str(tmp_path / "run")))
+    kicks = np.full((2, 10), -1, np.int32)
+    kicks[1, 3] = 5
+    recorded = tmp_path / "recorded.npz"
+    dataset.save_latents(recorded, z, a, c, {"task": "push"},
+                         forks=_forked(2, 10, 24, 4, seed=9)._replace(kick=kicks))
+    back = dataset.load_latents(recorded)["forks"]
+    np.testing.assert_array_equal(back.kick, kicks)
+    np.testing.assert_array_equal(back.take(np.array([1])).kick, kicks[1:])
+    norm = normalize.fit(z, back.a, c)
+    demos = dataset.to_demos(z, a, c, norm, 24, forks=back)
+    assert int(dataset.window(demos, WAMConfig(arch="joint", d_z=4, d_a=2, d_c=2, horizon=24), 1, 3).kick) == 5

@@ -203,6 +203,9 @@ def test_calm_forks_drop_only_the_episodes_future_kick(tmp_path):
     np.testing.assert_array_equal(differs.any(-1), inside)
     first = differs.argmax(-1)
     np.testing.assert_array_equal(first[inside], np.broadcast_to(kick - t + 1, inside.shape)[inside])
+    # fork_kick records the kick's fork step where it fires inside the fork, -1 elsewhere (calm forks: none)
+    np.testing.assert_array_equal(inherit["fork_kick"], np.where(inside, kick - t, -1))
+    np.testing.assert_array_equal(calm["fork_kick"], -1)
     assert inside.sum() >= 8  # every episode is kicked inside the 24 steps: some forks see it
     with pytest.raises(ValueError, match="fork_disturb must be one of"):
         data.DataConfig(task="push", episodes=1, out=str(tmp_path), fork_disturb="never")
@@ -233,6 +236,7 @@ def test_fork_kicks_fire_in_the_first_steps_of_a_fork_and_leave_the_rest_unchang
     assert np.all((first[own] >= 1) & (first[own] <= 5)), first
     assert len(set(np.unique(first[own]))) >= 3  # kick steps spread over 0..4
     assert 0.25 < own.mean() < 0.75  # fork_kick_prob 0.5 of 48 forks
+    np.testing.assert_array_equal(half["fork_kick"], np.where(own, first - 1, -1))
     with pytest.raises(ValueError, match=r"fork_kick_within must lie in \[1, fork_horizon\] = \[1, 24\]"):
         data.DataConfig(task="push", episodes=1, out=str(tmp_path), fork_kick_within=25)
     with pytest.raises(ValueError, match="fork_kick_prob"):
@@ -277,5 +281,50 @@ def test_observed_windows_commit_the_earlier_plan_and_reveal_their_kick():
     np.testing.assert_array_equal(differs.any(-1), revealed > 0)
     first = differs.argmax(-1)
     assert np.all((first[revealed > 0] >= 1) & (first[revealed > 0] <= revealed[revealed > 0]))
+    np.testing.assert_array_equal(r1["fork_kick"][revealed > 0], first[revealed > 0] - 1)
+    np.testing.assert_array_equal(r1["fork_kick"][revealed == 0], -1)
     with pytest.raises(ValueError, match="stale_fraction \\+ observe_fraction must be at most 1"):
         data.DataConfig(task="push", episodes=1, out="x", stale_fraction=0.6, observe_fraction=0.5)
+
+
+def test_calm_prefix_is_the_kick_free_expert_plan():
+    """observe_prefix "calm": an observed window commits the expert's plan from the fork's start made without
+    the kick. Without kicks the window is then the plain expert fork (the same actions and states as a fork
+    that is no observed window, to float rounding); with a kick that a slot reveals, the prefix is unchanged by
+    it, the fork departs from its kick-free twin first at observation fork_kick + 1, and fork_kick < the last
+    observed slot's offset."""
+    import jax
+    import jax.numpy as jnp
+
+    def forks(fraction, p, prefix="calm"):
+        cfg = data.DataConfig(task="push", episodes=1, out="unused", disturb=False, fork_horizon=16, fork_every=4,
+                              stale_fraction=0.0, stale_max=8, stale_noise=0.0, observe_fraction=fraction,
+                              observe_kick_prob=p, observe_prefix=prefix,
+                              task_overrides={"episode_length": 24, "disturb_window": (5, 20)})
+        env = data.make_env(cfg)
+        return env, data.make_forks(env, registry.get_expert(env), cfg)
+
+    (env, plain), (_, calm), (_, kicked) = forks(0.0, 0.0), forks(1.0, 0.0), forks(1.0, 1.0)
+    state = env.reset(jax.random.PRNGKey(0))
+    for _ in range(3):
+        state = env.step(state, jnp.zeros(env.action_size))
+    plan = jax.random.uniform(jax.random.PRNGKey(1), plain.init.shape, minval=-0.5, maxval=0.5)
+    keys = jax.random.split(jax.random.PRNGKey(2), 32)
+    run = lambda f: jax.jit(jax.vmap(lambda k: f.run(state, plan, k)))(keys)  # noqa: E731
+    (a_plain, r_plain), (a_calm, r_calm), (a_kick, r_kick) = run(plain), run(calm), run(kicked)
+    o = np.asarray(r_calm["fork_observed"])
+    assert o.min() >= 1 and len(set(o.tolist())) >= 6
+    np.testing.assert_array_equal(r_plain["fork_observed"], 0)
+    np.testing.assert_allclose(a_calm, a_plain, atol=1e-6)
+    np.testing.assert_allclose(r_calm["fork_obs"], r_plain["fork_obs"], atol=1e-5)
+    assert np.abs(np.asarray(a_calm)[:, :8] - np.roll(np.asarray(plan), -4, axis=0)[None, :8]).max() > 0.1
+    for i, n in enumerate(o):
+        np.testing.assert_allclose(a_kick[i, :n], a_calm[i, :n], atol=1e-6)  # the kick never changes the prefix
+    revealed = 4 * (o // 4)
+    k = np.asarray(r_kick["fork_kick"])
+    np.testing.assert_array_equal(k[revealed == 0], -1)
+    assert np.all((k[revealed > 0] >= 0) & (k[revealed > 0] < revealed[revealed > 0]))
+    differs = np.abs(np.asarray(r_calm["fork_obs"]) - np.asarray(r_kick["fork_obs"])).max(-1) > 1e-3
+    np.testing.assert_array_equal(differs.argmax(-1)[revealed > 0], k[revealed > 0] + 1)
+    with pytest.raises(ValueError, match="observe_prefix must be one of"):
+        data.DataConfig(task="push", episodes=1, out="x", observe_prefix="fresh")

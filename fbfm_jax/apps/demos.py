@@ -28,7 +28,7 @@ def encode(task: str, demo: dict):
     forks = None
     if "fork_obs" in demo:  # recipe "chunks": the forks' states are encoded the same way
         forks = dataset.Forked(np.asarray(enc(jnp.asarray(demo["fork_obs"]))), demo["fork_action"],
-                               demo["fork_every"], demo.get("fork_observed"))
+                               demo["fork_every"], demo.get("fork_observed"), demo.get("fork_kick"))
     return z, forks
 
 
