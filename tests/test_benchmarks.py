@@ -390,3 +390,26 @@ def test_splice_summary_gap_is_the_mean_paired_difference_and_its_interval(tmp_p
     table = summarise(tmp_path)
     assert [(r["run"], r["splice_fraction"]) for r in table] == [("p0", 0.0), ("p_f50", 0.5)]
     assert table[0]["fbfm_minus_rtc"] == pytest.approx(0.2)
+
+
+def test_revealed_summary_reads_each_arms_gap_and_its_coupling_ratios(tmp_path):
+    """benchmarks.revealed_summary: an arm without its evaluation record is left out; the gap is the paired one
+    (wins - losses) / n; the state-clock evaluation and both coupling screens are read where present, the exact
+    context's ratio is its oracle distance over RTC's."""
+    from benchmarks.revealed_summary import summarise
+
+    row = {"episodes": 10, "vs_rtc_wins": 3, "vs_rtc_losses": 1, "vs_rtc_p": 0.6, "clipped_fraction": 0.01}
+    methods = [dict(row, method=m, success=s) for m, s in
+               (("sync", 0.9), ("none", 0.2), ("rtc", 0.2), ("fbfm", 0.4), ("fbfm_own_context", 0.3))]
+    (tmp_path / "a.json").write_text(json.dumps({"rows": methods}))
+    state = [dict(m, vs_rtc_wins=1, vs_rtc_losses=2) for m in methods]
+    (tmp_path / "a_state_clock.json").write_text(json.dumps({"rows": state}))
+    cell = {"fbfm_over_rtc": 0.8, "fbfm_instant_over_rtc": 0.5, "fbfm_out_of_range_fraction": 0.0,
+            "oracle_distance": {"none": 0.5, "rtc": 0.5, "fbfm": 0.4}, "oracle_distance_exact_context": 0.1}
+    (tmp_path / "push_stagewise_rv_a_kicked.json").write_text(json.dumps({"cells": [cell]}))
+    arms = {"a": ("push", "arm", str(tmp_path), "rv_a"), "missing": ("push", "arm", str(tmp_path), "rv_m")}
+    (entry,) = summarise(arms, tmp_path)
+    assert entry["run"] == "a" and entry["fbfm_minus_rtc"] == pytest.approx(0.2)
+    assert entry["state_clock_fbfm_minus_rtc"] == pytest.approx(-0.1)
+    assert entry["lockstep_fbfm_over_rtc"] == 0.8 and entry["lockstep_exact_context_over_rtc"] == pytest.approx(0.2)
+    assert "state_clock_fbfm_over_rtc" not in entry

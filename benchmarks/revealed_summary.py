@@ -1,0 +1,131 @@
+"""The revealed-only arms beside their controls: synchronous success, FBFM's paired gap to RTC under the lockstep
+and the state clock, and the kicked coupling screen's oracle ratios (campaign results/revealed).
+
+    python -m benchmarks.revealed_summary [--root results/revealed]
+
+Each arm is read from its evaluation records `<root>/<run>.json` and `<run>_state_clock.json` and its coupling
+records `results/coupling/<task>_stagewise_<screen>_kicked{,_state_clock}.json`; the controls come from the
+splice campaign (results/splice) the same way. Writes `revealed_gap.json` (the table, each gap with its 95%
+interval from the paired outcomes) and `revealed_gap.png` beside them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+
+from benchmarks.splice_summary import paired_gap
+
+# run -> (task, recipe in words, evaluation root, coupling screen name); controls first
+ARMS = {
+    "sm_f25": ("ball_stop", "observed windows, stale prefix (control)", "results/splice", "gs_sm_f25"),
+    "cpu_ocr": ("ball_stop", "observed windows, calm prefix, revealed-only", "results/revealed", "rv_cpu_ocr"),
+    "p_f50": ("push", "push recipe (control)", "results/splice", "gs_p_f50"),
+    "cpu_po": ("push", "push plus observed windows, calm prefix, revealed-only", "results/revealed", "rv_cpu_po"),
+}
+COUPLING = pathlib.Path("results/coupling")
+
+
+def _gap(rows: dict, method: str) -> dict:
+    r = rows[method]
+    gap, half = paired_gap(r["vs_rtc_wins"], r["vs_rtc_losses"], r["episodes"])
+    return {"minus_rtc": gap, "minus_rtc_ci95": half, "vs_rtc_p": r["vs_rtc_p"]}
+
+
+def _eval(path: pathlib.Path) -> dict | None:
+    if not path.is_file():
+        return None
+    return {r["method"]: r for r in json.loads(path.read_text())["rows"]}
+
+
+def _coupling(path: pathlib.Path) -> dict | None:
+    if not path.is_file():
+        return None
+    cell = json.loads(path.read_text())["cells"][0]
+    return {k: cell[k] for k in ("fbfm_over_rtc", "fbfm_instant_over_rtc", "fbfm_out_of_range_fraction")} | {
+        "exact_context_over_rtc": cell["oracle_distance_exact_context"] / cell["oracle_distance"]["rtc"]}
+
+
+def summarise(arms: dict = ARMS, coupling: pathlib.Path = COUPLING) -> list[dict]:
+    table = []
+    for run, (task, recipe, root, screen) in arms.items():
+        lock = _eval(pathlib.Path(root) / f"{run}.json")
+        if lock is None:
+            continue
+        entry = {"run": run, "task": task, "recipe": recipe,
+                 **{f"{m}_success": lock[m]["success"] for m in lock},
+                 "fbfm_clipped_fraction": lock["fbfm"]["clipped_fraction"],
+                 **{f"fbfm_{k}": v for k, v in _gap(lock, "fbfm").items()},
+                 **{f"fbfm_own_context_{k}": v for k, v in _gap(lock, "fbfm_own_context").items()}}
+        state = _eval(pathlib.Path(root) / f"{run}_state_clock.json")
+        if state is not None:
+            entry |= {"state_clock_rtc_success": state["rtc"]["success"],
+                      "state_clock_fbfm_success": state["fbfm"]["success"],
+                      "state_clock_fbfm_clipped_fraction": state["fbfm"]["clipped_fraction"],
+                      **{f"state_clock_fbfm_{k}": v for k, v in _gap(state, "fbfm").items()}}
+        for clock, suffix in (("lockstep", ""), ("state_clock", "_state_clock")):
+            screen_rec = _coupling(coupling / f"{task}_stagewise_{screen}_kicked{suffix}.json")
+            if screen_rec is not None:
+                entry |= {f"{clock}_{k}": v for k, v in screen_rec.items()}
+        table.append(entry)
+    return table
+
+
+def plot(table: list[dict], path: pathlib.Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_gap, ax_ratio) = plt.subplots(1, 2, figsize=(11, 4))
+    x = range(len(table))
+    for shift, clock, label in ((-0.12, "", "lockstep clock"), (0.12, "state_clock_", "state clock")):
+        ok = [i for i, r in enumerate(table) if f"{clock}fbfm_minus_rtc" in r]
+        ax_gap.errorbar([i + shift for i in ok], [100 * table[i][f"{clock}fbfm_minus_rtc"] for i in ok],
+                        yerr=[100 * table[i][f"{clock}fbfm_minus_rtc_ci95"] for i in ok], fmt="o", capsize=3,
+                        label=label)
+        key = "lockstep_fbfm_over_rtc" if not clock else "state_clock_fbfm_over_rtc"
+        ok = [i for i, r in enumerate(table) if key in r]
+        ax_ratio.plot([i + shift for i in ok], [table[i][key] for i in ok], "o", label=label)
+    ok = [i for i, r in enumerate(table) if "lockstep_fbfm_instant_over_rtc" in r]
+    ax_ratio.plot(ok, [table[i]["lockstep_fbfm_instant_over_rtc"] for i in ok], "x", color="grey",
+                  label="every observation at once (not runnable)")
+    ax_gap.axhline(0, color="grey", lw=0.8)
+    ax_ratio.axhline(0.7, color="red", lw=0.8, ls="--", label="issue's bar, 0.7")
+    ax_gap.set(ylabel="FBFM - RTC, points (95% interval)", title="Closed loop, 1000 paired episodes, delay 8")
+    ax_ratio.set(ylabel="FBFM / RTC oracle distance", title="Coupling screen, kicked launches")
+    for ax in (ax_gap, ax_ratio):
+        ax.set_xticks(list(x), [r["run"] for r in table], rotation=20)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--root", default="results/revealed")
+    args = parser.parse_args(argv)
+    from fbfm_jax.apps import provenance
+
+    root = pathlib.Path(args.root)
+    table = summarise()
+    if not table:
+        raise SystemExit("no evaluation records of the revealed-only arms or their controls")
+    record = {"purpose": __doc__.split("\n\n")[0].replace("\n", " "), "table": table,
+              "provenance": provenance.record("python -m benchmarks.revealed_summary --root " + args.root)}
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "revealed_gap.json").write_text(json.dumps(record, indent=1) + "\n")
+    plot(table, root / "revealed_gap.png")
+    for r in table:
+        print(f"{r['run']:8s} sync {100 * r['sync_success']:5.1f}  FBFM-RTC {100 * r['fbfm_minus_rtc']:+5.1f} "
+              f"+-{100 * r['fbfm_minus_rtc_ci95']:.1f}  ratio {r.get('lockstep_fbfm_over_rtc', float('nan')):.2f} / "
+              f"{r.get('state_clock_fbfm_over_rtc', float('nan')):.2f}")
+    print(f"wrote {root / 'revealed_gap.json'}, .png")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
