@@ -298,9 +298,11 @@ def steps_reading(root: pathlib.Path) -> list[str]:
 
 _FINDINGS = [  # (campaign, heading, narrative before the tables)
     ("headline", "The grid: every method on every shipped model",
-     "Every method on every shipped agent checkpoint (`bash benchmarks/gpu.sh OUT evidence`: the push models are "
-     "the flat ones trained from scratch on self-consistent chunks, section 'The flat models trained on a GPU', the "
-     "ball_stop joint one the flat model trained on the CPU on calm chunks, section 'ball_stop: which variance...'; "
+     "Every method on every shipped agent checkpoint (`bash benchmarks/gpu.sh OUT evidence`: the push joint model "
+     "is the flat one trained from scratch on self-consistent chunks, section 'The flat models trained on a GPU', "
+     "the push stage-wise one the flat model of section 'push and ball_stop: a state flow trained on the kicks...', "
+     "whose state flow reads the measured slots, the ball_stop joint one the flat model trained on the CPU on "
+     "calm chunks, section 'ball_stop: which variance...'; "
      "the ball_stop stage-wise and push_sequence ones keep their step-layout models; `cpu_eval_*` ran on the CPU), "
      "delay 8, execution horizon 8, chunks of 24 "
      "actions, 10 Euler steps, DreamZero's lockstep clock, task-default disturbances, kp 1, 1000 paired "
@@ -391,7 +393,7 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "its grid, its delay curve and the 16-action open-loop control of section 'ball_stop: success against the "
      "delay' at T = 0 (BID's candidates are then one chunk, so BID is NONE); "
      "`calm0_stagewise_t0` the CPU-trained calm stage-wise model and `ball_stop_stagewise_t0` the shipped one at "
-     "T = 0; `push_t0` and `kp_trust_region_push_*_t0` the shipped push models. The reading on ball_stop: the "
+     "T = 0; `push_t0` and `kp_trust_region_push_*_t0` the push models shipped then. The reading on ball_stop: the "
      "synchronous chunk's failures at T = 1 are mostly sampled variance (success up and the clipped fraction "
      "below 1% as T falls: 84.9% to 94.2% joint, 80.4% to 96.0% for the shipped stage-wise model), and every "
      "delayed method gains with it, all alike (5 to 6 points joint, 16 stage-wise): the noise is not "
@@ -474,7 +476,7 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "28.8), while with it FBFM's actions are larger and clipped more often (max norm 2.22 against 1.73). A context "
      "that splices measured slots into slots predicted without them is one the action flow never saw in training, "
      "so it answers with actions no chunk of the data holds (on the shipped step-layout model, whose actions stay "
-     "small, it costs 1.1 points: 20.6 against 21.7 without it). On the shipped push stage-wise model the refresh "
+     "small, it costs 1.1 points: 20.6 against 21.7 without it). On the push stage-wise model shipped then the refresh "
      "is all of FBFM's gain: +2.8 points over RTC (p 0.005) with 5.5% of the action coordinates clipped against "
      "2.2%, and +0.2 without it. Neither measured model is shipped: the observed windows cost them the synchronous "
      "chunk (26% and 21%), and trained for fewer steps than obs_stagewise they trail it in every method (the paired "
@@ -518,6 +520,44 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "interval (+2.3 p 0.011, +0.9 p 0.40, +1.8 p 0.092; clipped 5.0%, 4.0%, 3.8% against RTC's 2.4% to 3.3%) and "
      "without the refresh it is none (-0.3, -0.2, -1.2). None of these is shipped: none meets the issue's bars, and "
      "the shipped step-layout ball_stop model keeps a better synchronous chunk."),
+    ("revealed", "push and ball_stop: a state flow trained on the kicks its measured slots reveal",
+     "Section 'splice' left FBFM's shortfall in the state flow: a calm one does not carry a measured kick into the"
+     " later slots, and the one that reads the measured slots (`--state-measured`, trained on observed windows) "
+     "lost the synchronous chunk. Two switches go after the suspects: `fbfm data --observe-prefix calm` commits in"
+     " each observed window the expert's plan from the fork's start made without the kick (instead of the previous"
+     " fork's plan plus noise), and `fbfm train --revealed-only` counts a window's state loss only where no kick "
+     "fires in its chunk or a slot shown as measured reveals it (`sim.data` now records each fork's kick step), so"
+     " the state flow learns p(Z | H, measured slots) without imagining kicks that nothing measured shows. Flat "
+     "stage-wise models from scratch, one CPU core each for 50 minutes (`revealed.json` has the data commands; "
+     "each `*_train.json` its steps): `cpu_ocr` is ball_stop's `sm_f25` of section 'splice' with both switches; "
+     "`cpu_po` is push's `p_f50` plus 0.3 of the plain set's forks such observed windows, told o, with the "
+     "measured input and both switches; `cpu_pop` and `cpu_pot` are `cpu_po` without `--revealed-only` and without"
+     " `--state-measured`. 1000 paired disturbed episodes, delay 8, kp 1, under the lockstep clock and with the "
+     "clock over the state flow alone (`*_state_clock`, LingBot-VA's: the action flow runs once every transition "
+     "of the delay is in); `*_seed2` on fresh episodes; the screens are `*_rv_*` in section 'Coupling' and "
+     "[revealed_gap.png](../results/revealed/revealed_gap.png) plots the gaps and the oracle ratios beside the "
+     "controls. The reading: on push the recipe makes FBFM win, by a margin no earlier model here came near. "
+     "`cpu_po` keeps the synchronous chunk (100.0%) and under the lockstep clock FBFM solves 36.7% against RTC's "
+     "23.8% and NONE's 25.5% (+12.9 and +11.2 points, exact McNemar p 5e-17 and 1e-11; the control `p_f50`: +1.8, "
+     "p 0.092), and 37.0% against 25.4% and 28.6% on fresh episodes (p 9e-15 and 1.5e-7). With the state clock "
+     "FBFM solves 86.3% (fresh: 84.1%) against the same RTC and NONE (p < 1e-140); the control gains there too "
+     "(30.9% against RTC's 18.8%), so the clock is worth 12 points and the recipe 50 more. Without the refresh "
+     "(`fbfm_own_context`) FBFM still solves 70.7%: the state flow itself carries what the measured slots show "
+     "into the later ones. The screen agrees: FBFM's oracle distance on kicked launches is 0.77 of RTC's under "
+     "lockstep and 0.44 with the state clock (control 0.83 and 0.63), and the fresh actions' Jacobian on the "
+     "observed slots at tau 0.5 is 0.80 (control 0.53). FBFM's clipped fraction is 3.1% (state clock 2.7%) against"
+     " RTC's 2.4% and the synchronous chunk's 2.6%: the push expert's own actions leave the range that often, so "
+     "no method on this task's models comes under the issue's 1%. Both switches count: trained for 64k steps (the "
+     "cores were shared; `cpu_po` had 100k), `cpu_pop` (state loss on every kick) and `cpu_pot` (no measured "
+     "input) lead RTC by 11.0 and 8.6 points under lockstep and come to 52.8% and 52.9% with the state clock (RTC "
+     "15.6% and 16.7%), and without the measured input the refresh is all of the gain (`fbfm_own_context` 19.6%). "
+     "On ball_stop the same switches recover half of the synchronous chunk that the observed windows cost (47.7% "
+     "against `sm_f25`'s 32.7%; calm `c0_f25` 57.0%) and bring the screen under the issue's 0.7 for the first time"
+     " with a clock a robot can run (0.68 with the state clock, 0.79 lockstep), yet FBFM trails RTC in the closed "
+     "loop (20.4% against 27.2% lockstep, 20.8% with the state clock; clipped 4.4% and 5.2% against RTC's 1.6%): "
+     "nearer the delay-free replan on kicked launches, its larger actions cost ball_stop's episodes more than they"
+     " gain. `cpu_po` is shipped as `checkpoints/push_stagewise.ckpt` (its headline cell is "
+     "`headline/cpu_eval_push_stagewise`; the flat GPU model it replaces is in `results/flat_gpu/checkpoints/`)."),
     ("grid", "The grid on the earlier checkpoints (the A/B baseline)",
      "Every method on the checkpoints shipped before the push models were retrained (the push ones are kept in "
      "`results/grid/checkpoints/`, trained on windows of the noisy trajectory), delay 8, execution horizon 8, "
@@ -596,7 +636,7 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "same `fbfm predict` protocol on the CPU: 256 episodes, launch at step 40, 20 solver steps, uniform clock, "
      "the first 0, 10, 20 or 30 slots observed."),
     ("sw_kicks", "The stage-wise model fine-tuned on kicked forks",
-     "The shipped stage-wise push checkpoint, whose action flow reads the refreshed states most of all the models "
+     "The stage-wise push checkpoint shipped then, whose action flow reads the refreshed states most of all the models "
      "here, warm-started on the `models_listen` and `fork_kicks` chunks together (one eighth of the forks kicked) "
      "for 52 minutes on one core, against the shipped one on the same 300 paired episodes (disturbed, delay 8, "
      "kp 1). The coupling screens of both are under 'Coupling' (`shipped_push_stagewise_kicked*`, "
@@ -771,6 +811,12 @@ FINDINGS_PAIRS = [
        "a quarter of the contexts spliced, CPU") for method in ("sync", "rtc", "fbfm")),
     *(("splice/p0", f"splice/p_{f}", "push/stagewise", "fbfm", f"splice fraction {frac}, same budget")
       for f, frac in (("f25", "1/4"), ("f50", "1/2"))),
+    *(("splice/sm_f25", "revealed/cpu_ocr", "ball_stop/stagewise", method, "calm prefixes, revealed-only, CPU")
+      for method in ("sync", "rtc", "fbfm")),
+    *(("splice/p_f50", "revealed/cpu_po", "push/stagewise", method, "observed windows, measured input, revealed-only")
+      for method in ("sync", "none", "rtc", "fbfm")),
+    ("splice/p_f50_state_clock", "revealed/cpu_po_state_clock", "push/stagewise", "fbfm",
+     "observed windows, measured input, revealed-only; state clock"),
     *(("models_listen/finetuned_joint", "fork_kicks/kicked_joint", f"{task}/joint", method, "fork kicks")
       for task in ("push", "ball_stop") for method in ("sync", "none", "rtc", "fbfm")),
     *(("models_listen/finetuned_joint", "flat_cpu/flat_joint", f"{task}/joint", method, "flat, CPU-trained")

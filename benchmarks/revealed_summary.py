@@ -23,14 +23,22 @@ ARMS = {
     "cpu_ocr": ("ball_stop", "observed windows, calm prefix, revealed-only", "results/revealed", "rv_cpu_ocr"),
     "p_f50": ("push", "push recipe (control)", "results/splice", "gs_p_f50"),
     "cpu_po": ("push", "push plus observed windows, calm prefix, revealed-only", "results/revealed", "rv_cpu_po"),
+    "cpu_po_seed2": ("push", "cpu_po on fresh episodes (seed 2)", "results/revealed", "rv_cpu_po_seed2"),
+    "cpu_pop": ("push", "cpu_po without revealed-only", "results/revealed", "rv_cpu_pop"),
+    "cpu_pot": ("push", "cpu_po without the measured input", "results/revealed", "rv_cpu_pot"),
 }
 COUPLING = pathlib.Path("results/coupling")
 
 
 def _gap(rows: dict, method: str) -> dict:
-    r = rows[method]
-    gap, half = paired_gap(r["vs_rtc_wins"], r["vs_rtc_losses"], r["episodes"])
-    return {"minus_rtc": gap, "minus_rtc_ci95": half, "vs_rtc_p": r["vs_rtc_p"]}
+    """`method`'s paired gaps to RTC and to NONE, each with its 95% half-width and exact McNemar p."""
+    r, out = rows[method], {}
+    for base in ("rtc", "none"):
+        if r.get(f"vs_{base}_wins") is None:
+            continue
+        gap, half = paired_gap(r[f"vs_{base}_wins"], r[f"vs_{base}_losses"], r["episodes"])
+        out |= {f"minus_{base}": gap, f"minus_{base}_ci95": half, f"vs_{base}_p": r[f"vs_{base}_p"]}
+    return out
 
 
 def _eval(path: pathlib.Path) -> dict | None:
