@@ -3,10 +3,10 @@ and the state clock, and the kicked coupling screen's oracle ratios (campaign re
 
     python -m benchmarks.revealed_summary [--root results/revealed]
 
-Each arm is read from its evaluation records `<root>/<run>.json` and `<run>_state_clock.json` and its coupling
-records `results/coupling/<task>_stagewise_<screen>_kicked{,_state_clock}.json`; the controls come from the
-splice campaign (results/splice) the same way. Writes `revealed_gap.json` (the table, each gap with its 95%
-interval from the paired outcomes) and `revealed_gap.png` beside them.
+Each arm of ARMS is read from its evaluation records `<its root>/<run>.json` and `<run>_state_clock.json` and its
+coupling records `results/coupling/<task>_stagewise_<screen>_kicked{,_state_clock}.json`; the controls come from
+the splice campaign (results/splice) the same way. Writes `revealed_gap.json` (the table, each gap with its 95%
+interval from the paired outcomes) and `revealed_gap.png` into `--root`.
 """
 
 from __future__ import annotations

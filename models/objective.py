@@ -128,13 +128,14 @@ def spliced_context(key: jax.Array, state_flow, batch: Batch, offsets: jax.Array
 
 def revealed_weight(batch: Batch, offsets: jax.Array, w: jax.Array | None) -> jax.Array:
     """The state-loss weight [B] of `revealed_only`: `batch.state_weight` (1 when None) times 1 where the window's
-    chunk holds no kick (`batch.kick` < 0) or a measured slot reveals it (offset q > kick step, w [B, n_slots] the
-    measured slots, None for none), else 0."""
+    slots show no kick (`batch.kick` < 0, or at or past the last slot's offset: a fork longer than the chunk) or a
+    measured slot reveals it (offset q > kick step, w [B, n_slots] the measured slots, None for none), else 0."""
     if batch.kick is None:
         raise ValueError("revealed_only needs the kick step of every window (sim.data fork_kick; data generated "
-                         "before it was recorded has none): regenerate the demonstrations")
+                         "before it was recorded has none): regenerate the demonstrations and their latents")
     reach = jnp.zeros(batch.kick.shape, offsets.dtype) if w is None else jnp.max(jnp.where(w > 0, offsets, 0), axis=1)
-    weight = ((batch.kick < 0) | (reach > batch.kick)).astype(jnp.float32)
+    shown = (batch.kick >= 0) & (batch.kick < jnp.max(offsets))  # a kick some slot of the chunk shows
+    weight = (~shown | (reach > batch.kick)).astype(jnp.float32)
     return weight if batch.state_weight is None else weight * batch.state_weight
 
 

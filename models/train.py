@@ -320,8 +320,10 @@ def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None =
     z, a, c, kick, forks, data_meta, state_weight = _load_all(cfg, load_source)
     _check_observed(cfg, forks)
     if cfg.revealed_only and (forks is None or forks.kick is None):
+        sources = cfg.data + (f",{cfg.action_only_data}" if cfg.action_only_data else "")
         raise ValueError(f"revealed_only needs self-consistent chunks that record each fork's kick (sim.data "
-                         f"fork_kick, recipe 'chunks'); the data {cfg.data!r} has none: regenerate it")
+                         f"fork_kick, recipe 'chunks') in every source; some of {sources!r} do not: regenerate "
+                         f"them and re-export their latents")
     train_idx, val_idx = dataset.split_episodes(len(z), cfg.val_fraction, cfg.seed)
     mcfg = model_config(cfg, z.shape[-1], a.shape[-1], c.shape[-1])
     start = None

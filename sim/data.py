@@ -164,8 +164,10 @@ class DataConfig:
                              f"got {self.stale_fraction} + {self.observe_fraction}")
         validation.check_range("observe_kick_prob", self.observe_kick_prob, 0.0, 1.0)
         validation.check_int("observe_stride", self.observe_stride, 1)
-        if self.observe_prefix not in OBSERVE_PREFIX:
-            raise ValueError(f"observe_prefix must be one of {OBSERVE_PREFIX}; got {self.observe_prefix!r}")
+        if self.observe_prefix not in OBSERVE_PREFIX or (self.observe_prefix != "stale" and not self.observe_fraction):
+            raise ValueError(f"observe_prefix must be one of {OBSERVE_PREFIX}, and 'stale' unless observe_fraction "
+                             f"> 0 (it sets the observed windows' prefix); got {self.observe_prefix!r} with "
+                             f"observe_fraction {self.observe_fraction}")
         if self.fork_kick_within > self.fork_horizon:
             raise ValueError(f"fork_kick_within must lie in [1, fork_horizon] = [1, {self.fork_horizon}]; "
                              f"got {self.fork_kick_within}")
@@ -194,7 +196,9 @@ def _identity(cfg: DataConfig, env: MjxTask) -> dict[str, Any]:
     """Everything that determines the dataset's content (compared on resume)."""
     data_config = dataclasses.asdict(cfg)
     data_config.pop("out")  # a moved dataset is still the same dataset
-    if data_config["observe_prefix"] == "stale":  # the default: datasets from before the option are the same
+    # The default: a dataset from before the option keeps its identity (its shards, lacking fork_kick, are
+    # simulated again on resume, the same episodes with the kick steps recorded).
+    if data_config["observe_prefix"] == "stale":
         data_config.pop("observe_prefix")
     return json.loads(
         json.dumps(

@@ -822,18 +822,18 @@ def test_revealed_only_trains_the_states_on_the_kicks_that_measured_slots_reveal
     from models import objective
 
     offsets = jnp.array([4, 8])
-    kick = jnp.array([-1, 3, 3, 10, 7], jnp.int32)
-    w = jnp.array([[0, 0], [1, 0], [0, 0], [1, 1], [1, 1]], jnp.float32)
+    kick = jnp.array([-1, 3, 3, 7, 7, 4, 8], jnp.int32)  # 8: at the last slot's offset, which shows nothing of it
+    w = jnp.array([[0, 0], [1, 0], [0, 0], [1, 0], [1, 1], [1, 0], [0, 0]], jnp.float32)
     batch = dataset.Batch(history=None, task=None, z=None, a=None, kick=kick)
-    np.testing.assert_array_equal(objective.revealed_weight(batch, offsets, w), [1, 1, 0, 0, 1])
-    np.testing.assert_array_equal(objective.revealed_weight(batch, offsets, None), [1, 0, 0, 0, 0])
-    weighted = batch._replace(state_weight=jnp.array([1.0, 1.0, 1.0, 1.0, 0.0]))
-    np.testing.assert_array_equal(objective.revealed_weight(weighted, offsets, w), [1, 1, 0, 0, 0])
+    np.testing.assert_array_equal(objective.revealed_weight(batch, offsets, w), [1, 1, 0, 0, 1, 0, 1])
+    np.testing.assert_array_equal(objective.revealed_weight(batch, offsets, None), [1, 0, 0, 0, 0, 0, 1])
+    weighted = batch._replace(state_weight=jnp.array([1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0]))
+    np.testing.assert_array_equal(objective.revealed_weight(weighted, offsets, w), [1, 1, 0, 0, 0, 0, 1])
 
     key = jax.random.PRNGKey(4)
     rng = np.random.default_rng(3)
     window = _window_batch(5)._replace(kick=jnp.asarray(rng.integers(-1, 8, size=6), jnp.int32),
-                                       observed=jnp.asarray(rng.integers(0, 9, size=6), jnp.int32))
+                                       observed=jnp.full(6, 8, jnp.int32))
     joint = _randomize_heads(wam.build(WAMConfig(arch="joint", **TINY | {"token_layout": "flat"})), seed=3)
     np.testing.assert_array_equal(
         objective.loss(joint, "joint", window, key, revealed_only=True),
@@ -844,7 +844,8 @@ def test_revealed_only_trains_the_states_on_the_kicks_that_measured_slots_reveal
     _, drawn = objective.measured_slots(jax.random.fold_in(k_ctx, 2), window, 4 * (1 + jnp.arange(cfg.n_slots)),
                                         0.05)
     weight = objective.revealed_weight(window, 4 * (1 + jnp.arange(cfg.n_slots)), drawn)
-    assert 0 < float(weight.sum()) < 6  # some kicked windows are revealed, some not
+    unmeasured = objective.revealed_weight(window, 4 * (1 + jnp.arange(cfg.n_slots)), None)
+    assert float(unmeasured.sum()) < float(weight.sum()) < 6  # the measured slots reveal some kicks, not all
     np.testing.assert_array_equal(objective.loss(stagewise, "stagewise", window, key, revealed_only=True),
                                   objective.loss(stagewise, "stagewise", window._replace(state_weight=weight), key))
     with pytest.raises(ValueError, match="revealed_only needs the kick step of every window"):

@@ -304,7 +304,7 @@ def test_calm_prefix_is_the_kick_free_expert_plan():
         env = data.make_env(cfg)
         return env, data.make_forks(env, registry.get_expert(env), cfg)
 
-    (env, plain), (_, calm), (_, kicked) = forks(0.0, 0.0), forks(1.0, 0.0), forks(1.0, 1.0)
+    (env, plain), (_, calm), (_, kicked) = forks(0.0, 0.0, "stale"), forks(1.0, 0.0), forks(1.0, 1.0)
     state = env.reset(jax.random.PRNGKey(0))
     for _ in range(3):
         state = env.step(state, jnp.zeros(env.action_size))
@@ -326,5 +326,22 @@ def test_calm_prefix_is_the_kick_free_expert_plan():
     assert np.all((k[revealed > 0] >= 0) & (k[revealed > 0] < revealed[revealed > 0]))
     differs = np.abs(np.asarray(r_calm["fork_obs"]) - np.asarray(r_kick["fork_obs"])).max(-1) > 1e-3
     np.testing.assert_array_equal(differs.argmax(-1)[revealed > 0], k[revealed > 0] + 1)
+    # stale-prefix forks keep the earlier plan beside calm-prefix observed windows
+    cfg = data.DataConfig(task="push", episodes=1, out="unused", disturb=False, fork_horizon=16, fork_every=4,
+                          stale_fraction=0.5, stale_max=8, stale_noise=0.0, observe_fraction=0.5,
+                          observe_kick_prob=0.0, observe_prefix="calm",
+                          task_overrides={"episode_length": 24, "disturb_window": (5, 20)})
+    mixed = data.make_forks(env, registry.get_expert(env), cfg)
+    a_mixed, r_mixed = run(mixed)
+    n, o = np.asarray(r_mixed["fork_prefix"]), np.asarray(r_mixed["fork_observed"])
+    stale = (n > 0) & (o == 0)
+    assert stale.sum() >= 5 and (o > 0).sum() >= 5
+    earlier = np.roll(np.asarray(plan), -4, axis=0)
+    for i in np.flatnonzero(stale):
+        np.testing.assert_array_equal(np.asarray(a_mixed[i, : n[i]]), earlier[: n[i]])
+    for i in np.flatnonzero(o > 0):
+        np.testing.assert_allclose(a_mixed[i], a_plain[i], atol=1e-6)
     with pytest.raises(ValueError, match="observe_prefix must be one of"):
         data.DataConfig(task="push", episodes=1, out="x", observe_prefix="fresh")
+    with pytest.raises(ValueError, match="'stale' unless observe_fraction > 0"):
+        data.DataConfig(task="push", episodes=1, out="x", observe_prefix="calm")
