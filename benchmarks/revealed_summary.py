@@ -15,7 +15,7 @@ import argparse
 import json
 import pathlib
 
-from benchmarks.splice_summary import paired_gap
+from benchmarks.splice_summary import paired_gap, write_summary
 
 # run -> (task, recipe in words, evaluation root, coupling screen name); controls first
 ARMS = {
@@ -116,17 +116,11 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--root", default="results/revealed")
     args = parser.parse_args(argv)
-    from fbfm_jax.apps import provenance
-
     root = pathlib.Path(args.root)
     table = summarise()
     if not table:
         raise SystemExit("no evaluation records of the revealed-only arms or their controls")
-    record = {"purpose": __doc__.split("\n\n")[0].replace("\n", " "), "table": table,
-              "provenance": provenance.record("python -m benchmarks.revealed_summary --root " + args.root)}
-    root.mkdir(parents=True, exist_ok=True)
-    (root / "revealed_gap.json").write_text(json.dumps(record, indent=1) + "\n")
-    plot(table, root / "revealed_gap.png")
+    write_summary(root, "revealed_gap", __doc__, "benchmarks.revealed_summary", table, plot)
     for r in table:
         print(f"{r['run']:8s} sync {100 * r['sync_success']:5.1f}  FBFM-RTC {100 * r['fbfm_minus_rtc']:+5.1f} "
               f"+-{100 * r['fbfm_minus_rtc_ci95']:.1f}  ratio {r.get('lockstep_fbfm_over_rtc', float('nan')):.2f} / "

@@ -75,20 +75,27 @@ def plot(table: list[dict], path: pathlib.Path) -> None:
     plt.close(fig)
 
 
+def write_summary(root: pathlib.Path, stem: str, doc: str, module: str, table: list[dict], plot_fn) -> None:
+    """`<root>/<stem>.json` (the module docstring's first paragraph as purpose, the table, provenance) and
+    `<stem>.png` from `plot_fn(table, path)`."""
+    from fbfm_jax.apps import provenance
+
+    record = {"purpose": doc.split("\n\n")[0].replace("\n", " "), "table": table,
+              "provenance": provenance.record(f"python -m {module} --root {root}")}
+    root.mkdir(parents=True, exist_ok=True)
+    (root / f"{stem}.json").write_text(json.dumps(record, indent=1) + "\n")
+    plot_fn(table, root / f"{stem}.png")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--root", default="results/splice")
     args = parser.parse_args(argv)
-    from fbfm_jax.apps import provenance
-
     root = pathlib.Path(args.root)
     table = summarise(root)
     if not table:
         raise SystemExit(f"no evaluation records of the splice arms under {root}")
-    record = {"purpose": __doc__.split("\n\n")[0].replace("\n", " "), "table": table,
-              "provenance": provenance.record("python -m benchmarks.splice_summary --root " + args.root)}
-    (root / "splice_gap.json").write_text(json.dumps(record, indent=1) + "\n")
-    plot(table, root / "splice_gap.png")
+    write_summary(root, "splice_gap", __doc__, "benchmarks.splice_summary", table, plot)
     for r in table:
         print(f"{r['run']:8s} sync {100 * r['sync_success']:5.1f}  FBFM-RTC {100 * r['fbfm_minus_rtc']:+5.1f} "
               f"+-{100 * r['fbfm_minus_rtc_ci95']:.1f}  own-RTC {100 * r['fbfm_own_context_minus_rtc']:+5.1f}")

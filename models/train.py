@@ -107,10 +107,9 @@ class TrainConfig:
         if not 0 < self.splice_fraction <= 1 or (self.splice_fraction != 0.5 and not self.context_splice):
             raise ValueError(f"splice_fraction must be in (0, 1], and is read only with context_splice > 0; got "
                              f"{self.splice_fraction} with context_splice {self.context_splice}")
-        if self.revealed_only and self.arch == "world":
-            raise ValueError("revealed_only needs an arch with actions (joint or stagewise); got arch 'world'")
-        if self.action_only_data and self.arch == "world":
-            raise ValueError("action_only_data needs an arch with actions (joint or stagewise); got arch 'world'")
+        for name in ("revealed_only", "action_only_data"):  # both shape the action and state losses together
+            if getattr(self, name) and self.arch == "world":
+                raise ValueError(f"{name} needs an arch with actions (joint or stagewise); got arch 'world'")
         if self.action_only_data and not self.data:
             raise ValueError("action_only_data needs data named explicitly (the windows that train the states)")
         if self.mlp_ratio < 0:

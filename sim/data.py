@@ -253,7 +253,7 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
         kind_key, length_key, noise_key = jax.random.split(key, 3)
         kick_key = jax.random.fold_in(key, 11)
         state = own_kick(state, jax.random.fold_in(key, 7))
-        calm_start = state.replace(info=disturbance.without_future_kick(state.info))
+        calm_start = state  # before the observed window's kick below
         # One uniform draw picks the fork's kind: stale prefix, observed window or neither (`bernoulli` is
         # this comparison, so datasets without observed windows are the ones generated before they existed).
         # The first fork has no earlier plan to be stale against.
@@ -278,6 +278,7 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
                 action = jnp.clip(expert(current), -1.0, 1.0)
                 return env.step(current, action), action
 
+            calm_start = calm_start.replace(info=disturbance.without_future_kick(calm_start.info))
             _, calm = jax.lax.scan(calm_step, calm_start, None, length=cfg.stale_max)
             calm = jnp.concatenate([calm, jnp.zeros((horizon - cfg.stale_max, calm.shape[-1]), calm.dtype)])
             prefix = jnp.where(observed, calm, prefix)
@@ -293,8 +294,7 @@ def make_forks(env: MjxTask, expert, cfg: DataConfig) -> Forks:
         record = {"fork_obs": jnp.concatenate([state.obs[None], obs]), "fork_action": actions,
                   "fork_prefix": prefix_length.astype(jnp.int32),
                   "fork_observed": jnp.where(observed, prefix_length, 0).astype(jnp.int32),
-                  "fork_kick": jnp.where((state.info["disturb_time"] >= 0) & (k >= 0) & (k < horizon), k,
-                                         -1).astype(jnp.int32)}
+                  "fork_kick": jnp.where((k >= 0) & (k < horizon), k, -1).astype(jnp.int32)}  # none: k < 0
         return actions, record
 
     return Forks(every=every, run=run, init=jnp.zeros((horizon, env.action_size), jnp.float32))
