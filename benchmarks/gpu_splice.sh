@@ -14,9 +14,10 @@
 #   push    push chunks, the shipped push models' first set;  pushk  the same with a quarter of the forks kicked
 #   obsc    obs with each observed window's prefix the expert's kick-free plan (--observe-prefix calm)
 #   obsc25  obsc with a quarter of the forks observed windows;  pusho  push plus 0.3 of the forks such windows
+#   bso / bsk  ball_stop built as pusho / pushk (forks inherit the episode's kick, 30% stale prefixes)
 # the arms of RUNS ("TAG:TASK:DATA:ACTION_ONLY:FLAGS", DATA and ACTION_ONLY variants joined by '+', ACTION_ONLY
 # the sets whose windows train the actions only (--action-only-data), FLAGS the extra `fbfm train` flags with ','
-# for ' '), by default:
+# for ' ', `--arch,joint` among them for a joint arm), by default:
 #   c0        calm0, the plain objective (the control)
 #   c0_f25    calm0, --context-splice 8 --splice-fraction 0.25
 #   c0_f50    calm0, --context-splice 8 (a half)
@@ -44,7 +45,9 @@ declare -A SPEC=([calm0]="ball_stop $EPISODES 0 0.0 off 0.0 0.0 0.5 stale"
                  [kick05]="ball_stop $EPISODES 1 0.5 off 0.0 0.0 0.5 stale"
                  [push]="push $PUSH_EPISODES 0 0.0 inherit 0.3 0.0 0.5 stale"
                  [pushk]="push $PUSH_EPISODES 0 0.25 inherit 0.3 0.0 0.5 stale"
-                 [pusho]="push $PUSH_EPISODES 0 0.0 inherit 0.3 0.3 0.5 calm")
+                 [pusho]="push $PUSH_EPISODES 0 0.0 inherit 0.3 0.3 0.5 calm"
+                 [bso]="ball_stop $EPISODES 0 0.0 inherit 0.3 0.3 0.5 calm"
+                 [bsk]="ball_stop $EPISODES 0 0.25 inherit 0.3 0.0 0.5 stale")
 mkdir -p "$G/ck" "$G/s1"
 for v in $(for run in $RUNS; do IFS=: read -r _ _ data only _ <<< "$run"; echo "${data//+/ } ${only//+/ }"; done \
            | tr ' ' '\n' | sort -u); do
