@@ -3,7 +3,8 @@ and the state clock, and the kicked coupling screen's oracle ratios (campaign re
 
     python -m benchmarks.revealed_summary [--root results/revealed]
 
-Each arm of ARMS is read from its evaluation records `<its root>/<run>.json` and `<run>_state_clock.json` and its
+Each arm of ARMS is read from its evaluation records `<its root>/<run>.json`, `<run>_state_clock.json` and
+`<run>_t0.json` (temperature 0; the last two where they exist) and its
 coupling records `results/coupling/<task>_stagewise_<screen>_kicked{,_state_clock}.json`; the controls come from
 the splice campaign (results/splice) the same way. Writes `revealed_gap.json` (the table, each gap with its 95%
 interval from the paired outcomes) and `revealed_gap.png` into `--root`.
@@ -32,6 +33,8 @@ COUPLING = pathlib.Path("results/coupling")
 
 def _gap(rows: dict, method: str) -> dict:
     """`method`'s paired gaps to RTC and to NONE, each with its 95% half-width and exact McNemar p."""
+    if method not in rows:  # a control evaluated without this method
+        return {}
     r, out = rows[method], {}
     for base in ("rtc", "none"):
         if r.get(f"vs_{base}_wins") is None:
@@ -72,6 +75,11 @@ def summarise(arms: dict = ARMS, coupling: pathlib.Path = COUPLING) -> list[dict
                       "state_clock_fbfm_success": state["fbfm"]["success"],
                       "state_clock_fbfm_clipped_fraction": state["fbfm"]["clipped_fraction"],
                       **{f"state_clock_fbfm_{k}": v for k, v in _gap(state, "fbfm").items()}}
+        cold = _eval(pathlib.Path(root) / f"{run}_t0.json")  # temperature 0: the flow from the noise's mean
+        if cold is not None:
+            entry |= {f"t0_{m}_success": cold[m]["success"] for m in cold} | {
+                "t0_fbfm_clipped_fraction": cold["fbfm"]["clipped_fraction"],
+                **{f"t0_fbfm_{k}": v for k, v in _gap(cold, "fbfm").items()}}
         for clock, suffix in (("lockstep", ""), ("state_clock", "_state_clock")):
             screen_rec = _coupling(coupling / f"{task}_stagewise_{screen}_kicked{suffix}.json")
             if screen_rec is not None:

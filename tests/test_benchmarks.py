@@ -414,4 +414,45 @@ def test_revealed_summary_reads_each_arms_gap_and_its_coupling_ratios(tmp_path):
     assert entry["fbfm_minus_none"] == pytest.approx(0.4) and entry["fbfm_vs_none_p"] == 0.1
     assert entry["state_clock_fbfm_minus_rtc"] == pytest.approx(-0.1)
     assert entry["lockstep_fbfm_over_rtc"] == 0.8 and entry["lockstep_exact_context_over_rtc"] == pytest.approx(0.2)
-    assert "state_clock_fbfm_over_rtc" not in entry
+    assert "state_clock_fbfm_over_rtc" not in entry and "t0_fbfm_minus_rtc" not in entry
+    # a control evaluated without fbfm_own_context, with a temperature-0 record beside it
+    (tmp_path / "c.json").write_text(json.dumps({"rows": methods[:4]}))
+    cold = [dict(m, vs_rtc_wins=0, vs_rtc_losses=5, success=0.5) for m in methods[:4]]
+    (tmp_path / "c_t0.json").write_text(json.dumps({"rows": cold}))
+    (control,) = summarise({"c": ("push", "control", str(tmp_path), "rv_c")}, tmp_path)
+    assert not any(k.startswith("fbfm_own_context_") for k in control)
+    assert control["t0_fbfm_minus_rtc"] == pytest.approx(-0.5) and control["t0_sync_success"] == 0.5
+
+
+def test_outcome_split_bins_paired_outcomes_by_the_episodes_kick_step(tmp_path):
+    """benchmarks.outcome_split: chunks are read in episode order across method groups; episodes without a kick
+    come first, each bin [lo, lo + w) holds exactly its kick steps, empty bins are left out; the kick steps are
+    the ones the evaluation's resets draw (none with disturbances off, all inside the task's window)."""
+    from benchmarks.outcome_split import kick_steps, outcomes, split
+    from fbfm_jax.apps import store as S
+    from sim import registry
+
+    methods = ("rtc", "fbfm", "bid")  # bid is a group of its own
+    rng = np.random.default_rng(0)
+    full = {m: {"success": rng.random(6) < 0.5, "clipped_fraction": rng.random(6).astype(np.float32),
+                "max_action_norm": rng.random(6).astype(np.float32)} for m in methods}
+    for group in S.groups(methods):
+        for start, size in S.chunks(6, 4):
+            np.savez(S.chunk_path(tmp_path, "push", "joint", group, start),
+                     **{f"{m}/{f}": v[start:start + size] for m in group for f, v in full[m].items()})
+    read = outcomes(tmp_path, "push", "joint", methods, 6, 4)
+    for m in methods:
+        for f in full[m]:
+            np.testing.assert_array_equal(read[m][f], full[m][f])
+    kick = np.array([-1, 3, 4, 9, -1, 14])
+    rows = split(kick, read, 5)
+    assert [(r["kick"], r["episodes"]) for r in rows] == [("no kick", 2), ("0-4", 2), ("5-9", 1), ("10-14", 1)]
+    assert rows[1]["fbfm"]["success"] == pytest.approx(full["fbfm"]["success"][[1, 2]].mean())
+    assert rows[0]["rtc"]["max_action_norm"] == pytest.approx(full["rtc"]["max_action_norm"][[0, 4]].max())
+    with pytest.raises(ValueError, match="--bin"):
+        split(kick, read, 0)
+
+    lo, hi = registry.default_config("ball_stop").disturb_window
+    steps = kick_steps("ball_stop", 0, 64, "default")
+    assert ((steps == -1) | ((steps >= lo) & (steps < hi))).all() and 0 < (steps >= 0).sum() < 64
+    assert (kick_steps("ball_stop", 0, 64, "off") == -1).all()
