@@ -115,7 +115,7 @@ def main(argv=None) -> int:
                 print(f"{'':{len(task) + len(arch) + 2}s}{r['kick']:>8s} {r['episodes']:4d} "
                       + " ".join(f"{100 * r[m]['success']:12.1f}" for m in cfg["methods"]))
     name = store.name + "_by_kick"
-    record = {"store": str(store), "bin": args.bin, "cells": cells,
+    record = {"kind": "outcome_split", "store": str(store), "bin": args.bin, "cells": cells,
               "provenance": provenance.record(f"python -m benchmarks.outcome_split {store} --bin {args.bin}")}
     atomic_write_text(store.parent / f"{name}.json", json.dumps(record, indent=1) + "\n")
     for c in cells:

@@ -111,8 +111,8 @@ def kind(record: dict) -> str:
     cells = record.get("cells")
     if isinstance(cells, list) and cells and "oracle_distance" in cells[0]:
         return "coupling"
-    if record.get("kind") == "delay_curve":
-        return "delay_curve"
+    if record.get("kind") in ("delay_curve", "outcome_split"):
+        return record["kind"]
     if "methods" in record and "rows" in record:
         return "eval"
     if "order" in record and "rows" in record:
@@ -310,10 +310,25 @@ def delay_table(camp: Campaign, run: str) -> list[str]:
                   f"{link(camp.rel(run, '.png'))}; {provenance(record)}.", ""]
 
 
+def split_table(camp: Campaign, run: str) -> list[str]:
+    """`benchmarks.outcome_split`: success % per method over the episodes without a kick and per kick-step bin."""
+    record, out = camp.runs[run], []
+    for cell in record["cells"]:
+        methods = [m for m in cell["rows"][0] if m not in ("kick", "episodes")]
+        out += [f"{cell['task']} / {cell['arch']}:", "",
+                "| kick step | episodes | " + " | ".join(METHOD_NAMES.get(m, m) for m in methods) + " |",
+                "|---" * (2 + len(methods)) + "|"]
+        out += [f"| {r['kick']} | {r['episodes']} | " + " | ".join(f"{100 * r[m]['success']:.1f}" for m in methods)
+                + " |" for r in cell["rows"]] + [""]
+    return out + [f"Success % of the store {link(record['store'])}'s episodes, split by the step of each episode's "
+                  f"kick (bins of {record['bin']}). Record {link(camp.rel(run))}; plot {link(camp.rel(run, '.png'))}; "
+                  f"{provenance(record)}.", ""]
+
+
 def run_section(camp: Campaign, run: str) -> list[str]:
     record = camp.runs[run]
     render = {"eval": eval_table, "sweep": sweep_table, "predict": predict_table, "mechanism": mechanism_table,
-              "coupling": coupling_table, "delay_curve": delay_table}
+              "coupling": coupling_table, "delay_curve": delay_table, "outcome_split": split_table}
     k = kind(record)
     if k in render:
         return [f"### {camp.name}/{run}", ""] + render[k](camp, run)

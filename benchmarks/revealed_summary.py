@@ -27,6 +27,11 @@ ARMS = {
     "cpu_po_seed2": ("push", "cpu_po on fresh episodes (seed 2)", "results/revealed", "rv_cpu_po_seed2"),
     "cpu_pop": ("push", "cpu_po without revealed-only", "results/revealed", "rv_cpu_pop"),
     "cpu_pot": ("push", "cpu_po without the measured input", "results/revealed", "rv_cpu_pot"),
+    "cpu_bok": ("ball_stop", "cpu_ocr plus calm forks a quarter kicked, half the contexts spliced", "results/revealed",
+                "rv_cpu_bok"),
+    "shipped_push_sequence": ("push_sequence", "the shipped step-layout model, earlier recipe (control)",
+                              "results/revealed", "none"),
+    "cpu_sqo": ("push_sequence", "cpu_po's recipe", "results/revealed", "rv_cpu_sqo"),
 }
 COUPLING = pathlib.Path("results/coupling")
 
