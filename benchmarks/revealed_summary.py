@@ -4,10 +4,10 @@ and the state clock, and the kicked coupling screen's oracle ratios (campaign re
     python -m benchmarks.revealed_summary [--root results/revealed]
 
 Each arm of ARMS is read from its evaluation records `<its root>/<run>.json`, `<run>_state_clock.json` and
-`<run>_t0.json` (temperature 0; the last two where they exist) and its
-coupling records `results/coupling/<task>_stagewise_<screen>_kicked{,_state_clock}.json`; the controls come from
-the splice campaign (results/splice) the same way. Writes `revealed_gap.json` (the table, each gap with its 95%
-interval from the paired outcomes) and `revealed_gap.png` into `--root`.
+`<run>_t0.json` (temperature 0; the last two where they exist) and its coupling records
+`results/coupling/<task>_<arch>_<screen>_kicked{,_state_clock}.json`; the controls come from the splice campaign
+(results/splice) and the headline (results/headline) the same way. Writes `revealed_gap.json` (the table, each gap
+with its 95% interval from the paired outcomes) and `revealed_gap.png` into `--root`.
 """
 
 from __future__ import annotations
@@ -29,9 +29,11 @@ ARMS = {
     "cpu_pot": ("push", "cpu_po without the measured input", "results/revealed", "rv_cpu_pot"),
     "cpu_bok": ("ball_stop", "cpu_ocr plus calm forks a quarter kicked, half the contexts spliced", "results/revealed",
                 "rv_cpu_bok"),
-    "shipped_push_sequence": ("push_sequence", "the shipped step-layout model, earlier recipe (control)",
-                              "results/revealed", "none"),
+    "gpu_eval_push_sequence_stagewise": ("push_sequence", "the shipped step-layout model, earlier recipe (control)",
+                                         "results/headline", "none"),
     "cpu_sqo": ("push_sequence", "cpu_po's recipe", "results/revealed", "rv_cpu_sqo"),
+    "gpu_eval_push_joint": ("push", "the shipped flat joint model, push recipe (control)", "results/headline", "none"),
+    "cpu_jpo": ("push", "joint, cpu_po's data, told o, revealed-only", "results/revealed", "rv_cpu_jpo"),
 }
 COUPLING = pathlib.Path("results/coupling")
 
@@ -69,7 +71,8 @@ def summarise(arms: dict = ARMS, coupling: pathlib.Path = COUPLING) -> list[dict
         lock = _eval(pathlib.Path(root) / f"{run}.json")
         if lock is None:
             continue
-        entry = {"run": run, "task": task, "recipe": recipe,
+        arch = next(iter(lock.values()))["arch"]
+        entry = {"run": run, "task": task, "arch": arch, "recipe": recipe,
                  **{f"{m}_success": lock[m]["success"] for m in lock},
                  "fbfm_clipped_fraction": lock["fbfm"]["clipped_fraction"],
                  **{f"fbfm_{k}": v for k, v in _gap(lock, "fbfm").items()},
@@ -86,7 +89,7 @@ def summarise(arms: dict = ARMS, coupling: pathlib.Path = COUPLING) -> list[dict
                 "t0_fbfm_clipped_fraction": cold["fbfm"]["clipped_fraction"],
                 **{f"t0_fbfm_{k}": v for k, v in _gap(cold, "fbfm").items()}}
         for clock, suffix in (("lockstep", ""), ("state_clock", "_state_clock")):
-            screen_rec = _coupling(coupling / f"{task}_stagewise_{screen}_kicked{suffix}.json")
+            screen_rec = _coupling(coupling / f"{task}_{arch}_{screen}_kicked{suffix}.json")
             if screen_rec is not None:
                 entry |= {f"{clock}_{k}": v for k, v in screen_rec.items()}
         table.append(entry)

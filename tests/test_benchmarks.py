@@ -398,7 +398,8 @@ def test_revealed_summary_reads_each_arms_gap_and_its_coupling_ratios(tmp_path):
     context's ratio is its oracle distance over RTC's."""
     from benchmarks.revealed_summary import summarise
 
-    row = {"episodes": 10, "vs_rtc_wins": 3, "vs_rtc_losses": 1, "vs_rtc_p": 0.6, "clipped_fraction": 0.01,
+    row = {"arch": "stagewise", "episodes": 10, "vs_rtc_wins": 3, "vs_rtc_losses": 1, "vs_rtc_p": 0.6,
+           "clipped_fraction": 0.01,
            "vs_none_wins": 4, "vs_none_losses": 0, "vs_none_p": 0.1}
     methods = [dict(row, method=m, success=s) for m, s in
                (("sync", 0.9), ("none", 0.2), ("rtc", 0.2), ("fbfm", 0.4), ("fbfm_own_context", 0.3))]
