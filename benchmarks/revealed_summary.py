@@ -33,7 +33,16 @@ ARMS = {
                                          "results/headline", "none"),
     "cpu_sqo": ("push_sequence", "cpu_po's recipe", "results/revealed", "rv_cpu_sqo"),
     "gpu_eval_push_joint": ("push", "the shipped flat joint model, push recipe (control)", "results/headline", "none"),
-    "cpu_jpo": ("push", "joint, cpu_po's data, told o, revealed-only", "results/revealed", "rv_cpu_jpo"),
+    "gpu_jpo": ("push", "joint, cpu_po's data, told o, revealed-only (H100-trained)", "results/revealed", "none"),
+    "gpu_eval_ball_stop_stagewise": ("ball_stop", "the shipped flat stage-wise model, earlier recipe (control)",
+                                     "results/headline", "none"),
+    "gpu_bps": ("ball_stop", "cpu_po's recipe on ball_stop sets built as push's (H100-trained)", "results/revealed",
+                "none"),
+    "gpu_bpo": ("ball_stop", "gpu_bps with half the contexts spliced (H100-trained)", "results/revealed", "none"),
+    "cpu_eval_ball_stop_joint": ("ball_stop", "the shipped flat joint model, earlier recipe (control)",
+                                 "results/headline", "none"),
+    "gpu_jbo": ("ball_stop", "joint on gpu_bps's data, told o, revealed-only (H100-trained)", "results/revealed",
+                "none"),
 }
 COUPLING = pathlib.Path("results/coupling")
 
