@@ -26,7 +26,7 @@ METHOD_ORDER = ("sync", "none", "rtc", "rtc_exp", "bid", "fbfm", "fbfm_exp")
 
 
 # Settings that must agree across the records of one curve (only the delay and the execution horizon vary).
-SHARED = ("temperature", "kp", "num_steps", "solver", "clock", "disturb")
+SHARED = ("temperature", "kp", "num_steps", "solver", "clock", "clock_stages", "disturb")
 
 
 def shared_settings(records: list[dict]) -> dict:

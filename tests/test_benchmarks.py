@@ -230,7 +230,7 @@ def test_program_outputs_compare_flags_every_kind_of_difference(tmp_path, capsys
 def test_delay_curve_groups_rows_by_cell_and_method_sorted_by_delay():
     """benchmarks.delay_curve: one point per record's delay, sync (no delay of its own) left out, points sorted
     by delay, two records at the same delay refused, and so are records at different temperatures (a record
-    before the flag counts as temperature 1)."""
+    before the flag counts as temperature 1) or clocks."""
     from benchmarks import delay_curve
 
     def record(delay, success):
@@ -250,6 +250,10 @@ def test_delay_curve_groups_rows_by_cell_and_method_sorted_by_delay():
     warm = record(2, 0.9)
     warm["config"]["temperature"] = 1.0
     assert delay_curve.shared_settings([record(8, 0.3), warm])["temperature"] == 1.0
+    state = record(2, 0.9)
+    state["config"]["clock_stages"] = "state"  # the state clock is another program: not one curve with lockstep's
+    with pytest.raises(ValueError, match=r"the records differ in clock_stages \(both, state\)"):
+        delay_curve.curves([record(8, 0.3), state])
 
 
 def test_clip_bound_is_the_largest_normalised_token_norm_rounded_up():
