@@ -234,7 +234,8 @@ def chunk_program(graphdef, params, cfg, with_world: bool = True, native_every: 
         common["reuse"] = native_every > 1
         if cfg.arch == "joint":
             sched = samplers.make_schedule(solvers.flow_times(k), clock.lockstep_clock(k, 8), native)
-            return samplers.sample_joint(lambda x_, t_: p.field(x_, t_, cond), x, cons, gp, sched, **common).x
+            return samplers.sample_joint(rollout.joint_field(p, cond), x, cons, gp, sched, measured=p.reads_measured,
+                                         **common).x
         rz, ra = samplers.split_clock(clock.lockstep_clock(2 * k, 8), k)
         sz = samplers.make_schedule(solvers.flow_times(k), rz, native)
         sa = samplers.make_schedule(solvers.flow_times(k), ra, native)

@@ -66,9 +66,12 @@ class Condition(NamedTuple):
 class JointPolicy(NamedTuple):
     """A joint WAM as callables in its own (normalised) coordinates."""
 
-    field: Callable  # (x: JointChunk, tau, cond: Condition) -> JointChunk
+    field: Callable  # (x: JointChunk, tau, cond: Condition[, measured]) -> JointChunk
     decode_action: Callable  # [d_a] model action -> environment action
     action_size: int  # d_a of the model's action coordinates
+    # the field also reads (y [n_slots, d_z], w [n_slots]), the latest feedback's measured slots
+    # (samplers.measured_slots; w = 0 in modes without state feedback)
+    reads_measured: bool = False
 
 
 class StagewisePolicy(NamedTuple):
@@ -293,13 +296,21 @@ def _sample(policy, spec: RolloutSpec, gparams, cond, constraints, delay, x0: Jo
     common = dict(solver=solvers.make_solver(spec.solver), world=world, world_state=world_state,
                   overlap_actions=overlap, window=spec.window, reuse=spec.native_every > 1, release_all=False)
     if spec.arch == "joint":
-        field = lambda x, tau: policy.field(x, tau, cond)  # noqa: E731
-        return samplers.sample_joint(field, x0, constraints, gparams, _schedules(spec, delay), **common)
+        return samplers.sample_joint(joint_field(policy, cond), x0, constraints, gparams, _schedules(spec, delay),
+                                     measured=policy.reads_measured, **common)
     sched_z, sched_a = _schedules(spec, delay)
     return samplers.sample_stagewise(
         stagewise_state_field(policy, cond), lambda a, tau, ctx: policy.action_field(a, tau, cond, ctx),
         x0.z, x0.a, constraints, gparams, sched_z, sched_a, measured=policy.reads_measured, **common,
     )
+
+
+def joint_field(policy: JointPolicy, cond) -> Callable:
+    """The field `sample_joint` calls for `policy` under `cond`: (x, tau) -> v, or (x, tau, measured) -> v for a
+    policy that reads measured slots (pass `measured=policy.reads_measured` beside it)."""
+    if policy.reads_measured:
+        return lambda x, tau, measured: policy.field(x, tau, cond, measured)
+    return lambda x, tau: policy.field(x, tau, cond)
 
 
 def stagewise_state_field(policy: StagewisePolicy, cond) -> Callable:

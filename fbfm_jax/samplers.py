@@ -317,6 +317,7 @@ def sample_joint(
     window: int = 1,
     reuse: bool = False,
     release_all: bool = True,
+    measured: bool = False,
 ) -> SampleResult:
     """Joint FBFM (Q = X): one flow over [Z; A] with the block mask (Section 3.4).
 
@@ -324,7 +325,9 @@ def sample_joint(
     Jacobian block (eq. direct-state-to-action-correction).
 
     Args:
-      field: native joint field `field(x: JointChunk, tau) -> JointChunk` (conditioning bound).
+      field: native joint field `field(x: JointChunk, tau) -> JointChunk` (conditioning bound); with
+        `measured`, `field(x, tau, (y, w)) -> JointChunk`, (y, w) the latest feedback's measured slots
+        (`measured_slots`: w = 0 in modes without state feedback, so NONE and RTC see the unconditioned prior).
       x0: JointChunk(z=[n_slots, d_z], a=[H, d_a]) of noise X^0.
       constraints: committed actions, prefix weights, launch feedback, slot offsets.
       params: traced mode, gains, beta and confidences.
@@ -338,6 +341,7 @@ def sample_joint(
         the last evaluation (up to `schedule.released[-1]`, the delay) (static). False
         leaves them to the caller, whose own loop goes on from `exec.done`; the closed
         loop does, so that its program holds one copy of the environment step fewer.
+      measured: the field reads the measured slots (static).
     Returns:
       SampleResult with x the generated JointChunk.
     """
@@ -352,7 +356,11 @@ def sample_joint(
         precond = JointChunk(z=params.kp * params.p_z, a=params.p_a)
         return target, weight, precond
 
-    stage = _Stage(field=lambda x, tau, snap: field(x, tau), constraint=constraint, split=lambda t: (t.z, t.a))
+    if measured:
+        native = lambda x, tau, snap: field(x, tau, measured_slots(snap, params.confidence, gates.state))  # noqa: E731
+    else:
+        native = lambda x, tau, snap: field(x, tau)  # noqa: E731
+    stage = _Stage(field=native, constraint=constraint, split=lambda t: (t.z, t.a))
     run, ex0 = _start(constraints, world, world_state, overlap_actions, window)
     x, ex, diags = _guided_scan(stage, solver, x0, schedule, params, reuse, run, ex0)
     if release_all:

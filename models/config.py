@@ -44,9 +44,10 @@ class WAMConfig:
     # > 0: the task input carries one more feature, o / observe_max, o the number of leading chunk steps whose
     # states the sampler observes while it runs (models.condition_map.with_observed); 0: the model does not read o
     observe_max: int = 0
-    # stage-wise, flat layout: the state flow also reads the measured slots, W Y and W per slot (the feedback's
-    # target and slot weights, zero where nothing is measured): a learned state-feedback condition beside FBFM's
-    # training-free guidance (models.objective.measured_slots trains it on the observed windows' revealed slots)
+    # flat layout: the state flow (stage-wise) or the joint flow also reads the measured slots, W Y and W per slot
+    # (the feedback's target and slot weights, zero where nothing is measured): a learned state-feedback condition
+    # beside FBFM's training-free guidance (models.objective.measured_slots trains it on the observed windows'
+    # revealed slots)
     state_measured: bool = False
 
     def __post_init__(self):
@@ -72,8 +73,8 @@ class WAMConfig:
                              f"got {self.observe_max}")
         if self.token_layout not in TOKEN_LAYOUTS:
             raise ValueError(f"token_layout must be one of {TOKEN_LAYOUTS}; got {self.token_layout!r}")
-        if self.state_measured and (self.arch != "stagewise" or self.token_layout != "flat"):
-            raise ValueError(f"state_measured needs arch 'stagewise' and token_layout 'flat'; got arch "
+        if self.state_measured and (self.arch not in ("joint", "stagewise") or self.token_layout != "flat"):
+            raise ValueError(f"state_measured needs arch 'joint' or 'stagewise' and token_layout 'flat'; got arch "
                              f"{self.arch!r}, token_layout {self.token_layout!r}")
 
     @property

@@ -12,13 +12,16 @@ are the state flow's own predictions while the observed ones are refreshed
 with measurements (eq. state-context-refresh), so the action flow learns to
 take what an observed slot reveals over what a predicted one implies.
 
-A stage-wise model with ``state_measured`` (models.config) trains its state
-flow on the slots that a sampler would have measured as well: per window
+A model with ``state_measured`` (models.config) trains its state flow
+(stage-wise) or its joint flow on the slots that a sampler would have
+measured as well: per window
 r = o at probability 1/2, else r ~ U{0, ..., o} (the clock releases the
 observed slots one by one during the solve), and the slots at offsets <= r
 enter as W Y with W = 1 (Y the clean states plus context_noise), the rest as
-zeros. The flow then learns p(Z | H, measured slots), where inference-time
-guidance (eq. fbfm-guided-field) can only pull a prior towards them.
+zeros. The flow then learns p(Z | H, measured slots) (joint: p(Z, A | H,
+measured slots), the actions reading the measurements directly), where
+inference-time guidance (eq. fbfm-guided-field) can only pull a prior
+towards them.
 
 With ``context_splice`` S > 0, a fraction ``splice_fraction`` (default one
 half) of the windows' action contexts are spliced as FBFM's refresh splices
@@ -41,8 +44,8 @@ slot at offset q > k (the state after q actions; `measured_slots`). What
 the state flow learns is then p(Z | H, measured slots) with the kick in Z
 only where the measurements carry it: it carries a measured kick into the
 later slots, and never imagines one that nothing measured shows. A flow
-without measured slots (joint, or stage-wise without ``state_measured``)
-trains its states on the calm windows only; the actions train on all.
+without measured slots (no ``state_measured``) trains its states on the
+calm windows only; the actions train on all.
 """
 
 from __future__ import annotations
@@ -152,9 +155,12 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
         return _mse(model(z_t, tau, batch.history, batch.task), u_z)
     a_t, u_a = _path(k_a, batch.a, tau)
     if arch == "joint":
-        v_z, v_a = model(z_t, a_t, tau, batch.history, batch.task)
+        offsets = slot_offsets(model.cfg.n_slots, model.cfg.state_stride)
+        measured = (measured_slots(jax.random.fold_in(k_ctx, 2), batch, offsets, context_noise)
+                    if model.cfg.state_measured else None)
+        v_z, v_a = model(z_t, a_t, tau, batch.history, batch.task, measured)
         n_z, n_a = u_z[0].size, u_a[0].size
-        weight = (revealed_weight(batch, slot_offsets(model.cfg.n_slots, model.cfg.state_stride), None)
+        weight = (revealed_weight(batch, offsets, None if measured is None else measured[1])
                   if revealed_only else batch.state_weight)
         # Per-coordinate mean over the whole joint chunk.
         return (_state_mse(v_z, u_z, weight) * n_z + _mse(v_a, u_a) * n_a) / (n_z + n_a)

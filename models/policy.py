@@ -60,11 +60,13 @@ def policy(graphdef, params: nnx.State, norm: Normalizer, attention: str = "auto
     cfg = model.cfg
     decode = norm.a_inv
     if cfg.arch == "joint":
-        def field(x: JointChunk, tau, cond: Condition) -> JointChunk:
-            v_z, v_a = model(x.z, x.a, tau, cond.history, _task(norm, cond, cfg))
+        def field(x: JointChunk, tau, cond: Condition, measured=None) -> JointChunk:
+            # measured (y, w) as for the stage-wise state flow below, read only by a joint flow trained on them
+            v_z, v_a = model(x.z, x.a, tau, cond.history, _task(norm, cond, cfg),
+                             measured if cfg.state_measured else None)
             return JointChunk(v_z, v_a)
 
-        return JointPolicy(field=field, decode_action=decode, action_size=cfg.d_a)
+        return JointPolicy(field=field, decode_action=decode, action_size=cfg.d_a, reads_measured=cfg.state_measured)
     if cfg.arch == "stagewise":
         def state_field(z, tau, cond: Condition, measured=None):
             # measured (y, w): the feedback's target and slot weights (fbfm_jax.samplers.measured_slots), read

@@ -59,8 +59,8 @@ class TrainConfig:
     # >= 0, 0 = off
     context_splice: int = 0
     splice_fraction: float = 0.5  # the fraction of windows that context_splice splices, in (0, 1]
-    # stage-wise, flat layout: the state flow also reads the slots a sampler measured (models.config
-    # WAMConfig.state_measured); needs data with observed windows
+    # flat layout: the state flow (stage-wise) or the joint flow also reads the slots a sampler measured
+    # (models.config WAMConfig.state_measured); needs data with observed windows
     state_measured: bool = False
     # the state loss of a window whose chunk holds a kick counts only where a measured slot reveals the kick
     # (models.objective.revealed_weight; without state_measured: only the calm windows train the states); needs
@@ -98,8 +98,8 @@ class TrainConfig:
         if self.later_noise < 0 or (self.later_noise and self.arch != "stagewise"):
             raise ValueError(f"later_noise must be >= 0, and 0 unless arch is 'stagewise'; got {self.later_noise} "
                              f"for arch {self.arch!r}")
-        if self.state_measured and (self.arch != "stagewise" or self.token_layout != "flat"):
-            raise ValueError(f"state_measured needs arch 'stagewise' and token_layout 'flat'; got arch "
+        if self.state_measured and (self.arch not in ("joint", "stagewise") or self.token_layout != "flat"):
+            raise ValueError(f"state_measured needs arch 'joint' or 'stagewise' and token_layout 'flat'; got arch "
                              f"{self.arch!r}, token_layout {self.token_layout!r}")
         if self.context_splice < 0 or (self.context_splice and self.arch != "stagewise"):
             raise ValueError(f"context_splice must be >= 0, and 0 unless arch is 'stagewise'; got "

@@ -107,6 +107,17 @@ def _unpatch(y, d_z: int, d_a: int):
     return y[..., :d_z], y[..., d_z:].reshape(*y.shape[:-2], -1, d_a)
 
 
+def _measured_parts(cfg: WAMConfig, z, measured) -> list:
+    """The measured slots as a flat input reads them, [(W Y, 2), (W, 1)] (w = 0 where `measured` is None), for a
+    model with `state_measured`; [] for one without, which refuses measured slots it was not trained on."""
+    if not cfg.state_measured:
+        if measured is not None:
+            raise ValueError("this flow does not read measured slots (WAMConfig.state_measured is False)")
+        return []
+    y, w = (jnp.zeros_like(z), jnp.zeros(z.shape[:-1], z.dtype)) if measured is None else measured
+    return [(w[..., None] * y, 2), (w, 1)]
+
+
 class JointWAM(nnx.Module):
     """One velocity field over the joint chunk [Z; A] (DreamZero-like)."""
 
@@ -114,7 +125,8 @@ class JointWAM(nnx.Module):
         self.cfg = cfg
         if cfg.token_layout == "flat":
             n_chunk = cfg.n_slots * cfg.d_z + cfg.horizon * cfg.d_a
-            self.net = _FlatNet(cfg, _n_prefix(cfg) + n_chunk, n_chunk, cfg.depth, rngs=rngs)
+            n_measured = cfg.n_slots * (cfg.d_z + 1) if cfg.state_measured else 0  # W Y and W per slot
+            self.net = _FlatNet(cfg, _n_prefix(cfg) + n_chunk + n_measured, n_chunk, cfg.depth, rngs=rngs)
             return
         self.prefix = _Prefix(cfg, rngs=rngs)
         if cfg.token_layout == "slot":
@@ -129,11 +141,13 @@ class JointWAM(nnx.Module):
             n = self.prefix.n_tokens + cfg.n_slots + cfg.horizon
         self.backbone = Backbone(cfg.width, cfg.depth, cfg.heads, cfg.mlp_ratio, n, rngs=rngs, dtype=_dtype(cfg))
 
-    def __call__(self, z, a, tau, history, task):
-        """z [..., n_slots, d_z], a [..., H, d_a], tau [...] -> (v_z, v_a)."""
+    def __call__(self, z, a, tau, history, task, measured=None):
+        """z [..., n_slots, d_z], a [..., H, d_a], tau [...] -> (v_z, v_a). `measured` (models with
+        `state_measured`): (y [..., n_slots, d_z], w [..., n_slots]) as StateFlow reads them; None: w = 0."""
         cfg = self.cfg
+        parts = _measured_parts(cfg, z, measured)
         if cfg.token_layout == "flat":
-            y = self.net(_flat((history, 2), _task_part(cfg, task), (z, 2), (a, 2)), tau)
+            y = self.net(_flat((history, 2), _task_part(cfg, task), (z, 2), (a, 2), *parts), tau)
             n = cfg.n_slots * cfg.d_z
             return (y[..., :n].reshape(*y.shape[:-1], cfg.n_slots, cfg.d_z),
                     y[..., n:].reshape(*y.shape[:-1], cfg.horizon, cfg.d_a))
@@ -166,14 +180,9 @@ class StateFlow(nnx.Module):
     def __call__(self, z, tau, history, task, measured=None):
         """z [..., n_slots, d_z] -> v_z. `measured` (models with `state_measured`): (y [..., n_slots, d_z],
         w [..., n_slots]), the measured slots and their weights; None: nothing measured (w = 0)."""
-        if measured is not None and not self.cfg.state_measured:
-            raise ValueError("this state flow does not read measured slots (WAMConfig.state_measured is False)")
+        parts = _measured_parts(self.cfg, z, measured)
         if self.cfg.token_layout == "flat":
-            parts = [(history, 2), _task_part(self.cfg, task), (z, 2)]
-            if self.cfg.state_measured:
-                y, w = (jnp.zeros_like(z), jnp.zeros(z.shape[:-1], z.dtype)) if measured is None else measured
-                parts += [(w[..., None] * y, 2), (w, 1)]
-            y = self.net(_flat(*parts), tau)
+            y = self.net(_flat((history, 2), _task_part(self.cfg, task), (z, 2), *parts), tau)
             return y.reshape(*y.shape[:-1], self.cfg.n_slots, self.cfg.d_z)
         h = self.backbone(_broadcast(self.prefix(history, task) + [self.z_in(z)]), tau)
         return self.z_out(h[..., self.prefix.n_tokens :, :])

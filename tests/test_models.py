@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -733,13 +734,61 @@ def test_a_state_flow_that_reads_measurements_reads_them_only_where_weighted():
     assert not policy.policy(*nnx.split(plain, nnx.Param), norm).reads_measured
     with pytest.raises(ValueError, match="does not read measured slots"):
         plain.state(z, 0.3, hist, task, (y, w))
-    for bad in (dict(arch="joint", token_layout="flat"), dict(arch="stagewise", token_layout="slot")):
-        with pytest.raises(ValueError, match="state_measured needs arch 'stagewise' and token_layout 'flat'"):
+    for bad in (dict(arch="joint", token_layout="slot"), dict(arch="stagewise", token_layout="slot")):
+        with pytest.raises(ValueError, match="state_measured needs arch 'joint' or 'stagewise' and token_layout"):
             WAMConfig(state_measured=True, **(TINY | bad))
-        with pytest.raises(ValueError, match="state_measured needs arch 'stagewise' and token_layout 'flat'"):
+        with pytest.raises(ValueError, match="state_measured needs arch 'joint' or 'stagewise' and token_layout"):
             train.TrainConfig(state_measured=True, **bad)
+    with pytest.raises(ValueError, match="state_measured needs arch 'joint' or 'stagewise'"):
+        train.TrainConfig(state_measured=True, arch="world", token_layout="flat")
     with pytest.raises(ValueError, match="state_measured needs data with observed windows"):
         train._check_observed(train.TrainConfig(arch="stagewise", token_layout="flat", state_measured=True), None)
+
+
+def test_a_joint_flow_that_reads_measurements_reads_them_only_where_weighted():
+    """WAMConfig.state_measured (joint, flat): as the stage-wise state flow, no measurement is weight 0 (bitwise)
+    and weight-0 values change nothing, while weighted ones change both the state and the action velocity (the
+    actions read the measurements directly); the policy passes them on and says it reads them; the loss draws
+    them as the stage-wise one does."""
+    from models import objective
+
+    cfg = WAMConfig(arch="joint", token_layout="flat", state_measured=True, **TINY)
+    graphdef, params = nnx.split(wam.build(cfg, 0), nnx.Param)
+    params = randomize_heads(nnx.to_pure_dict(params), seed=7)
+    model = nnx.merge(graphdef, params)
+    key = jax.random.split(jax.random.PRNGKey(8), 5)
+    z, hist, task = (jax.random.normal(key[0], (3, 2, 4)), jax.random.normal(key[1], (3, 2, 4)),
+                     jax.random.normal(key[2], (3, 2)))
+    a, y = jax.random.normal(key[3], (3, cfg.horizon, cfg.d_a)), jax.random.normal(key[4], (3, 2, 4))
+    none = model(z, a, 0.3, hist, task)
+    chex.assert_trees_all_equal(model(z, a, 0.3, hist, task, (y, jnp.zeros((3, 2)))), none)
+    w = jnp.array([1.0, 0.0])
+    one = model(z, a, 0.3, hist, task, (y, w))
+    chex.assert_trees_all_equal(model(z, a, 0.3, hist, task, (y.at[:, 1].set(9.0), w)), one)
+    moved = model(z, a, 0.3, hist, task, (y.at[:, 0].add(1.0), w))
+    assert float(jnp.abs(moved[0] - one[0]).max()) > 1e-3 and float(jnp.abs(moved[1] - one[1]).max()) > 1e-3
+    norm = normalize.Normalizer(-jnp.ones(4), jnp.ones(4), -jnp.ones(2), jnp.ones(2), -jnp.ones(2), jnp.ones(2))
+    pol = policy.policy(graphdef, params, norm)
+    assert pol.reads_measured
+    x, cond = JointChunk(z, a), Condition(hist, task)
+    chex.assert_trees_all_equal(tuple(pol.field(x, 0.3, cond, (norm.z(y), w))),
+                                model(z, a, 0.3, hist, norm.c(task), (norm.z(y), w)))
+    plain = wam.build(dataclasses.replace(cfg, state_measured=False), 0)
+    with pytest.raises(ValueError, match="does not read measured slots"):
+        plain(z, a, 0.3, hist, task, (y, w))
+    window = _window_batch(5)._replace(observed=jnp.full(6, 8, jnp.int32))
+    k = jax.random.PRNGKey(4)
+    k_ctx = jax.random.split(k, 4)[3]
+    drawn = objective.measured_slots(jax.random.fold_in(k_ctx, 2), window, 4 * (1 + jnp.arange(cfg.n_slots)), 0.05)
+    assert float(drawn[1].sum()) > 0
+    tau = objective.sample_tau(jax.random.split(k, 4)[0], window.z.shape[:1], "uniform")
+    _, k_z, k_a, _ = jax.random.split(k, 4)
+    z_t, u_z = objective._path(k_z, window.z, tau)
+    a_t, u_a = objective._path(k_a, window.a, tau)
+    v_z, v_a = model(z_t, a_t, tau, window.history, window.task, drawn)
+    n_z, n_a = u_z[0].size, u_a[0].size
+    expected = (jnp.mean(jnp.square(v_z - u_z)) * n_z + jnp.mean(jnp.square(v_a - u_a)) * n_a) / (n_z + n_a)
+    np.testing.assert_allclose(objective.loss(model, "joint", window, k), expected, rtol=1e-6)
 
 
 def test_measured_slots_in_training_are_the_revealed_ones():

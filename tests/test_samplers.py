@@ -385,3 +385,34 @@ def test_refresh_zero_runs_the_action_flow_on_the_state_flows_own_endpoint(probl
     assert float(jnp.abs(own.x.a - paper.x.a).max()) > 1e-3
     with pytest.raises(ValueError, match="refresh"):
         samplers.guidance_params(refresh=1.5)
+
+
+def test_a_joint_flow_that_reads_measurements_sees_the_feedback_of_its_mode(problem):
+    """`sample_joint(measured=True)`, as the stage-wise state flow: under NONE and RTC the field is handed weight 0,
+    so a field that adds c W (Y - z) to the states and its mean to the actions answers bitwise as the field without
+    it; under FBFM with every transition released before the first evaluation, it equals the plain sampler on that
+    field with the final feedback's Y and W fixed in, and the actions differ from the field's without it."""
+    base, x0, committed, latents = problem
+    c = 0.7
+
+    def with_measured(x, tau, measured):
+        y, w = measured
+        v, r = base(x, tau), c * w[:, None] * (y - x.z)
+        return JointChunk(v.z + r, v.a + jnp.mean(r))
+
+    def run(field, mode, measured, released):
+        sched = samplers.make_schedule(solvers.flow_times(K), released)
+        return samplers.sample_joint(field, x0, _constraints(committed), samplers.guidance_params(mode=mode), sched,
+                                     world=world.replay_world(), world_state=(latents, 0), overlap_actions=committed,
+                                     measured=measured)
+
+    lockstep, instant = clock.lockstep_clock(K, 8), jnp.full((K + 1,), 8, jnp.int32)
+    for released in (lockstep, instant):
+        for mode in (masks.Mode.NONE, masks.Mode.RTC):
+            chex.assert_trees_all_equal(run(with_measured, mode, True, released).x, run(base, mode, False, released).x)
+    fbfm = run(with_measured, masks.Mode.FBFM, True, instant)
+    y, w = samplers.measured_slots(fbfm.exec.feedback, 1.0, 1.0)
+    np.testing.assert_array_equal(w, jnp.array([1.0, 1.0, 0.0, 0.0]))
+    fixed = run(lambda x, tau: with_measured(x, tau, (y, w)), masks.Mode.FBFM, False, instant)
+    chex.assert_trees_all_close(fbfm.x, fixed.x, rtol=0, atol=1e-6)
+    assert float(jnp.abs(fbfm.x.a - run(base, masks.Mode.FBFM, False, instant).x.a).max()) > 1e-3

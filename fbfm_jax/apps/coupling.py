@@ -204,8 +204,8 @@ class _Model:
         world = dict(world=replay_world(), world_state=(future, jnp.zeros((), jnp.int32)),
                      overlap_actions=target)
         if mc.arch == "joint":
-            field = lambda x, t: self.pol.field(x, t, cond)  # noqa: E731
-            return samplers.sample_joint(field, JointChunk(*noise), cons, gp, schedule, **world)
+            return samplers.sample_joint(rollout.joint_field(self.pol, cond), JointChunk(*noise), cons, gp, schedule,
+                                         measured=self.pol.reads_measured, **world)
         return samplers.sample_stagewise(
             rollout.stagewise_state_field(self.pol, cond), lambda a, t, ctx: self.pol.action_field(a, t, cond, ctx),
             noise[0], noise[1], cons, gp, *schedule, measured=self.pol.reads_measured, **world)

@@ -186,12 +186,10 @@ def joint_analysis(cfg: MechanismConfig, ckpt, w) -> dict:
         cons = dataclasses.replace(_constraints(mc, wi, cfg.delay), action_weight=jnp.zeros((mc.horizon,)))
         kz, ka = jax.random.split(key)
         x0 = JointChunk(jax.random.normal(kz, (mc.n_slots, mc.d_z)), jax.random.normal(ka, (mc.horizon, mc.d_a)))
-        field = lambda x, t: pol.field(x, t, cond)  # noqa: E731
-
         def run(gp):
-            return samplers.sample_joint(field, x0, cons, gp, sched, world=replay_world(),
+            return samplers.sample_joint(rollout.joint_field(pol, cond), x0, cons, gp, sched, world=replay_world(),
                                          world_state=(wi["future"], jnp.zeros((), jnp.int32)),
-                                         overlap_actions=wi["actions"])
+                                         overlap_actions=wi["actions"], measured=pol.reads_measured)
 
         guided, plain = run(state_only), run(none)
         d = guided.diagnostics
