@@ -6,7 +6,8 @@ and the state clock, and the kicked coupling screen's oracle ratios (campaign re
 Each arm of ARMS is read from its evaluation records `<its root>/<run>.json`, `<run>_state_clock.json` and
 `<run>_t0.json` (temperature 0; the last two where they exist) and its coupling records
 `results/coupling/<task>_<arch>_<screen>_kicked{,_state_clock}.json`; the controls come from the splice campaign
-(results/splice) and the headline (results/headline) the same way. Writes `revealed_gap.json` (the table, each gap
+(results/splice), the headline (results/headline) and the replaced flat GPU models (results/flat_gpu) the same
+way. Writes `revealed_gap.json` (the table, each gap
 with its 95% interval from the paired outcomes) and `revealed_gap.png` into `--root`.
 """
 
@@ -32,17 +33,24 @@ ARMS = {
     "gpu_eval_push_sequence_stagewise": ("push_sequence", "the shipped step-layout model, earlier recipe (control)",
                                          "results/headline", "none"),
     "cpu_sqo": ("push_sequence", "cpu_po's recipe", "results/revealed", "rv_cpu_sqo"),
-    "gpu_eval_push_joint": ("push", "the shipped flat joint model, push recipe (control)", "results/headline", "none"),
+    "gpu_eval_push_joint": ("push", "the flat joint model gpu_jpm replaces, push recipe (control)",
+                            "results/flat_gpu", "none"),
     "gpu_jpo": ("push", "joint, cpu_po's data, told o, revealed-only (H100-trained)", "results/revealed", "none"),
+    "gpu_jpm": ("push", "gpu_jpo with the joint flow reading the measured slots (H100-trained)", "results/revealed",
+                "rv_gpu_jpm"),
+    "gpu_jpm_seed2": ("push", "gpu_jpm on fresh episodes (seed 2)", "results/revealed", "none"),
     "gpu_eval_ball_stop_stagewise": ("ball_stop", "the shipped flat stage-wise model, earlier recipe (control)",
                                      "results/headline", "none"),
     "gpu_bps": ("ball_stop", "cpu_po's recipe on ball_stop sets built as push's (H100-trained)", "results/revealed",
-                "none"),
+                "rv_gpu_bps"),
     "gpu_bpo": ("ball_stop", "gpu_bps with half the contexts spliced (H100-trained)", "results/revealed", "none"),
     "cpu_eval_ball_stop_joint": ("ball_stop", "the shipped flat joint model, earlier recipe (control)",
                                  "results/headline", "none"),
     "gpu_jbo": ("ball_stop", "joint on gpu_bps's data, told o, revealed-only (H100-trained)", "results/revealed",
-                "none"),
+                "rv_gpu_jbo"),
+    "gpu_jbm": ("ball_stop", "gpu_jbo with the joint flow reading the measured slots (H100-trained)",
+                "results/revealed", "rv_gpu_jbm"),
+    "gpu_jbmo": ("ball_stop", "gpu_jbm without the kicked forks (H100-trained)", "results/revealed", "rv_gpu_jbmo"),
 }
 COUPLING = pathlib.Path("results/coupling")
 
@@ -70,8 +78,10 @@ def _coupling(path: pathlib.Path) -> dict | None:
     if not path.is_file():
         return None
     cell = json.loads(path.read_text())["cells"][0]
-    return {k: cell[k] for k in ("fbfm_over_rtc", "fbfm_instant_over_rtc", "fbfm_out_of_range_fraction")} | {
-        "exact_context_over_rtc": cell["oracle_distance_exact_context"] / cell["oracle_distance"]["rtc"]}
+    out = {k: cell[k] for k in ("fbfm_over_rtc", "fbfm_instant_over_rtc", "fbfm_out_of_range_fraction")}
+    if "oracle_distance_exact_context" in cell:  # a stage-wise ceiling: a joint flow has no context to set right
+        out["exact_context_over_rtc"] = cell["oracle_distance_exact_context"] / cell["oracle_distance"]["rtc"]
+    return out
 
 
 def summarise(arms: dict = ARMS, coupling: pathlib.Path = COUPLING) -> list[dict]:

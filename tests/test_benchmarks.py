@@ -427,6 +427,13 @@ def test_revealed_summary_reads_each_arms_gap_and_its_coupling_ratios(tmp_path):
     (control,) = summarise({"c": ("push", "control", str(tmp_path), "rv_c")}, tmp_path)
     assert not any(k.startswith("fbfm_own_context_") for k in control)
     assert control["t0_fbfm_minus_rtc"] == pytest.approx(-0.5) and control["t0_sync_success"] == 0.5
+    # a joint arm: its screen has no exact-context ceiling (the joint flow has no context to set right)
+    (tmp_path / "j.json").write_text(json.dumps({"rows": [dict(m, arch="joint") for m in methods[:4]]}))
+    joint_cell = {k: v for k, v in cell.items() if k != "oracle_distance_exact_context"}
+    (tmp_path / "push_joint_rv_j_kicked.json").write_text(json.dumps({"cells": [joint_cell]}))
+    (joint,) = summarise({"j": ("push", "joint arm", str(tmp_path), "rv_j")}, tmp_path)
+    assert joint["arch"] == "joint" and joint["lockstep_fbfm_over_rtc"] == 0.8
+    assert "lockstep_exact_context_over_rtc" not in joint
 
 
 def test_outcome_split_bins_paired_outcomes_by_the_episodes_kick_step(tmp_path):
