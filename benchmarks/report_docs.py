@@ -300,8 +300,8 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
     ("headline", "The grid: every method on every shipped model",
      "Every method on every shipped agent checkpoint (`bash benchmarks/gpu.sh OUT evidence`: the push models are "
      "the flat ones of section 'push and ball_stop: a state flow trained on the kicks...', the stage-wise one's "
-     "state flow and the joint one's flow reading the measured slots, the ball_stop joint one the flat model trained on the CPU on "
-     "calm chunks, section 'ball_stop: which variance...'; "
+     "state flow and the joint one's flow reading the measured slots, the ball_stop joint one the flat model "
+     "trained on the CPU on calm chunks, section 'ball_stop: which variance...'; "
      "the ball_stop stage-wise and push_sequence ones keep their step-layout models; `cpu_eval_*` ran on the CPU), "
      "delay 8, execution horizon 8, chunks of 24 "
      "actions, 10 Euler steps, DreamZero's lockstep clock, task-default disturbances, kp 1, 1000 paired "
@@ -409,7 +409,7 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "not the guided field tracking the observations; the trust region keeps it out, and gains nothing. On "
      "push_sequence T = 0 costs the synchronous chunk most of its success (section 'push_sequence: the calm "
      "recipe'). The default stays T = 1, the model's own distribution."),
-    ("delays", "ball_stop: success against the delay, and the open-loop horizon",
+    ("delays", "Success against the delay: ball_stop, the push models, and the open-loop horizon",
      "The shipped ball_stop joint model at delays 1, 2 and 4 (execution s = d; `ball_stop_joint_d*`, with d = 8 "
      "from the headline grid's CPU record) and two synchronous controls: chunks executed 4 actions at a time "
      "without delay (`ball_stop_joint_sync_s4`), and at d = 8 an execution horizon of 16 (`ball_stop_joint_d8_s16`: "
@@ -420,7 +420,18 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "new chunk's own plan disagrees with (the prefix error), which neither RTC's nor FBFM's guidance repairs "
      "here. RTC beats NONE at d = 2 by 21.5 points and at d = 4 by 2.3, and is level with it at d = 8: the prefix "
      "it commits is the previous chunk's far half, the least accurate part of it, and the longer the delay the "
-     "more of it there is."),
+     "more of it there is.\n\n"
+     "The shipped push models, whose flows read the measured slots, at d = 1, 2 and 4 (`push_d*`, both models in "
+     "one record; d = 8 from the headline), and the stage-wise one with the clock over its state flow alone "
+     "(`push_stagewise_d*_state_clock`; d = 8 from `revealed/cpu_po_state_clock`, the same checkpoint): "
+     "[success_vs_delay_push.png](../results/delays/success_vs_delay_push.png) and "
+     "[its state-clock twin](../results/delays/success_vs_delay_push_stagewise_state_clock.png). At d = 1 and 2 "
+     "every method solves 99.9% to 100%. At d = 4 RTC leads NONE on the stage-wise model (89.8% against 85.5%) and "
+     "trails it on the joint one (75.4% against 84.7%, FBFM 79.3%), whose fresh actions follow the committed "
+     "prefix closely under RTC and FBFM (prefix error 0.088 and 0.067 against NONE's 0.304) into episodes that "
+     "run longer (92.4 and 90.2 steps against 87.2); with the state clock FBFM solves 97.9% there (p 2.5e-15 "
+     "against RTC). At d = 8 FBFM leads both on both models; RTC leads NONE on the joint model (20.3% against"
+     " 19.1%) and trails it on the stage-wise one (23.8% against 25.5%)."),
     ("push_sequence_calm", "push_sequence: the calm recipe",
      "A flat joint push_sequence model trained from scratch on one CPU core (42 minutes, batch 256) on calm "
      "self-consistent chunks (forks without kicks or stale prefixes, the recipe of the shipped ball_stop joint "
@@ -577,7 +588,8 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "against RTC's 0.3%, NONE 0.5%; lockstep 5.4%) but loses synchronous success (68.9% against the shipped "
      "model's 83.4%). The joint model on `cpu_po`'s push sets (`gpu_jpo`, H100-trained) keeps the synchronous "
      "chunk (100.0%) and FBFM leads RTC by 3.4 points (21.6% against 18.2%, p 0.0048) but not NONE (19.6%, p "
-     "0.12), all below the flat joint model then shipped (NONE 33.0%, RTC 33.7%, FBFM 34.0%). None of these is shipped.\n\n"
+     "0.12), all below the flat joint model then shipped (NONE 33.0%, RTC 33.7%, FBFM 34.0%). None of these is "
+     "shipped.\n\n"
      "The joint flow reading the measured slots. `fbfm train --state-measured` on a joint model gives the one "
      "flow over [Z; A] the measured slots as an input (W Y and W per slot, zero under NONE and RTC), so its actions"
      " read them directly instead of through the endpoint Jacobian; `gpu_jpm` is `gpu_jpo` with it (the same sets "
