@@ -603,8 +603,10 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "for push above. On ball_stop the input does not rescue the recipe: `gpu_jbm` (on `gpu_jbo`'s sets) keeps "
      "17.6% synchronous and FBFM trails RTC (11.4% against 14.0%), and without the kicked forks (`gpu_jbmo`, the "
      "observed-window set alone) 20.0% and 16.6% against 15.7% (p 0.41); their screens are 0.88 and 0.84. "
-     "`gpu_jpm` is shipped as `checkpoints/push_joint.ckpt` (headline cell `headline/cpu_eval_push_joint`; the "
-     "flat GPU model it replaces and its record are in `results/flat_gpu/`)."),
+     "The recipe trains on the CPU: `cpu_jpm`, the same on one core for 48 minutes (143k steps, its sets "
+     "generated again there), solves 35.1% with FBFM against RTC's 17.3% and NONE's 19.9% (p 7e-28 and 1.9e-19; "
+     "synchronous 99.7%). `gpu_jpm` is shipped as `checkpoints/push_joint.ckpt` (headline cell "
+     "`headline/cpu_eval_push_joint`; the flat GPU model it replaces and its record are in `results/flat_gpu/`)."),
     ("grid", "The grid on the earlier checkpoints (the A/B baseline)",
      "Every method on the checkpoints shipped before the push models were retrained (the push ones are kept in "
      "`results/grid/checkpoints/`, trained on windows of the noisy trajectory), delay 8, execution horizon 8, "

@@ -39,6 +39,7 @@ ARMS = {
     "gpu_jpm": ("push", "gpu_jpo with the joint flow reading the measured slots (H100-trained)", "results/revealed",
                 "rv_gpu_jpm"),
     "gpu_jpm_seed2": ("push", "gpu_jpm on fresh episodes (seed 2)", "results/revealed", "none"),
+    "cpu_jpm": ("push", "gpu_jpm's recipe trained on one CPU core", "results/revealed", "none"),
     "gpu_eval_ball_stop_stagewise": ("ball_stop", "the shipped flat stage-wise model, earlier recipe (control)",
                                      "results/headline", "none"),
     "gpu_bps": ("ball_stop", "cpu_po's recipe on ball_stop sets built as push's (H100-trained)", "results/revealed",
