@@ -305,20 +305,22 @@ def _sample(policy, spec: RolloutSpec, gparams, cond, constraints, delay, x0: Jo
     )
 
 
+def _bound(field: Callable, cond, reads_measured: bool) -> Callable:
+    """`field(x, tau, cond[, measured])` with `cond` bound: (x, tau) -> v, or (x, tau, measured) -> v."""
+    if reads_measured:
+        return lambda x, tau, measured: field(x, tau, cond, measured)
+    return lambda x, tau: field(x, tau, cond)
+
+
 def joint_field(policy: JointPolicy, cond) -> Callable:
     """The field `sample_joint` calls for `policy` under `cond`: (x, tau) -> v, or (x, tau, measured) -> v for a
     policy that reads measured slots (pass `measured=policy.reads_measured` beside it)."""
-    if policy.reads_measured:
-        return lambda x, tau, measured: policy.field(x, tau, cond, measured)
-    return lambda x, tau: policy.field(x, tau, cond)
+    return _bound(policy.field, cond, policy.reads_measured)
 
 
 def stagewise_state_field(policy: StagewisePolicy, cond) -> Callable:
-    """The state field `sample_stagewise` calls for `policy` under `cond`: (z, tau) -> v, or (z, tau, measured)
-    -> v for a policy that reads measured slots (pass `measured=policy.reads_measured` beside it)."""
-    if policy.reads_measured:
-        return lambda z, tau, measured: policy.state_field(z, tau, cond, measured)
-    return lambda z, tau: policy.state_field(z, tau, cond)
+    """The state field `sample_stagewise` calls for `policy` under `cond`, as `joint_field` for the joint one."""
+    return _bound(policy.state_field, cond, policy.reads_measured)
 
 
 def _sample_bid(policy, spec: RolloutSpec, gparams, cond, constraints, delay, key, world, world_state, overlap,

@@ -356,11 +356,8 @@ def sample_joint(
         precond = JointChunk(z=params.kp * params.p_z, a=params.p_a)
         return target, weight, precond
 
-    if measured:
-        native = lambda x, tau, snap: field(x, tau, measured_slots(snap, params.confidence, gates.state))  # noqa: E731
-    else:
-        native = lambda x, tau, snap: field(x, tau)  # noqa: E731
-    stage = _Stage(field=native, constraint=constraint, split=lambda t: (t.z, t.a))
+    stage = _Stage(field=_stage_field(field, params, gates.state, measured), constraint=constraint,
+                   split=lambda t: (t.z, t.a))
     run, ex0 = _start(constraints, world, world_state, overlap_actions, window)
     x, ex, diags = _guided_scan(stage, solver, x0, schedule, params, reuse, run, ex0)
     if release_all:
@@ -443,13 +440,18 @@ def measured_slots(snap: fb.FeedbackState, confidence, gate) -> tuple[jax.Array,
     return snap.target, fb.slot_weights(snap, confidence) * gate
 
 
+def _stage_field(field: Callable, params: GuidanceParams, gate, measured: bool) -> Callable:
+    """A stage's `(x, tau, snap) -> v` from the native `field(x, tau)`, or with `measured` from
+    `field(x, tau, (y, w))`, handed the snapshot's measured slots (`measured_slots`)."""
+    if measured:
+        return lambda x, tau, snap: field(x, tau, measured_slots(snap, params.confidence, gate))
+    return lambda x, tau, snap: field(x, tau)
+
+
 def _state_stage(state_field: Callable, params: GuidanceParams, gate, measured: bool = False) -> _Stage:
     """The state flow: guided by the dynamic state mask and the state preconditioner kp * p_z; with `measured`
     the field also reads the snapshot's measured slots."""
-    if measured:
-        field = lambda z, tau, snap: state_field(z, tau, measured_slots(snap, params.confidence, gate))  # noqa: E731
-    else:
-        field = lambda z, tau, snap: state_field(z, tau)  # noqa: E731
+    field = _stage_field(state_field, params, gate, measured)
 
     def constraint(snap):
         target, weight = measured_slots(snap, params.confidence, gate)  # the guidance's Y and W, per slot

@@ -705,18 +705,23 @@ def test_a_widened_model_is_the_old_one_for_every_o(arch, layout):
         wam.widen_for_observed(params, dataclasses.replace(old_cfg, width=64), new_cfg)
 
 
+def _measured_model(arch: str, seed: int, key: int):
+    """A TINY flat `arch` model with state_measured and randomised heads, and inputs z, history, task and measured
+    values y for three windows."""
+    cfg = WAMConfig(arch=arch, token_layout="flat", state_measured=True, **TINY)
+    graphdef, params = nnx.split(wam.build(cfg, 0), nnx.Param)
+    params = randomize_heads(nnx.to_pure_dict(params), seed=seed)
+    k = jax.random.split(jax.random.PRNGKey(key), 4)
+    inputs = (jax.random.normal(k[0], (3, 2, 4)), jax.random.normal(k[1], (3, 2, 4)), jax.random.normal(k[2], (3, 2)),
+              jax.random.normal(k[3], (3, 2, 4)))
+    return cfg, graphdef, params, nnx.merge(graphdef, params), inputs
+
+
 def test_a_state_flow_that_reads_measurements_reads_them_only_where_weighted():
     """WAMConfig.state_measured (stage-wise, flat): no measurement is the measurement of weight 0 (bitwise);
     the measured values at weight-0 slots change nothing, those at weighted slots change the field; the policy
     passes them on and says it reads them; and the option is refused where it has no input to go to."""
-    cfg = WAMConfig(arch="stagewise", token_layout="flat", state_measured=True, **TINY)
-    graphdef, params = nnx.split(wam.build(cfg, 0), nnx.Param)
-    params = randomize_heads(nnx.to_pure_dict(params), seed=5)
-    model = nnx.merge(graphdef, params)
-    key = jax.random.split(jax.random.PRNGKey(6), 4)
-    z, hist, task = (jax.random.normal(key[0], (3, 2, 4)), jax.random.normal(key[1], (3, 2, 4)),
-                     jax.random.normal(key[2], (3, 2)))
-    y = jax.random.normal(key[3], (3, 2, 4))
+    cfg, graphdef, params, model, (z, hist, task, y) = _measured_model("stagewise", 5, 6)
     none = model.state(z, 0.3, hist, task)
     np.testing.assert_array_equal(model.state(z, 0.3, hist, task, (y, jnp.zeros((3, 2)))), none)
     w = jnp.array([1.0, 0.0])
@@ -752,14 +757,8 @@ def test_a_joint_flow_that_reads_measurements_reads_them_only_where_weighted():
     them as the stage-wise one does."""
     from models import objective
 
-    cfg = WAMConfig(arch="joint", token_layout="flat", state_measured=True, **TINY)
-    graphdef, params = nnx.split(wam.build(cfg, 0), nnx.Param)
-    params = randomize_heads(nnx.to_pure_dict(params), seed=7)
-    model = nnx.merge(graphdef, params)
-    key = jax.random.split(jax.random.PRNGKey(8), 5)
-    z, hist, task = (jax.random.normal(key[0], (3, 2, 4)), jax.random.normal(key[1], (3, 2, 4)),
-                     jax.random.normal(key[2], (3, 2)))
-    a, y = jax.random.normal(key[3], (3, cfg.horizon, cfg.d_a)), jax.random.normal(key[4], (3, 2, 4))
+    cfg, graphdef, params, model, (z, hist, task, y) = _measured_model("joint", 7, 8)
+    a = jax.random.normal(jax.random.PRNGKey(9), (3, cfg.horizon, cfg.d_a))
     none = model(z, a, 0.3, hist, task)
     chex.assert_trees_all_equal(model(z, a, 0.3, hist, task, (y, jnp.zeros((3, 2)))), none)
     w = jnp.array([1.0, 0.0])
