@@ -15,6 +15,7 @@
 #   obsc    obs with each observed window's prefix the expert's kick-free plan (--observe-prefix calm)
 #   obsc25  obsc with a quarter of the forks observed windows;  pusho  push plus 0.3 of the forks such windows
 #   bso / bsk  ball_stop built as pusho / pushk (forks inherit the episode's kick, 30% stale prefixes)
+#   sqo / sqk  push_sequence built as pusho / pushk (SEQ_EPISODES episodes each, default 1000)
 # the arms of RUNS ("TAG:TASK:DATA:ACTION_ONLY:FLAGS", DATA and ACTION_ONLY variants joined by '+', ACTION_ONLY
 # the sets whose windows train the actions only (--action-only-data), FLAGS the extra `fbfm train` flags with ','
 # for ' ', `--arch,joint` among them for a joint arm), by default:
@@ -30,7 +31,7 @@
 # PYTHONPATH=/tmp/site:$PWD.
 set -uo pipefail
 T0=$(date +%s); G=${1:?OUTDIR}; END_S=${2:?END_S}; EPISODES=${3:-3000}
-STEPS=${STEPS:-100000}; PUSH_EPISODES=${PUSH_EPISODES:-2000}
+STEPS=${STEPS:-100000}; PUSH_EPISODES=${PUSH_EPISODES:-2000}; SEQ_EPISODES=${SEQ_EPISODES:-1000}
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1 MUJOCO_GL=egl
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 FBFM='import sys; from fbfm_jax.apps.cli import main; sys.exit(main(sys.argv[1:]))'
@@ -47,7 +48,9 @@ declare -A SPEC=([calm0]="ball_stop $EPISODES 0 0.0 off 0.0 0.0 0.5 stale"
                  [pushk]="push $PUSH_EPISODES 0 0.25 inherit 0.3 0.0 0.5 stale"
                  [pusho]="push $PUSH_EPISODES 0 0.0 inherit 0.3 0.3 0.5 calm"
                  [bso]="ball_stop $EPISODES 0 0.0 inherit 0.3 0.3 0.5 calm"
-                 [bsk]="ball_stop $EPISODES 0 0.25 inherit 0.3 0.0 0.5 stale")
+                 [bsk]="ball_stop $EPISODES 0 0.25 inherit 0.3 0.0 0.5 stale"
+                 [sqo]="push_sequence $SEQ_EPISODES 0 0.0 inherit 0.3 0.3 0.5 calm"
+                 [sqk]="push_sequence $SEQ_EPISODES 0 0.25 inherit 0.3 0.0 0.5 stale")
 mkdir -p "$G/ck" "$G/s1"
 for v in $(for run in $RUNS; do IFS=: read -r _ _ data only _ <<< "$run"; echo "${data//+/ } ${only//+/ }"; done \
            | tr ' ' '\n' | sort -u); do

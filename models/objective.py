@@ -46,6 +46,15 @@ only where the measurements carry it: it carries a measured kick into the
 later slots, and never imagines one that nothing measured shows. A flow
 without measured slots (no ``state_measured``) trains its states on the
 calm windows only; the actions train on all.
+
+With ``revealed_actions`` (joint only) the same rule reaches the actions: an
+action at chunk index j > k reacts to a kick at fork step k (the expert
+acted on the kicked state), so it trains only where a measured slot shows the
+kick; the actions at j <= k were chosen before it and always train. A joint
+flow trained on every reaction learns p(A | H, measured slots) as a mixture
+that reacts, at some draws, to kicks nothing shows, and then acts on them in
+calm episodes. The stage-wise action flow reads the chunk's clean states,
+which show every kick, so the option is the joint flow's.
 """
 
 from __future__ import annotations
@@ -142,12 +151,36 @@ def revealed_weight(batch: Batch, offsets: jax.Array, w: jax.Array | None) -> ja
     return weight if batch.state_weight is None else weight * batch.state_weight
 
 
+def revealed_action_weight(batch: Batch, offsets: jax.Array, w: jax.Array | None, horizon: int) -> jax.Array:
+    """The action-loss weight [B, horizon] of `revealed_actions`: 1 at chunk index j where the window's chunk holds
+    no kick (`batch.kick` < 0), j <= the kick step k (chosen before the kick), or a measured slot reveals the kick
+    (offset q > k, w [B, n_slots] the measured slots, None for none); else 0."""
+    if batch.kick is None:
+        raise ValueError("revealed_actions needs the kick step of every window (sim.data fork_kick; data generated "
+                         "before it was recorded has none): regenerate the demonstrations and their latents")
+    reach = jnp.zeros(batch.kick.shape, offsets.dtype) if w is None else jnp.max(jnp.where(w > 0, offsets, 0), axis=1)
+    hidden = (batch.kick >= 0) & (reach <= batch.kick)  # [B]: a kick inside the chunk that nothing measured shows
+    after = jnp.arange(horizon)[None, :] > batch.kick[:, None]  # [B, horizon]: the actions that react to it
+    return (~(hidden[:, None] & after)).astype(jnp.float32)
+
+
+def _action_mse(v, u, weight):
+    """The action loss: `_mse`, or with per-index weights [B, H] the weighted mean over the weighted indices."""
+    if weight is None:
+        return _mse(v, u)
+    per_index = jnp.mean(jnp.square(v.astype(jnp.float32) - u), axis=-1)  # [B, H]
+    return jnp.sum(weight * per_index) / jnp.maximum(jnp.sum(weight), 1e-6)
+
+
 def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "uniform",
          context_noise: float = 0.05, later_noise: float = 0.0, context_splice: int = 0,
-         splice_fraction: float = 0.5, revealed_only: bool = False) -> jax.Array:
+         splice_fraction: float = 0.5, revealed_only: bool = False, revealed_actions: bool = False) -> jax.Array:
     """Mean-squared velocity error of `model` on `batch` (scalar)."""
     if revealed_only and arch == "world":
         raise ValueError("revealed_only needs an arch with actions (joint or stagewise); got arch 'world'")
+    if revealed_actions and arch != "joint":
+        raise ValueError(f"revealed_actions needs arch 'joint' (the stage-wise action flow reads the clean states, "
+                         f"which show every kick); got arch {arch!r}")
     k_tau, k_z, k_a, k_ctx = jax.random.split(key, 4)
     tau = sample_tau(k_tau, batch.z.shape[:1], tau_sampling)
     z_t, u_z = _path(k_z, batch.z, tau)
@@ -162,8 +195,10 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
         n_z, n_a = u_z[0].size, u_a[0].size
         weight = (revealed_weight(batch, offsets, None if measured is None else measured[1])
                   if revealed_only else batch.state_weight)
+        a_weight = (revealed_action_weight(batch, offsets, None if measured is None else measured[1],
+                                           batch.a.shape[1]) if revealed_actions else None)
         # Per-coordinate mean over the whole joint chunk.
-        return (_state_mse(v_z, u_z, weight) * n_z + _mse(v_a, u_a) * n_a) / (n_z + n_a)
+        return (_state_mse(v_z, u_z, weight) * n_z + _action_mse(v_a, u_a, a_weight) * n_a) / (n_z + n_a)
     if arch == "stagewise":
         offsets = slot_offsets(model.cfg.n_slots, model.cfg.state_stride)
         ctx = action_context(k_ctx, batch, offsets, context_noise, later_noise)

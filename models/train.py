@@ -66,6 +66,9 @@ class TrainConfig:
     # (models.objective.revealed_weight; without state_measured: only the calm windows train the states); needs
     # data that records each fork's kick (sim.data fork_kick)
     revealed_only: bool = False
+    # joint: an action that reacts to a kick in its chunk (index past the kick step) trains only where a measured
+    # slot reveals the kick (models.objective.revealed_action_weight); needs data that records each fork's kick
+    revealed_actions: bool = False
     exclude_kick_futures: bool = True  # leave out windows whose future holds the episode's kick
     init: str = ""  # warm start from this checkpoint (same task, arch and config)
     val_fraction: float = 0.1  # fraction of episodes held out for the validation loss
@@ -110,6 +113,9 @@ class TrainConfig:
         for name in ("revealed_only", "action_only_data"):  # both shape the action and state losses together
             if getattr(self, name) and self.arch == "world":
                 raise ValueError(f"{name} needs an arch with actions (joint or stagewise); got arch 'world'")
+        if self.revealed_actions and self.arch != "joint":
+            raise ValueError(f"revealed_actions needs arch 'joint' (the stage-wise action flow reads the clean "
+                             f"states, which show every kick); got arch {self.arch!r}")
         if self.action_only_data and not self.data:
             raise ValueError("action_only_data needs data named explicitly (the windows that train the states)")
         if self.mlp_ratio < 0:
@@ -205,7 +211,8 @@ def make_step_fn(cfg: TrainConfig, mcfg: WAMConfig, graphdef, tx, demos: dataset
 
     def loss_fn(params, batch, key):
         return objective.loss(nnx.merge(graphdef, params), mcfg.arch, batch, key, cfg.tau_sampling, cfg.context_noise,
-                              cfg.later_noise, cfg.context_splice, cfg.splice_fraction, cfg.revealed_only)
+                              cfg.later_noise, cfg.context_splice, cfg.splice_fraction, cfg.revealed_only,
+                              cfg.revealed_actions)
 
     def one(carry, key):
         (params, ema, opt_state), step, total = carry
@@ -318,9 +325,10 @@ def train(cfg: TrainConfig, load_source=latent_source, provenance: dict | None =
     out.mkdir(parents=True, exist_ok=True)
     z, a, c, kick, forks, data_meta, state_weight = _load_all(cfg, load_source)
     _check_observed(cfg, forks)
-    if cfg.revealed_only and (forks is None or forks.kick is None):
+    if (cfg.revealed_only or cfg.revealed_actions) and (forks is None or forks.kick is None):
         sources = cfg.data + (f",{cfg.action_only_data}" if cfg.action_only_data else "")
-        raise ValueError(f"revealed_only needs self-consistent chunks that record each fork's kick (sim.data "
+        name = "revealed_only" if cfg.revealed_only else "revealed_actions"
+        raise ValueError(f"{name} needs self-consistent chunks that record each fork's kick (sim.data "
                          f"fork_kick, recipe 'chunks') in every source; some of {sources!r} do not: regenerate "
                          f"them and re-export their latents")
     train_idx, val_idx = dataset.split_episodes(len(z), cfg.val_fraction, cfg.seed)

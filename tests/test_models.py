@@ -862,6 +862,43 @@ def test_spliced_context_keeps_the_clean_slots_up_to_r_and_predicts_the_rest():
             train.TrainConfig(arch="stagewise", **bad)
 
 
+def test_revealed_actions_train_the_reactions_to_the_kicks_that_measured_slots_reveal():
+    """models.objective.revealed_action_weight: 1 at chunk index j where the chunk holds no kick, j <= the kick step
+    (chosen before it) or a measured slot at offset q > the kick step shows it, else 0 (closed form); the
+    weighted action loss is the mean over the weighted indices; with no hidden kick in the batch the joint loss is
+    the plain one; with hidden kicks it differs; stage-wise models and unrecorded kicks are refused."""
+    from models import objective
+
+    offsets = jnp.array([4, 8])
+    kick = jnp.array([-1, 3, 3, 7, 10], jnp.int32)
+    w = jnp.array([[0, 0], [1, 0], [0, 0], [1, 0], [1, 1]], jnp.float32)
+    batch = dataset.Batch(history=None, task=None, z=None, a=None, kick=kick)
+    j = np.arange(12)
+    expected = np.stack([np.ones(12), np.ones(12), j <= 3, j <= 7, j <= 10]).astype(np.float32)
+    np.testing.assert_array_equal(objective.revealed_action_weight(batch, offsets, w, 12), expected)
+    unmeasured = np.stack([np.ones(12), j <= 3, j <= 3, j <= 7, j <= 10]).astype(np.float32)
+    np.testing.assert_array_equal(objective.revealed_action_weight(batch, offsets, None, 12), unmeasured)
+
+    rng = np.random.default_rng(5)
+    v, u = rng.normal(size=(2, 5, 12, 3)).astype(np.float32)
+    per_index = np.mean((v - u) ** 2, axis=-1)
+    np.testing.assert_allclose(objective._action_mse(jnp.asarray(v), jnp.asarray(u), jnp.asarray(expected)),
+                               per_index[expected > 0].mean(), rtol=1e-6)
+
+    key = jax.random.PRNGKey(6)
+    window = _window_batch(5)._replace(kick=jnp.full(6, -1, jnp.int32), observed=jnp.full(6, 8, jnp.int32))
+    joint = _randomize_heads(wam.build(WAMConfig(arch="joint", **TINY | {"token_layout": "flat"})), seed=4)
+    plain = objective.loss(joint, "joint", window, key)
+    np.testing.assert_allclose(objective.loss(joint, "joint", window, key, revealed_actions=True), plain, rtol=1e-6)
+    hidden = window._replace(kick=jnp.array([0, 1, 2, 3, 5, 6], jnp.int32), observed=jnp.zeros(6, jnp.int32))
+    assert abs(float(objective.loss(joint, "joint", hidden, key, revealed_actions=True))
+               - float(objective.loss(joint, "joint", hidden, key))) > 1e-4
+    with pytest.raises(ValueError, match="revealed_actions needs the kick step of every window"):
+        objective.loss(joint, "joint", window._replace(kick=None), key, revealed_actions=True)
+    with pytest.raises(ValueError, match="revealed_actions needs arch 'joint'"):
+        train.TrainConfig(arch="stagewise", revealed_actions=True)
+
+
 def test_revealed_only_trains_the_states_on_the_kicks_that_measured_slots_reveal(tmp_path):
     """models.objective.revealed_weight: a window's state weight is 1 where its chunk holds no kick or a measured
     slot at offset q > the kick step shows it, else 0, times Batch.state_weight; the loss with revealed_only is
