@@ -103,6 +103,37 @@ def test_instant_arm_is_fbfm_with_every_observation_before_the_first_evaluation(
             assert np.abs(inst.z[0] - seen).mean() < np.abs(lock.z[0] - seen).mean()
 
 
+def test_safeguard_reaches_the_screens_guided_field(ckpts):
+    """--safeguard trust_region bounds every method's correction by rho times the native velocity's norm, as in
+    `fbfm eval`: at rho 1e-9 the FBFM and RTC chunks are the unguided (NONE) chunk to 1e-5; at rho 1e9 the bound
+    never binds and FBFM's chunk is the unguarded one to 1e-5; and a clip without its bound is refused."""
+    from models import checkpoint
+
+    ckpt = checkpoint.load(wiring.checkpoint_path(ckpts, "push", "joint"))
+    mc = ckpt.config
+    k = jax.random.split(jax.random.PRNGKey(3), 5)
+    cond = rollout.Condition(jax.random.normal(k[0], (mc.n_hist, mc.d_z)), jax.random.normal(k[1], (mc.d_c,)))
+    target = jax.random.normal(k[3], (mc.horizon, mc.d_a))
+    future = 3.0 + jax.random.normal(k[4], (4, mc.d_z))
+
+    def chunk(method, **guard):
+        cfg = coupling.CouplingConfig(tasks=("push",), archs=("joint",), delay=4, kp=30.0, checkpoints=str(ckpts),
+                                      **guard)
+        model = coupling._Model(cfg, ckpt)
+        return jax.device_get(model.sample(method, cond, model.noise(k[2]), target, cond.history[-1], future).x)
+
+    free, none = chunk("fbfm"), chunk("none")
+    assert np.abs(free.a - none.a).max() > 1e-2  # the feedback acts at this gain
+    for method in ("fbfm", "rtc"):
+        tight = chunk(method, safeguard="trust_region", rho=1e-9)
+        np.testing.assert_allclose(tight.a, none.a, atol=1e-5)
+        np.testing.assert_allclose(tight.z, none.z, atol=1e-5)
+    loose = chunk("fbfm", safeguard="trust_region", rho=1e9)
+    np.testing.assert_allclose(loose.a, free.a, atol=1e-5)
+    with pytest.raises(ValueError, match="--clip: a finite number > 0 with --safeguard clip"):
+        coupling.CouplingConfig(safeguard="clip")
+
+
 def test_exact_context_aligns_the_replans_slots():
     """Arm (d)'s context: slots realised within the delay take the realised latent of their transition, later
     slots the delay-free replan's slot at the same env step (offset o from t0 is the replan's o - d)."""

@@ -104,6 +104,13 @@ class CouplingConfig:
     """FBFM's proportional state gain: a finite number > 0"""
     beta: float = 10.0
     """cap of the guidance weight lambda(tau): a finite number > 0"""
+    safeguard: Literal["none", "trust_region", "clip", "trust_region+clip"] = "none"
+    """guard of FBFM's guided field at large gains, as `fbfm eval --safeguard` (fbfm_jax.safeguard)"""
+    rho: float = 1.0
+    """trust-region ratio of the trust_region safeguard: a finite number > 0"""
+    clip: float = 0.0
+    """endpoint token-norm bound of the clip safeguard, in model units: a finite number > 0 with --safeguard
+    clip (0: none)"""
     num_steps: int = 10
     """solver steps (stage-wise: of the state flow): an integer in [1, 1000]"""
     action_steps: int = 10
@@ -132,12 +139,16 @@ class CouplingConfig:
         flags.choice("tasks", self.tasks, TASKS)
         flags.choice("archs", self.archs, ("joint", "stagewise"))
         flags.choice("clock_stages", self.clock_stages, ("both", "state"))
+        flags.choice("safeguard", self.safeguard, ("none", "trust_region", "clip", "trust_region+clip"))
+        if "clip" in self.safeguard and not self.clip > 0:
+            raise flags.FlagError("clip", f"a finite number > 0 with --safeguard {self.safeguard}", self.clip)
         if self.clock_stages != "both" and "stagewise" not in self.archs:
             raise flags.FlagError("clock_stages", "'both' unless --archs includes stagewise (the stage-wise "
                                   f"cells' option); --archs is {' '.join(self.archs)}", self.clock_stages)
         flags.numbers(self, {"episodes": (1, 10**5, {"integer": True}), "delay": (1, None, {"integer": True}),
                              "execution": (0, None, {"integer": True}), "kp": (0, None, {"lo_open": True}),
-                             "beta": (0, None, {"lo_open": True}), "num_steps": (1, 1000, {"integer": True}),
+                             "beta": (0, None, {"lo_open": True}), "rho": (0, None, {"lo_open": True}),
+                             "clip": (0, None, {}), "num_steps": (1, 1000, {"integer": True}),
                              "action_steps": (1, 1000, {"integer": True}), "action_noise": (0, 1, {}),
                              "temperature": (0, rollout.MAX_TEMPERATURE, {}),
                              "seed": (0, 2**31 - 8, {"integer": True})})
@@ -193,7 +204,10 @@ class _Model:
     def sample(self, method: str, cond, noise, target, launch, future):
         """The chunk of `method` (an arm of ARMS) from `noise`: committed `target` [H, d_a], realised `future`
         [d, d_z]."""
-        gp = samplers.guidance_params(mode=_MODES[method], kp=self.cfg.kp, beta=self.cfg.beta)
+        # Every method's guided field carries the safeguard, as in `fbfm eval`; left out of the program when off.
+        guard = ({} if self.cfg.safeguard == "none" else
+                 dict(safeguard=self.cfg.safeguard, rho=self.cfg.rho, clip=self.cfg.clip or None))
+        gp = samplers.guidance_params(mode=_MODES[method], kp=self.cfg.kp, beta=self.cfg.beta, **guard)
         # As in the closed loop (fbfm_jax.rollout): the model is told the delay's states are observed under state
         # feedback only.
         cond = cond._replace(observed=jnp.asarray(self.cfg.delay if _MODES[method] == masks.Mode.FBFM else 0))
@@ -378,7 +392,8 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
     at_half = int(np.argmin(np.abs(taus - 0.5)))
     return {
         "task": task, "arch": arch, "checkpoint": str(wiring.checkpoint_path(cfg.checkpoints, task, arch)),
-        "launches": int(n), "delay": d, "execution": s, "kp": cfg.kp, "kick_in_delay": cfg.kick_in_delay,
+        "launches": int(n), "delay": d, "execution": s, "kp": cfg.kp, "safeguard": cfg.safeguard,
+        "kick_in_delay": cfg.kick_in_delay,
         "temperature": cfg.temperature,
         "oracle_distance": {m: dist[m][0] for m in METHODS},
         "oracle_distance_se": {m: dist[m][1] for m in METHODS},
