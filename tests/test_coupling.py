@@ -71,6 +71,39 @@ def test_jacobian_blocks_are_the_spectral_norms_of_the_full_jacobian(ckpts, arch
     assert norms["fresh_from_observed_slots"].min() > 0  # the random field is coupled
 
 
+def test_measured_input_block_is_the_spectral_norm_of_its_jacobian(tmp_path, ckpts):
+    """A joint flow reading the measured slots (state_measured) gets the block fresh <- measured input: the largest
+    singular value of d A_hat^1[fresh] / d Y[observed] with W = 1 on the observed slots, cut from the jacfwd of the
+    whole endpoint by the test's own indices; a model without the input has no such block."""
+    from models import checkpoint
+
+    save_random_checkpoint(tmp_path, "push", "joint", seed=5, token_layout="flat", state_measured=True)
+    cfg = coupling.CouplingConfig(tasks=("push",), archs=("joint",), delay=4, execution=6,
+                                  checkpoints=str(tmp_path))
+    ckpt = checkpoint.load(wiring.checkpoint_path(tmp_path, "push", "joint"))
+    model, mc = coupling._Model(cfg, ckpt), ckpt.config
+    k = jax.random.split(jax.random.PRNGKey(2), 5)
+    cond = rollout.Condition(jax.random.normal(k[0], (mc.n_hist, mc.d_z)), jax.random.normal(k[1], (mc.d_c,)))
+    noise = model.noise(k[2])
+    x1 = JointChunk(jax.random.normal(k[3], (mc.n_slots, mc.d_z)), jax.random.normal(k[4], (mc.horizon, mc.d_a)))
+    taus = np.array([0.0, 0.5])
+    norms = jax.device_get(model.jacobian_norms(cond, x1, None, noise, taus))
+    w = jnp.zeros(mc.n_slots).at[0].set(1.0)  # slot 0 (offset 4) is realised within d = 4
+    for i, tau in enumerate(taus):
+        x = JointChunk((1 - tau) * noise[0] + tau * x1.z, (1 - tau) * noise[1] + tau * x1.a)
+
+        def endpoint(flat, x=x, tau=tau):
+            v = model.pol.field(x, jnp.float32(tau), cond, (flat.reshape(mc.n_slots, mc.d_z), w))
+            return (x.a + (1 - tau) * v.a).ravel()
+
+        full = np.asarray(jax.jacfwd(endpoint)(x1.z.ravel()))
+        block = full[4 * mc.d_a : 10 * mc.d_a, : mc.d_z]
+        np.testing.assert_allclose(norms["fresh_from_measured_slots"][i], np.linalg.norm(block, 2), rtol=1e-4)
+    assert norms["fresh_from_measured_slots"].min() > 0
+    plain = coupling._Model(cfg, checkpoint.load(wiring.checkpoint_path(ckpts, "push", "joint")))
+    assert "fresh_from_measured_slots" not in plain.jacobian_norms(cond, x1, None, noise, taus)
+
+
 @pytest.mark.parametrize("arch", ["joint", "stagewise"])
 def test_instant_arm_is_fbfm_with_every_observation_before_the_first_evaluation(ckpts, arch):
     """The clock's ceiling (fbfm_instant) releases all d transitions before evaluation 0. At d = 1 the lockstep

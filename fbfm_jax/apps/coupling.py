@@ -15,7 +15,10 @@ which the closed loop rewards too):
   realized within the delay, (i + 1) stride <= d), fresh <- committed prefix
   (indices 0 .. d - 1), and prefix <- prefix for scale. For a stage-wise model
   the action flow's endpoint is differentiated with respect to its state
-  context C^Z and its own prefix.
+  context C^Z and its own prefix. A joint flow that reads the measured slots
+  as an input (`fbfm train --state-measured`) gets one block more, fresh <-
+  measured input (d A_hat^1[fresh] / d Y, W = 1 on the observed slots): the
+  channel its actions read the observations through, beside the Jacobian.
 * (b) The delay-free-oracle distance. Over launch states of delayed, disturbed
   rollouts (the expert with the demonstrations' action noise drives the
   episode, as in `sim.data`), a launch at t0 commits the model's own previous
@@ -247,6 +250,15 @@ class _Model:
                     return a + (1 - tau) * v.a  # the action part of X_hat^1 (eq. clean-endpoint-estimate)
 
                 j_z, j_a = jax.jacrev(endpoint, argnums=(0, 1))(x.z, x.a)
+                if self.pol.reads_measured:
+                    # A flow that reads the measured slots as an input (WAMConfig.state_measured) meets them there
+                    # as well as in X^tau: d A_hat[fresh] / d Y with W = 1 at the slots the delay realises.
+                    w = jnp.zeros(mc.n_slots).at[observed].set(1.0)
+
+                    def from_measured(y):
+                        return x.a + (1 - tau) * self.pol.field(x, tau, cond, (y, w)).a
+
+                    j_y = jax.jacrev(from_measured)(x1.z)
             else:
                 a = (1 - tau) * noise[1] + tau * x1.a
 
@@ -259,8 +271,12 @@ class _Model:
             top = lambda m: jnp.linalg.svd(m, compute_uv=False)[0]  # noqa: E731
             slots = rows(j_z[:, :, observed]) if observed.size else jnp.zeros((s * mc.d_a, 1))
             prefix_rows = j_a[:d, :, :d].reshape(d * mc.d_a, d * mc.d_a)
-            return {"fresh_from_observed_slots": top(slots), "fresh_from_prefix": top(rows(j_a[:, :, :d])),
-                    "prefix_from_prefix": top(prefix_rows)}
+            out = {"fresh_from_observed_slots": top(slots), "fresh_from_prefix": top(rows(j_a[:, :, :d])),
+                   "prefix_from_prefix": top(prefix_rows)}
+            if mc.arch == "joint" and self.pol.reads_measured:
+                out["fresh_from_measured_slots"] = (top(rows(j_y[:, :, observed])) if observed.size
+                                                    else jnp.zeros(()))
+            return out
 
         return jax.vmap(blocks)(jnp.asarray(taus))
 
@@ -408,6 +424,8 @@ def analyse_cell(cfg: CouplingConfig, task: str, arch: str) -> dict:
         "jacobian": {"tau": taus.tolist(), **{k: v.tolist() for k, v in jac.items()}},
         "fresh_from_observed_slots_at_tau_0.5": float(jac["fresh_from_observed_slots"][at_half]),
         "fresh_from_prefix_at_tau_0.5": float(jac["fresh_from_prefix"][at_half]),
+        **({"fresh_from_measured_slots_at_tau_0.5": float(jac["fresh_from_measured_slots"][at_half])}
+           if "fresh_from_measured_slots" in jac else {}),
         "wall_s": time.time() - t0,
     }
 
@@ -455,6 +473,9 @@ def plot(path, record) -> None:
         label = f"{cell['task']}/{cell['arch']}"
         line = ax.plot(j["tau"], j["fresh_from_observed_slots"], marker=".", label=f"{label}: <- observed slots")
         ax.plot(j["tau"], j["fresh_from_prefix"], ls="--", color=line[0].get_color(), label=f"{label}: <- prefix")
+        if "fresh_from_measured_slots" in j:
+            ax.plot(j["tau"], j["fresh_from_measured_slots"], ls=":", color=line[0].get_color(),
+                    label=f"{label}: <- measured input")
     ax.set_xlabel("flow time tau")
     ax.set_ylabel("spectral norm of d A_hat[fresh] / d (.)")
     ax.set_yscale("log")
@@ -474,6 +495,8 @@ def main(cfg: CouplingConfig) -> int:
         print(f"{c['task'] + '/' + c['arch']:24s} {o['none']:7.3f} {o['rtc']:7.3f} {o['fbfm']:7.3f} {ceilings} "
               f"{c['oracle_seed_spread']:7.3f} {c['fresh_from_observed_slots_at_tau_0.5']:8.3f} "
               f"{c['fresh_from_prefix_at_tau_0.5']:8.3f}")
+        if "fresh_from_measured_slots_at_tau_0.5" in c:
+            print(f"{'':24s} J <- measured input at tau = 0.5: {c['fresh_from_measured_slots_at_tau_0.5']:.3f}")
     kicked = "; every launch with a kick inside its delay" if cfg.kick_in_delay else ""
     print("oracle distance: RMS of each method's fresh actions from the delay-free replan (action units); "
           "instant: FBFM with every observation released before the first evaluation; exact: the native action "
