@@ -52,6 +52,22 @@ ARMS = {
     "gpu_jbm": ("ball_stop", "gpu_jbo with the joint flow reading the measured slots (H100-trained)",
                 "results/revealed", "rv_gpu_jbm"),
     "gpu_jbmo": ("ball_stop", "gpu_jbm without the kicked forks (H100-trained)", "results/revealed", "rv_gpu_jbmo"),
+    "gpu_jpma": ("push", "gpu_jpm with --revealed-actions (H200-trained)", "results/revealed", "rv_gpu_jpma"),
+    "gpu_jpma_seed2": ("push", "gpu_jpma on fresh episodes (seed 2)", "results/revealed", "none"),
+    "gpu_jbw": ("ball_stop", "gpu_jbca at width 384 (H200-trained)", "results/revealed", "none"),
+    "gpu_jbw25": ("ball_stop", "gpu_jbw with a quarter of the forks observed windows (H200-trained)",
+                  "results/revealed", "none"),
+    "gpu_jbra": ("ball_stop", "gpu_jbmo with --revealed-actions (H200-trained)", "results/revealed", "none"),
+    "gpu_jbc": ("ball_stop", "joint measured on cpu_ocr's set (calm forks, observed windows; H200-trained)",
+                "results/revealed", "none"),
+    "gpu_jbca": ("ball_stop", "gpu_jbc with --revealed-actions (H200-trained)", "results/revealed", "none"),
+    "gpu_eval_push_sequence_joint": ("push_sequence", "the step-layout joint model gpu_jsqm replaces (control)",
+                                     "results/step_gpu", "none"),
+    "gpu_jsqm": ("push_sequence", "gpu_jpm's recipe on push_sequence (H200-trained)", "results/revealed",
+                 "rv_gpu_jsqm"),
+    "gpu_jsqm_seed2": ("push_sequence", "gpu_jsqm on fresh episodes (seed 2)", "results/revealed", "none"),
+    "gpu_ssqm": ("push_sequence", "cpu_po's stage-wise recipe on gpu_jsqm's sets (H200-trained)", "results/revealed",
+                 "none"),
 }
 COUPLING = pathlib.Path("results/coupling")
 
