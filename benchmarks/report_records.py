@@ -269,8 +269,11 @@ def coupling_table(camp: Campaign, run: str) -> list[str]:
     instant = any("oracle_distance_instant" in c for c in record["cells"])
     head = "| cell | launches | NONE | RTC | FBFM | FBFM / RTC |"
     head += " FBFM instant | instant / RTC | exact context | inpaint |" if instant else ""
-    out = [head + " seed spread | J fresh<-slots | J fresh<-prefix | FBFM max abs a |",
-           "|---" * (10 + 4 * instant) + "|"]
+    # Only joint flows that read the measured slots have the block fresh <- measured input (fbfm coupling).
+    measured = any("fresh_from_measured_slots_at_tau_0.5" in c for c in record["cells"])
+    out = [head + " seed spread | J fresh<-slots | J fresh<-prefix |" + (" J fresh<-measured input |" if measured
+                                                                          else "") + " FBFM max abs a |",
+           "|---" * (10 + 4 * instant + measured) + "|"]
     for c in record["cells"]:
         o = c["oracle_distance"]
         ceiling = (f" {num(c.get('oracle_distance_instant', '-'))} | {num(c.get('fbfm_instant_over_rtc', '-'))} | "
@@ -279,9 +282,12 @@ def coupling_table(camp: Campaign, run: str) -> list[str]:
         out.append(f"| {c['task']}/{c['arch']} | {c['launches']} | {num(o['none'])} | {num(o['rtc'])} | "
                    f"{num(o['fbfm'])} | {num(c['fbfm_over_rtc'])} |{ceiling} {num(c['oracle_seed_spread'])} | "
                    f"{num(c['fresh_from_observed_slots_at_tau_0.5'])} | {num(c['fresh_from_prefix_at_tau_0.5'])} | "
-                   f"{num(c['fbfm_max_abs_action'])} |")
+                   + (f"{num(c.get('fresh_from_measured_slots_at_tau_0.5', '-'))} | " if measured else "")
+                   + f"{num(c['fbfm_max_abs_action'])} |")
     cfg = record["config"]
     kicked = ", every launch with a kick of its own inside the delay" if cfg.get("kick_in_delay") else ""
+    if cfg.get("safeguard", "none") != "none":
+        kicked = f", safeguard {cfg['safeguard']} (rho {cfg['rho']})" + kicked
     ceiling = ("; FBFM instant: FBFM with every observation released before the first evaluation (the clock's "
                "ceiling); exact context: the native action flow with a state context right in every slot (the "
                "realised latents, then the replan's predicted states; stage-wise); inpaint: the observed slots "
@@ -289,7 +295,8 @@ def coupling_table(camp: Campaign, run: str) -> list[str]:
                if instant else "")
     return out + ["", f"Oracle distance: RMS of each method's fresh actions from the delay-free replan, action units, "
                   f"delay {cfg['delay']}, kp {cfg['kp']}{kicked}{ceiling}; J: endpoint-Jacobian spectral norms at "
-                  f"tau = 0.5 "
+                  f"tau = 0.5" + (" (fresh <- measured input: d A_hat[fresh] / d Y, W = 1 on the observed slots)"
+                                  if measured else "") + " "
                   f"(model units). Record {link(camp.rel(run))}; plot {link(camp.rel(run, '.png'))}; "
                   f"{provenance(record)}.", ""]
 
