@@ -437,7 +437,8 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      " 19.1%) and trails it on the stage-wise one (23.8% against 25.5%). On the joint model shipped since "
      "(`gpu_jpma`, `push_joint_d*`, [success_vs_delay_push_joint.png](../results/delays/"
      "success_vs_delay_push_joint.png)) every method solves 100.0% at d = 1 and 2, RTC leads NONE at d = 4 (91.4% "
-     "against 89.1%; FBFM 94.4%), and at d = 8 RTC is 0.4 points under NONE (25.8% against 26.2%) while FBFM "
+     "against 89.1%, exact McNemar p 0.033; FBFM 94.4%), and at d = 8 RTC is 0.4 points under NONE (25.8% against "
+     "26.2%, 34 episodes only RTC solved against 38, p 0.72; `fbfm compare` on the headline store) while FBFM "
      "solves 49.8%."),
     ("push_sequence_calm", "push_sequence: the calm recipe",
      "A flat joint push_sequence model trained from scratch on one CPU core (42 minutes, batch 256) on calm "

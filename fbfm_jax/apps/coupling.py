@@ -108,7 +108,7 @@ class CouplingConfig:
     beta: float = 10.0
     """cap of the guidance weight lambda(tau): a finite number > 0"""
     safeguard: Literal["none", "trust_region", "clip", "trust_region+clip"] = "none"
-    """guard of FBFM's guided field at large gains, as `fbfm eval --safeguard` (fbfm_jax.safeguard)"""
+    """guard of every method's guided field at large gains, as `fbfm eval --safeguard` (fbfm_jax.safeguard)"""
     rho: float = 1.0
     """trust-region ratio of the trust_region safeguard: a finite number > 0"""
     clip: float = 0.0
