@@ -54,6 +54,7 @@ ARMS = {
     "gpu_jbmo": ("ball_stop", "gpu_jbm without the kicked forks (H100-trained)", "results/revealed", "rv_gpu_jbmo"),
     "gpu_jpma": ("push", "gpu_jpm with --revealed-actions (H200-trained)", "results/revealed", "rv_gpu_jpma"),
     "gpu_jpma_seed2": ("push", "gpu_jpma on fresh episodes (seed 2)", "results/revealed", "none"),
+    "cpu_jpma": ("push", "gpu_jpma's recipe trained on one CPU core", "results/revealed", "none"),
     "gpu_jbw": ("ball_stop", "gpu_jbca at width 384 (H200-trained)", "results/revealed", "none"),
     "gpu_jbw25": ("ball_stop", "gpu_jbw with a quarter of the forks observed windows (H200-trained)",
                   "results/revealed", "none"),
