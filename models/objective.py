@@ -87,12 +87,14 @@ def _mse(v, u):
     return jnp.mean(jnp.square(v.astype(jnp.float32) - u))
 
 
-def _state_mse(v, u, weight):
-    """The state loss: `_mse`, or with per-window weights [B] the weighted mean of the windows' errors."""
+def _weighted_mse(v, u, weight):
+    """`_mse`, or with weights over the leading axes (per window [B], or per action index [B, H]) the weighted
+    mean of the squared errors averaged over the remaining axes."""
     if weight is None:
         return _mse(v, u)
-    per_window = jnp.mean(jnp.square(v.astype(jnp.float32) - u).reshape(v.shape[0], -1), axis=1)
-    return jnp.sum(weight * per_window) / jnp.maximum(jnp.sum(weight), 1e-6)
+    sq = jnp.square(v.astype(jnp.float32) - u)
+    per = jnp.mean(sq.reshape(weight.shape + (-1,)), axis=-1)
+    return jnp.sum(weight * per) / jnp.maximum(jnp.sum(weight), 1e-6)
 
 
 def action_context(key: jax.Array, batch: Batch, offsets: jax.Array, context_noise: float,
@@ -138,14 +140,22 @@ def spliced_context(key: jax.Array, state_flow, batch: Batch, offsets: jax.Array
     return jnp.where(later[..., None], predicted + (ctx - batch.z), ctx)
 
 
+def _reach(batch: Batch, offsets: jax.Array, w: jax.Array | None, option: str) -> jax.Array:
+    """[B] the largest offset of a slot the window is shown as measured (0 for none, w None): a kick at fork step
+    k is revealed when reach > k. Refuses, naming `option`, a batch without the windows' kick steps."""
+    if batch.kick is None:
+        raise ValueError(f"{option} needs the kick step of every window (sim.data fork_kick; data generated "
+                         "before it was recorded has none): regenerate the demonstrations and their latents")
+    if w is None:
+        return jnp.zeros(batch.kick.shape, offsets.dtype)
+    return jnp.max(jnp.where(w > 0, offsets, 0), axis=1)
+
+
 def revealed_weight(batch: Batch, offsets: jax.Array, w: jax.Array | None) -> jax.Array:
     """The state-loss weight [B] of `revealed_only`: `batch.state_weight` (1 when None) times 1 where the window's
     slots show no kick (`batch.kick` < 0, or at or past the last slot's offset: a fork longer than the chunk) or a
     measured slot reveals it (offset q > kick step, w [B, n_slots] the measured slots, None for none), else 0."""
-    if batch.kick is None:
-        raise ValueError("revealed_only needs the kick step of every window (sim.data fork_kick; data generated "
-                         "before it was recorded has none): regenerate the demonstrations and their latents")
-    reach = jnp.zeros(batch.kick.shape, offsets.dtype) if w is None else jnp.max(jnp.where(w > 0, offsets, 0), axis=1)
+    reach = _reach(batch, offsets, w, "revealed_only")
     shown = (batch.kick >= 0) & (batch.kick < jnp.max(offsets))  # a kick some slot of the chunk shows
     weight = (~shown | (reach > batch.kick)).astype(jnp.float32)
     return weight if batch.state_weight is None else weight * batch.state_weight
@@ -155,21 +165,10 @@ def revealed_action_weight(batch: Batch, offsets: jax.Array, w: jax.Array | None
     """The action-loss weight [B, horizon] of `revealed_actions`: 1 at chunk index j where the window's chunk holds
     no kick (`batch.kick` < 0), j <= the kick step k (chosen before the kick), or a measured slot reveals the kick
     (offset q > k, w [B, n_slots] the measured slots, None for none); else 0."""
-    if batch.kick is None:
-        raise ValueError("revealed_actions needs the kick step of every window (sim.data fork_kick; data generated "
-                         "before it was recorded has none): regenerate the demonstrations and their latents")
-    reach = jnp.zeros(batch.kick.shape, offsets.dtype) if w is None else jnp.max(jnp.where(w > 0, offsets, 0), axis=1)
+    reach = _reach(batch, offsets, w, "revealed_actions")
     hidden = (batch.kick >= 0) & (reach <= batch.kick)  # [B]: a kick inside the chunk that nothing measured shows
     after = jnp.arange(horizon)[None, :] > batch.kick[:, None]  # [B, horizon]: the actions that react to it
     return (~(hidden[:, None] & after)).astype(jnp.float32)
-
-
-def _action_mse(v, u, weight):
-    """The action loss: `_mse`, or with per-index weights [B, H] the weighted mean over the weighted indices."""
-    if weight is None:
-        return _mse(v, u)
-    per_index = jnp.mean(jnp.square(v.astype(jnp.float32) - u), axis=-1)  # [B, H]
-    return jnp.sum(weight * per_index) / jnp.maximum(jnp.sum(weight), 1e-6)
 
 
 def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "uniform",
@@ -198,7 +197,7 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
         a_weight = (revealed_action_weight(batch, offsets, None if measured is None else measured[1],
                                            batch.a.shape[1]) if revealed_actions else None)
         # Per-coordinate mean over the whole joint chunk.
-        return (_state_mse(v_z, u_z, weight) * n_z + _action_mse(v_a, u_a, a_weight) * n_a) / (n_z + n_a)
+        return (_weighted_mse(v_z, u_z, weight) * n_z + _weighted_mse(v_a, u_a, a_weight) * n_a) / (n_z + n_a)
     if arch == "stagewise":
         offsets = slot_offsets(model.cfg.n_slots, model.cfg.state_stride)
         ctx = action_context(k_ctx, batch, offsets, context_noise, later_noise)
@@ -213,7 +212,7 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
         v_z = model.state(z_t, tau, batch.history, batch.task, measured)
         weight = (revealed_weight(batch, offsets, None if measured is None else measured[1])
                   if revealed_only else batch.state_weight)
-        return _state_mse(v_z, u_z, weight) + _mse(
+        return _weighted_mse(v_z, u_z, weight) + _mse(
             model.action(a_t, tau_a, batch.history, batch.task, ctx), u_a
         )
     raise ValueError(f"arch must be one of ('joint', 'stagewise', 'world'); got {arch!r}")

@@ -882,7 +882,7 @@ def test_revealed_actions_train_the_reactions_to_the_kicks_that_measured_slots_r
     rng = np.random.default_rng(5)
     v, u = rng.normal(size=(2, 5, 12, 3)).astype(np.float32)
     per_index = np.mean((v - u) ** 2, axis=-1)
-    np.testing.assert_allclose(objective._action_mse(jnp.asarray(v), jnp.asarray(u), jnp.asarray(expected)),
+    np.testing.assert_allclose(objective._weighted_mse(jnp.asarray(v), jnp.asarray(u), jnp.asarray(expected)),
                                per_index[expected > 0].mean(), rtol=1e-6)
 
     key = jax.random.PRNGKey(6)

@@ -32,6 +32,24 @@ MAX_EPISODES = 10**7  # far above any run; keeps a typo from allocating the keys
 MAX_STEPS = 1000  # solver steps per chunk (the solver's scan length): far above any use
 
 
+Safeguard = Literal["none", "trust_region", "clip", "trust_region+clip"]
+
+
+def check_safeguard(cfg, clip_swept: bool = False) -> None:
+    """`cfg.safeguard` one of the names, and `cfg.clip` > 0 whenever it clips (unless a sweep supplies it)."""
+    flags.choice("safeguard", cfg.safeguard, ("none", "trust_region", "clip", "trust_region+clip"))
+    if "clip" in cfg.safeguard and not cfg.clip > 0 and not clip_swept:
+        raise flags.FlagError("clip", f"a finite number > 0 with --safeguard {cfg.safeguard}", cfg.clip)
+
+
+def safeguard_args(cfg, carried: bool = False) -> dict:
+    """The safeguard arguments of `samplers.guidance_params` (and `methods.method_params`) from `cfg`'s
+    safeguard, rho and clip: none at the default, which leaves them out of the program, unless `carried`."""
+    if not carried and cfg.safeguard == "none":
+        return {}
+    return dict(safeguard=cfg.safeguard, rho=cfg.rho, clip=cfg.clip or None)
+
+
 @dataclasses.dataclass(frozen=True)
 class RunFlags:
     """Flags shared by `fbfm eval` and `fbfm sweep`: protocol, guidance, solver, output."""
@@ -51,7 +69,7 @@ class RunFlags:
     """action balance P_A of the preconditioner: a finite number > 0"""
     beta: float = 10.0
     """cap of the guidance weight lambda(tau) (App. B): a finite number > 0"""
-    safeguard: Literal["none", "trust_region", "clip", "trust_region+clip"] = "none"
+    safeguard: Safeguard = "none"
     """guard of the guided field at large gains (fbfm_jax.safeguard): none; trust_region (the correction's
     norm at most --rho times the native velocity's, per sample and modality block); clip (the guided
     endpoint's token norms at most --clip); or both"""
@@ -120,9 +138,7 @@ class RunFlags:
         flags.choice("clock", self.clock, ("lockstep", "uniform", "block"))
         flags.choice("clock_stages", self.clock_stages, ("both", "state"))
         flags.choice("dtype", self.dtype, ("float32", "bfloat16"))
-        flags.choice("safeguard", self.safeguard, ("none", "trust_region", "clip", "trust_region+clip"))
-        if "clip" in self.safeguard and not self.clip > 0 and getattr(self, "param", None) != "clip":
-            raise flags.FlagError("clip", f"a finite number > 0 with --safeguard {self.safeguard}", self.clip)
+        check_safeguard(self, clip_swept=getattr(self, "param", None) == "clip")
         M.parse_p_z(self.p_z)
         env_overrides(self.disturb)
         flags.plain_name("name", self.name)
@@ -135,9 +151,7 @@ class RunFlags:
         """The safeguard and PID arguments of `methods.method_params`: compiled out at their defaults (the
         program, hence every stored result, is then the one before them), carried when set or when `pid` /
         `safeguard` asks (the rows of one sweep over ki, kd, rho or clip must all carry them)."""
-        kw = {}
-        if safeguard or self.safeguard != "none":
-            kw.update(safeguard=self.safeguard, rho=self.rho, clip=self.clip or None)
+        kw = safeguard_args(self, carried=safeguard)
         if pid or self.ki or self.kd:
             kw.update(ki=self.ki, kd=self.kd)
         return kw

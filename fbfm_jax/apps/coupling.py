@@ -76,7 +76,7 @@ import numpy as np
 
 from fbfm_jax import clock, feedback, masks, rollout, samplers, solvers
 from fbfm_jax.apps import flags, provenance, reporting, wiring
-from fbfm_jax.apps.config import Arch, Task
+from fbfm_jax.apps.config import Arch, Safeguard, Task, check_safeguard, safeguard_args
 from fbfm_jax.masks import JointChunk
 from fbfm_jax.world import replay_world
 
@@ -107,7 +107,7 @@ class CouplingConfig:
     """FBFM's proportional state gain: a finite number > 0"""
     beta: float = 10.0
     """cap of the guidance weight lambda(tau): a finite number > 0"""
-    safeguard: Literal["none", "trust_region", "clip", "trust_region+clip"] = "none"
+    safeguard: Safeguard = "none"
     """guard of every method's guided field at large gains, as `fbfm eval --safeguard` (fbfm_jax.safeguard)"""
     rho: float = 1.0
     """trust-region ratio of the trust_region safeguard: a finite number > 0"""
@@ -142,9 +142,7 @@ class CouplingConfig:
         flags.choice("tasks", self.tasks, TASKS)
         flags.choice("archs", self.archs, ("joint", "stagewise"))
         flags.choice("clock_stages", self.clock_stages, ("both", "state"))
-        flags.choice("safeguard", self.safeguard, ("none", "trust_region", "clip", "trust_region+clip"))
-        if "clip" in self.safeguard and not self.clip > 0:
-            raise flags.FlagError("clip", f"a finite number > 0 with --safeguard {self.safeguard}", self.clip)
+        check_safeguard(self)
         if self.clock_stages != "both" and "stagewise" not in self.archs:
             raise flags.FlagError("clock_stages", "'both' unless --archs includes stagewise (the stage-wise "
                                   f"cells' option); --archs is {' '.join(self.archs)}", self.clock_stages)
@@ -207,10 +205,9 @@ class _Model:
     def sample(self, method: str, cond, noise, target, launch, future):
         """The chunk of `method` (an arm of ARMS) from `noise`: committed `target` [H, d_a], realised `future`
         [d, d_z]."""
-        # Every method's guided field carries the safeguard, as in `fbfm eval`; left out of the program when off.
-        guard = ({} if self.cfg.safeguard == "none" else
-                 dict(safeguard=self.cfg.safeguard, rho=self.cfg.rho, clip=self.cfg.clip or None))
-        gp = samplers.guidance_params(mode=_MODES[method], kp=self.cfg.kp, beta=self.cfg.beta, **guard)
+        # Every method's guided field carries the safeguard, as in `fbfm eval`.
+        gp = samplers.guidance_params(mode=_MODES[method], kp=self.cfg.kp, beta=self.cfg.beta,
+                                      **safeguard_args(self.cfg))
         # As in the closed loop (fbfm_jax.rollout): the model is told the delay's states are observed under state
         # feedback only.
         cond = cond._replace(observed=jnp.asarray(self.cfg.delay if _MODES[method] == masks.Mode.FBFM else 0))
