@@ -47,14 +47,17 @@ later slots, and never imagines one that nothing measured shows. A flow
 without measured slots (no ``state_measured``) trains its states on the
 calm windows only; the actions train on all.
 
-With ``revealed_actions`` (joint only) the same rule reaches the actions: an
-action at chunk index j > k reacts to a kick at fork step k (the expert
-acted on the kicked state), so it trains only where a measured slot shows the
-kick; the actions at j <= k were chosen before it and always train. A joint
-flow trained on every reaction learns p(A | H, measured slots) as a mixture
-that reacts, at some draws, to kicks nothing shows, and then acts on them in
-calm episodes. The stage-wise action flow reads the chunk's clean states,
-which show every kick, so the option is the joint flow's.
+With ``revealed_actions`` the same rule reaches the actions: an action at
+chunk index j > k reacts to a kick at fork step k (the expert acted on the
+kicked state), so it trains only where a slot its flow reads as data shows
+the kick; the actions at j <= k were chosen before it and always train. A
+joint flow trained on every reaction learns p(A | H, measured slots) as a
+mixture that reacts, at some draws, to kicks nothing shows, and then acts on
+them in calm episodes. The stage-wise action flow reads the chunk's states,
+clean ones showing every kick; with ``context_splice`` the slots past a
+spliced window's r are the state flow's prediction, which shows none, and
+the option trains its reactions only where a clean slot (offset q <= r, q > k)
+reveals the kick, as FBFM's refresh shows the measured slots and predicts the rest.
 """
 
 from __future__ import annotations
@@ -125,18 +128,24 @@ def measured_slots(key: jax.Array, batch: Batch, offsets: jax.Array, context_noi
     return batch.z + context_noise * jax.random.normal(k_y, batch.z.shape), w
 
 
+def splice_mask(key: jax.Array, batch: Batch, offsets: jax.Array, splice: int, fraction: float = 0.5) -> jax.Array:
+    """[B, n_slots] True at the slots `spliced_context` (same key) replaces by the state flow's prediction: in a
+    `fraction` of the windows, the slots at offsets > r, r ~ U{0, ..., splice} per window."""
+    _, k_r, k_spliced = jax.random.split(key, 3)
+    r = jax.random.randint(k_r, batch.z.shape[:1], 0, splice + 1)
+    spliced = jax.random.bernoulli(k_spliced, fraction, batch.z.shape[:1])
+    return (offsets[None, :] > r[:, None]) & spliced[:, None]
+
+
 def spliced_context(key: jax.Array, state_flow, batch: Batch, offsets: jax.Array, ctx: jax.Array,
                     splice: int, fraction: float = 0.5) -> jax.Array:
     """The action context `ctx` [B, n_slots, d_z] with a `fraction` of its windows spliced: slots at offsets <= r, r ~
-    U{0, ..., splice} per window, keep `ctx`; the later ones take the state flow's prediction from noise,
-    eps + v^Z(eps, 0; H) (stop-gradient), plus the same noise `ctx` adds to the clean states."""
-    k_eps, k_r, k_spliced = jax.random.split(key, 3)
-    eps = jax.random.normal(k_eps, batch.z.shape)
+    U{0, ..., splice} per window, keep `ctx`; the later ones (`splice_mask`) take the state flow's prediction from
+    noise, eps + v^Z(eps, 0; H) (stop-gradient), plus the same noise `ctx` adds to the clean states."""
+    eps = jax.random.normal(jax.random.split(key, 3)[0], batch.z.shape)
     zeros = jnp.zeros(batch.z.shape[:1])
     predicted = jax.lax.stop_gradient(eps + state_flow(eps, zeros, batch.history, batch.task))
-    r = jax.random.randint(k_r, batch.z.shape[:1], 0, splice + 1)
-    spliced = jax.random.bernoulli(k_spliced, fraction, batch.z.shape[:1])
-    later = (offsets[None, :] > r[:, None]) & spliced[:, None]  # [B, n_slots]
+    later = splice_mask(key, batch, offsets, splice, fraction)
     return jnp.where(later[..., None], predicted + (ctx - batch.z), ctx)
 
 
@@ -163,8 +172,9 @@ def revealed_weight(batch: Batch, offsets: jax.Array, w: jax.Array | None) -> ja
 
 def revealed_action_weight(batch: Batch, offsets: jax.Array, w: jax.Array | None, horizon: int) -> jax.Array:
     """The action-loss weight [B, horizon] of `revealed_actions`: 1 at chunk index j where the window's chunk holds
-    no kick (`batch.kick` < 0), j <= the kick step k (chosen before the kick), or a measured slot reveals the kick
-    (offset q > k, w [B, n_slots] the measured slots, None for none); else 0."""
+    no kick (`batch.kick` < 0), j <= the kick step k (chosen before the kick), or a slot shown as data reveals the
+    kick (offset q > k, w [B, n_slots] those slots: measured ones, or a spliced context's clean ones; None for
+    none); else 0."""
     reach = _reach(batch, offsets, w, "revealed_actions")
     hidden = (batch.kick >= 0) & (reach <= batch.kick)  # [B]: a kick inside the chunk that nothing measured shows
     after = jnp.arange(horizon)[None, :] > batch.kick[:, None]  # [B, horizon]: the actions that react to it
@@ -177,9 +187,10 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
     """Mean-squared velocity error of `model` on `batch` (scalar)."""
     if revealed_only and arch == "world":
         raise ValueError("revealed_only needs an arch with actions (joint or stagewise); got arch 'world'")
-    if revealed_actions and arch != "joint":
-        raise ValueError(f"revealed_actions needs arch 'joint' (the stage-wise action flow reads the clean states, "
-                         f"which show every kick); got arch {arch!r}")
+    if revealed_actions and not (arch == "joint" or (arch == "stagewise" and context_splice)):
+        raise ValueError(f"revealed_actions needs arch 'joint', or 'stagewise' with context_splice > 0 (without it "
+                         f"the action flow reads clean states, which show every kick); got arch {arch!r}, "
+                         f"context_splice {context_splice}")
     k_tau, k_z, k_a, k_ctx = jax.random.split(key, 4)
     tau = sample_tau(k_tau, batch.z.shape[:1], tau_sampling)
     z_t, u_z = _path(k_z, batch.z, tau)
@@ -201,9 +212,13 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
     if arch == "stagewise":
         offsets = slot_offsets(model.cfg.n_slots, model.cfg.state_stride)
         ctx = action_context(k_ctx, batch, offsets, context_noise, later_noise)
+        a_weight = None
         if context_splice:
-            ctx = spliced_context(jax.random.fold_in(k_ctx, 3), model.state, batch, offsets, ctx, context_splice,
-                                 splice_fraction)
+            k_splice = jax.random.fold_in(k_ctx, 3)
+            ctx = spliced_context(k_splice, model.state, batch, offsets, ctx, context_splice, splice_fraction)
+            if revealed_actions:  # the slots the action flow reads as data are the ones left clean
+                clean = ~splice_mask(k_splice, batch, offsets, context_splice, splice_fraction)
+                a_weight = revealed_action_weight(batch, offsets, clean.astype(jnp.float32), batch.a.shape[1])
         # Independent flow times for the two flows: they are separate models.
         tau_a = sample_tau(jax.random.fold_in(k_tau, 1), batch.z.shape[:1], tau_sampling)
         a_t, u_a = _path(k_a, batch.a, tau_a)
@@ -212,7 +227,7 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
         v_z = model.state(z_t, tau, batch.history, batch.task, measured)
         weight = (revealed_weight(batch, offsets, None if measured is None else measured[1])
                   if revealed_only else batch.state_weight)
-        return _weighted_mse(v_z, u_z, weight) + _mse(
-            model.action(a_t, tau_a, batch.history, batch.task, ctx), u_a
+        return _weighted_mse(v_z, u_z, weight) + _weighted_mse(
+            model.action(a_t, tau_a, batch.history, batch.task, ctx), u_a, a_weight
         )
     raise ValueError(f"arch must be one of ('joint', 'stagewise', 'world'); got {arch!r}")

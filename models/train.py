@@ -66,8 +66,9 @@ class TrainConfig:
     # (models.objective.revealed_weight; without state_measured: only the calm windows train the states); needs
     # data that records each fork's kick (sim.data fork_kick)
     revealed_only: bool = False
-    # joint: an action that reacts to a kick in its chunk (index past the kick step) trains only where a measured
-    # slot reveals the kick (models.objective.revealed_action_weight); needs data that records each fork's kick
+    # an action that reacts to a kick in its chunk (index past the kick step) trains only where a slot its flow
+    # reads as data reveals the kick: a measured slot (joint), a spliced context's clean slot (stage-wise, with
+    # context_splice; models.objective.revealed_action_weight); needs data that records each fork's kick
     revealed_actions: bool = False
     exclude_kick_futures: bool = True  # leave out windows whose future holds the episode's kick
     init: str = ""  # warm start from this checkpoint (same task, arch and config)
@@ -113,9 +114,10 @@ class TrainConfig:
         for name in ("revealed_only", "action_only_data"):  # both shape the action and state losses together
             if getattr(self, name) and self.arch == "world":
                 raise ValueError(f"{name} needs an arch with actions (joint or stagewise); got arch 'world'")
-        if self.revealed_actions and self.arch != "joint":
-            raise ValueError(f"revealed_actions needs arch 'joint' (the stage-wise action flow reads the clean "
-                             f"states, which show every kick); got arch {self.arch!r}")
+        if self.revealed_actions and not (self.arch == "joint" or (self.arch == "stagewise" and self.context_splice)):
+            raise ValueError(f"revealed_actions needs arch 'joint', or 'stagewise' with context_splice > 0 (without "
+                             f"it the action flow reads clean states, which show every kick); got arch "
+                             f"{self.arch!r}, context_splice {self.context_splice}")
         if self.action_only_data and not self.data:
             raise ValueError("action_only_data needs data named explicitly (the windows that train the states)")
         if self.mlp_ratio < 0:

@@ -895,8 +895,51 @@ def test_revealed_actions_train_the_reactions_to_the_kicks_that_measured_slots_r
                - float(objective.loss(joint, "joint", hidden, key))) > 1e-4
     with pytest.raises(ValueError, match="revealed_actions needs the kick step of every window"):
         objective.loss(joint, "joint", window._replace(kick=None), key, revealed_actions=True)
-    with pytest.raises(ValueError, match="revealed_actions needs arch 'joint'"):
+    with pytest.raises(ValueError, match="revealed_actions needs arch 'joint', or 'stagewise' with context_splice"):
         train.TrainConfig(arch="stagewise", revealed_actions=True)
+    train.TrainConfig(arch="stagewise", revealed_actions=True, context_splice=8)
+
+
+def test_stagewise_revealed_actions_train_the_reactions_that_a_clean_slot_of_the_spliced_context_reveals():
+    """Stage-wise with context_splice: splice_mask marks exactly the slots spliced_context replaced (same key); the
+    action weight is revealed_action_weight with the clean slots as the shown ones (a closed form per window: a
+    kick at step k hides the actions past k where no clean slot has offset > k); the loss with revealed_actions
+    is the plain one (to float rounding: a mean of unit weights) when no window holds a kick, and differs when
+    spliced windows hide kicks; without context_splice the option is refused (clean contexts show every kick)."""
+    from models import objective
+
+    cfg = WAMConfig(arch="stagewise", token_layout="flat", **TINY)
+    model = _randomize_heads(wam.build(cfg, 0), seed=3)
+    n = 64
+    rng = np.random.default_rng(8)
+    z = jnp.asarray(rng.normal(size=(n, cfg.n_slots, 4)), jnp.float32)
+    batch = dataset.Batch(history=jnp.asarray(rng.normal(size=(n, 2, 4)), jnp.float32),
+                          task=jnp.asarray(rng.normal(size=(n, 2)), jnp.float32), z=z,
+                          a=jnp.asarray(rng.normal(size=(n, 8, 2)), jnp.float32),
+                          kick=jnp.asarray(rng.integers(-1, 8, size=n), jnp.int32))
+    offsets = 4 * (1 + jnp.arange(cfg.n_slots))  # 4, 8
+    key = jax.random.PRNGKey(11)
+    later = np.asarray(objective.splice_mask(key, batch, offsets, 8))
+    kept = np.all(np.asarray(objective.spliced_context(key, model.state, batch, offsets, z, 8) == z), axis=-1)
+    np.testing.assert_array_equal(later, ~kept)
+    assert 0 < later.any(-1).mean() < 1
+    clean = ~later
+    reach = np.max(np.where(clean, np.asarray(offsets), 0), axis=1)  # the largest offset of a clean slot
+    k = np.asarray(batch.kick)
+    hidden = (k >= 0) & (reach <= k)
+    expected = ~(hidden[:, None] & (np.arange(8)[None, :] > k[:, None]))
+    weight = objective.revealed_action_weight(batch, offsets, jnp.asarray(clean, jnp.float32), 8)
+    np.testing.assert_array_equal(np.asarray(weight), expected.astype(np.float32))
+    assert hidden.any() and (~hidden & (k >= 0)).any()  # both cases occur in this batch
+
+    spliced = {"context_splice": 8}
+    calm = batch._replace(kick=jnp.full(n, -1, jnp.int32))
+    np.testing.assert_allclose(objective.loss(model, "stagewise", calm, key, revealed_actions=True, **spliced),
+                               objective.loss(model, "stagewise", calm, key, **spliced), rtol=1e-6)
+    assert abs(float(objective.loss(model, "stagewise", batch, key, revealed_actions=True, **spliced))
+               - float(objective.loss(model, "stagewise", batch, key, **spliced))) > 1e-5
+    with pytest.raises(ValueError, match="revealed_actions needs arch 'joint', or 'stagewise' with context_splice"):
+        objective.loss(model, "stagewise", batch, key, revealed_actions=True)
 
 
 def test_revealed_only_trains_the_states_on_the_kicks_that_measured_slots_reveal(tmp_path):
