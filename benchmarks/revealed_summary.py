@@ -30,8 +30,8 @@ ARMS = {
     "cpu_pot": ("push", "cpu_po without the measured input", "results/revealed", "rv_cpu_pot"),
     "cpu_bok": ("ball_stop", "cpu_ocr plus calm forks a quarter kicked, half the contexts spliced", "results/revealed",
                 "rv_cpu_bok"),
-    "gpu_eval_push_sequence_stagewise": ("push_sequence", "the shipped step-layout model, earlier recipe (control)",
-                                         "results/headline", "none"),
+    "gpu_eval_push_sequence_stagewise": ("push_sequence", "the step-layout model gpu_ssqa replaces (control)",
+                                         "results/step_gpu", "none"),
     "cpu_sqo": ("push_sequence", "cpu_po's recipe", "results/revealed", "rv_cpu_sqo"),
     "gpu_eval_push_joint": ("push", "the flat joint model gpu_jpm replaces, push recipe (control)",
                             "results/flat_gpu", "none"),
@@ -69,6 +69,14 @@ ARMS = {
     "gpu_jsqm_seed2": ("push_sequence", "gpu_jsqm on fresh episodes (seed 2)", "results/revealed", "none"),
     "gpu_ssqm": ("push_sequence", "cpu_po's stage-wise recipe on gpu_jsqm's sets (H200-trained)", "results/revealed",
                  "none"),
+    "gpu_ssqa": ("push_sequence", "gpu_ssqm with --revealed-actions (H100-trained)", "results/revealed",
+                 "rv_gpu_ssqa"),
+    "gpu_ssqa_seed2": ("push_sequence", "gpu_ssqa on fresh episodes (seed 2)", "results/revealed", "none"),
+    "gpu_spo2": ("push", "cpu_po's recipe on an H100 (134k steps)", "results/revealed", "none"),
+    "gpu_spoa": ("push", "gpu_spo2 with --revealed-actions (H100-trained)", "results/revealed", "rv_gpu_spoa"),
+    "gpu_spoa_seed2": ("push", "gpu_spoa on fresh episodes (seed 2)", "results/revealed", "none"),
+    "gpu_sbwa": ("ball_stop", "stage-wise, width 384, on gpu_jbw25's set, --revealed-actions (H100-trained)",
+                 "results/revealed", "none"),
 }
 COUPLING = pathlib.Path("results/coupling")
 
