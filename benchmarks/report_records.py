@@ -79,10 +79,22 @@ class Campaign:
         return used if isinstance(used, dict) else {}
 
 
+_HASHES: dict[tuple, str] = {}
+
+
+def _sha256(path: pathlib.Path) -> str:
+    """"sha256:<hex>" of the file, computed once per (path, size, mtime): one generation of the docs asks for the
+    shipped hashes once per record, and rehashing every checkpoint each time was most of its run time."""
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _HASHES:
+        _HASHES[key] = "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()
+    return _HASHES[key]
+
+
 def shipped(root: pathlib.Path) -> dict[str, str]:
     """sha256 of each shipped checkpoint (cell name -> hash), as `fbfm eval` keys its stores."""
-    return {p.stem: "sha256:" + hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted((root.parent / "checkpoints").glob("*.ckpt"))}
+    return {p.stem: _sha256(p) for p in sorted((root.parent / "checkpoints").glob("*.ckpt"))}
 
 
 def checkpoint_note(camp: Campaign, run: str, ship: dict[str, str]) -> str:
