@@ -693,7 +693,10 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "as `checkpoints/push_sequence_stagewise.ckpt` (headline cell "
      "`headline/cpu_eval_push_sequence_stagewise`: FBFM 7.2% against RTC's 1.8%, RTC-exp's 1.4%, BID's 2.0% and "
      "NONE's 2.3%, where the step-layout model it replaces, now in `results/step_gpu/`, had FBFM under NONE, 4.8% "
-     "against 5.4%). On ball_stop the stage-wise revealed recipe at width 384 on `gpu_jbw25`'s set (`gpu_sbwa`, "
+     "against 5.4%). On one core of the 2-core CPU (the other running the test suite) the recipe does not reach "
+     "that: `cpu_ssqa`, 51k steps in 43 minutes on its sets generated again there, keeps 43.8% synchronous (FBFM "
+     "1.8% against RTC's 0.5% and NONE's 0.4%). On ball_stop the stage-wise revealed recipe at width 384 "
+     "on `gpu_jbw25`'s set (`gpu_sbwa`, "
      "98k steps) keeps 70.7% synchronous and FBFM trails RTC by 6.3 points (26.2% against 32.5%, p 7e-8), "
      "clipping 4.8% of action coordinates against RTC's 1.2%: as in every ball_stop arm, FBFM's feedback drives "
      "the actions past their range there."),

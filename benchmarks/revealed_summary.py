@@ -72,6 +72,7 @@ ARMS = {
     "gpu_ssqa": ("push_sequence", "gpu_ssqm with --revealed-actions (H100-trained)", "results/revealed",
                  "rv_gpu_ssqa"),
     "gpu_ssqa_seed2": ("push_sequence", "gpu_ssqa on fresh episodes (seed 2)", "results/revealed", "none"),
+    "cpu_ssqa": ("push_sequence", "gpu_ssqa's recipe trained on one CPU core", "results/revealed", "none"),
     "gpu_spo2": ("push", "cpu_po's recipe on an H100 (134k steps)", "results/revealed", "none"),
     "gpu_spoa": ("push", "gpu_spo2 with --revealed-actions (H100-trained)", "results/revealed", "rv_gpu_spoa"),
     "gpu_spoa_seed2": ("push", "gpu_spoa on fresh episodes (seed 2)", "results/revealed", "none"),
