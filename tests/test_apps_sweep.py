@@ -24,6 +24,13 @@ def ckpts(tmp_path_factory):
 _cfg = eval_config
 
 
+def _stored(directory: pathlib.Path, pattern: str, prefix: str = "") -> dict:
+    """The per-episode arrays of the one stored `.npz` matching `pattern` under `directory`, `prefix` taken off."""
+    (path,) = directory.glob(pattern)
+    with np.load(path) as loaded:
+        return {k[len(prefix):]: loaded[k] for k in loaded.files}
+
+
 def test_sweep_checks_the_protocols_it_runs(ckpts):
     """A swept delay runs with s = max(--execution, delay): those pairs pass the check, a delay past H / 2
     does not."""
@@ -100,10 +107,22 @@ def test_pid_and_safeguard_flags_sweep_in_one_compile_and_match_eval(ckpts, tmp_
                             checkpoints=str(ckpts), out=str(tmp_path), progress=False)
     record = sweep.run(cfg)
     assert record["compiles"] == 1 and [r["label"] for r in record["rows"]] == ["0", "0.5"]
-    single = ev.run(_cfg(ckpts, tmp_path / "ki", methods=("fbfm",), ki=0.5, num_steps=4))
-    (row,) = single["rows"]
-    for field in ("successes", "max_action_norm", "correction_z", "correction_a", "state_error"):
-        np.testing.assert_allclose(record["rows"][1][field], row[field], rtol=1e-4, atol=1e-6)
+    # `fbfm eval --ki 0.5` on 6 episodes: its first 3 are the sweep's (the same keys), and its batch of 6 is the
+    # sweep's 2 values x 3 episodes, so it runs the sweep's program (no second compile). Each of the 3 episodes
+    # is the sweep's row at ki = 0.5, metric by metric (the row's numbers are these episodes' means and maxima).
+    ev.run(_cfg(ckpts, tmp_path / "ki", methods=("fbfm",), ki=0.5, num_steps=4, episodes=6))
+    ours, theirs = _stored(tmp_path / "sweep", "v_0.5.npz"), _stored(tmp_path / "ki" / "eval", "*_fbfm_*.npz", "fbfm/")
+    assert ours.keys() == theirs.keys() and all(v.shape[0] == 6 for v in theirs.values())
+    for field in ours:
+        if np.issubdtype(ours[field].dtype, np.floating):
+            np.testing.assert_allclose(ours[field], theirs[field][:3], rtol=1e-4, atol=1e-6, err_msg=field)
+        else:
+            np.testing.assert_array_equal(ours[field], theirs[field][:3], err_msg=field)
+    row = record["rows"][1]
+    assert row["successes"] == int(np.sum(theirs["success"][:3]))
+    np.testing.assert_allclose(row["max_action_norm"], np.max(theirs["max_action_norm"][:3]), rtol=1e-4)
+    for field in ("correction_z", "correction_a", "state_error"):
+        np.testing.assert_allclose(row[field], np.mean(theirs[field][:3]), rtol=1e-4, atol=1e-6, err_msg=field)
     guarded = _cfg(ckpts, tmp_path / "tr", methods=("fbfm",), safeguard="trust_region", rho=0.5)
     key = store.resume_key(guarded)
     assert key["safeguard"] == "trust_region" and key["rho"] == 0.5
@@ -122,11 +141,13 @@ def test_temperature_sweeps_in_one_compile_matches_eval_and_keys_the_store_off_o
     resume)."""
     from fbfm_jax.apps import store
 
-    cfg = sweep.SweepConfig(task="push", arch="joint", method="none", param="temperature", values=("0.5", "1"),
+    # Three values x 3 episodes: the batch of 9 of the kp sweep above, whose program this one is (the method and
+    # the swept value are rollout parameters), so a run of the whole file compiles it once.
+    cfg = sweep.SweepConfig(task="push", arch="joint", method="none", param="temperature", values=("0.5", "1", "0"),
                             episodes=3, num_steps=4, checkpoints=str(ckpts), out=str(tmp_path), progress=False)
     record = sweep.run(cfg)
     assert record["compiles"] == 1 and [(r["param"], r["value"]) for r in record["rows"]] == [
-        ("temperature", 0.5), ("temperature", 1.0)]
+        ("temperature", 0.5), ("temperature", 1.0), ("temperature", 0.0)]
     fields = ("successes", "max_action_norm", "state_error", "mean_length")
     (plain,) = ev.run(_cfg(ckpts, tmp_path / "t1", methods=("none",), num_steps=4))["rows"]
     (half,) = ev.run(_cfg(ckpts, tmp_path / "t05", methods=("none",), num_steps=4, temperature=0.5))["rows"]
@@ -136,13 +157,6 @@ def test_temperature_sweeps_in_one_compile_matches_eval_and_keys_the_store_off_o
     assert half["max_action_norm"] != plain["max_action_norm"]
     assert "temperature" not in store.resume_key(_cfg(ckpts, tmp_path / "plain"))
     assert store.resume_key(_cfg(ckpts, tmp_path / "cold", temperature=0.0))["temperature"] == 0.0
-
-
-def _stored(directory: pathlib.Path, pattern: str, prefix: str = "") -> dict:
-    """The per-episode arrays of the one stored `.npz` matching `pattern` under `directory`, `prefix` taken off."""
-    (path,) = directory.glob(pattern)
-    with np.load(path) as loaded:
-        return {k[len(prefix):]: loaded[k] for k in loaded.files}
 
 
 def test_num_steps_sweep_is_one_compile_per_k_and_each_row_is_the_eval_at_k(ckpts, tmp_path, monkeypatch):

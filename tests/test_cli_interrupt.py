@@ -18,10 +18,10 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 LINE = re.compile(r"interrupted: (\d+) of (\d+) episode runs saved under (\S+); run the same command to resume")
 
 
-def _command(ckpts, out, **flags):
+def _command(ckpts, out, methods=("none", "fbfm"), **flags):
     args = dict(episodes=12, batch=1, num_steps=4, action_steps=4, name="cc") | flags
     argv = [sys.executable, "-m", "fbfm_jax.apps.cli", "eval", "--checkpoints", str(ckpts), "--out", str(out),
-            "--methods", "none", "fbfm"]
+            "--methods", *methods]
     for k, v in args.items():
         argv += [f"--{k.replace('_', '-')}", str(v)]
     return argv
@@ -56,7 +56,11 @@ def test_ctrl_c_saves_finished_chunks_and_the_same_command_resumes(tmp_path):
     save_random_checkpoint(ckpts, "push", "joint")
     out = tmp_path / "out"
     store = out / "cc"
-    argv = _command(ckpts, out, episodes=8)  # 16 runs in 8 chunks: the interrupt lands mid-run
+    # 72 runs in 8 chunks of 3 methods x 3 episodes: the interrupt lands mid-run. A chunk is a batch of 9 on
+    # push/joint at K = 4, the program of the small evaluation of tests/helpers.eval_config, which test_apps.py and
+    # test_apps_sweep.py (ranked first, tests/conftest.py) compile: in a whole run the cache holds it already.
+    argv = _command(ckpts, out, methods=("none", "rtc", "fbfm"), episodes=24, batch=3)
+    per_chunk = 3 * 3
     proc = subprocess.Popen(argv, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=_as_from_a_terminal)
     took, rc, err = _interrupt(proc, lambda: len(list(store.glob("*.npz"))) >= 2)
@@ -64,16 +68,16 @@ def test_ctrl_c_saves_finished_chunks_and_the_same_command_resumes(tmp_path):
     assert "Traceback" not in err
     (line,) = [ln for ln in err.splitlines() if ln.startswith("interrupted")]
     saved, total, where = LINE.fullmatch(line).groups()
-    assert int(total) == 16 and where == str(store)
+    assert int(total) == 72 and where == str(store)
     chunks = list(store.glob("*.npz"))
-    assert 2 * 2 <= int(saved) <= 2 * len(chunks)  # two methods per chunk; none half-written
+    assert 2 * per_chunk <= int(saved) <= per_chunk * len(chunks)  # three methods per chunk; none half-written
     done = subprocess.run(argv, env=_env(), capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr
-    assert f"resuming: {2 * len(chunks)} of 16 episode runs read back" in done.stderr
+    assert f"resuming: {per_chunk * len(chunks)} of 72 episode runs read back" in done.stderr
     record = json.loads((out / "cc.json").read_text())
-    assert sum(c["reused_episodes"] for c in record["cells"].values()) == 2 * len(chunks)
-    assert [r["episodes"] for r in record["rows"]] == [8, 8]
-    assert record["runs"][-1]["reused_episode_runs"] == 2 * len(chunks)
+    assert sum(c["reused_episodes"] for c in record["cells"].values()) == per_chunk * len(chunks)
+    assert [r["episodes"] for r in record["rows"]] == [24, 24, 24]
+    assert record["runs"][-1]["reused_episode_runs"] == per_chunk * len(chunks)
 
 
 @pytest.mark.slow

@@ -36,19 +36,28 @@ def test_jacobian_blocks_are_the_spectral_norms_of_the_full_jacobian(ckpts, arch
     noise = model.noise(k[2])
     x1 = JointChunk(jax.random.normal(k[3], (mc.n_slots, mc.d_z)), jax.random.normal(k[4], (mc.horizon, mc.d_a)))
     taus = np.array([0.0, 0.5, 0.9])
-    norms = jax.device_get(model.jacobian_norms(cond, x1, x1.z, noise, taus))
+    # jitted, as the screen's program calls it (op by op, its vmap of jacrev dispatched hundreds of small programs)
+    norms = jax.device_get(jax.jit(model.jacobian_norms)(cond, x1, x1.z, noise, taus))
     n_z = mc.n_slots * mc.d_z
+
+    # The endpoint's full Jacobian at flow time tau, one compiled program for every tau (op by op, jacfwd dispatched
+    # hundreds of small programs).
+    if arch == "joint":
+        def endpoint(flat, tau):
+            z, a = flat[:n_z].reshape(mc.n_slots, mc.d_z), flat[n_z:].reshape(mc.horizon, mc.d_a)
+            v = model.pol.field(JointChunk(z, a), tau, cond)
+            return jnp.concatenate([(z + (1 - tau) * v.z).ravel(), (a + (1 - tau) * v.a).ravel()])
+    else:
+        def endpoint(flat, tau):
+            c, a = flat[:n_z].reshape(mc.n_slots, mc.d_z), flat[n_z:].reshape(mc.horizon, mc.d_a)
+            return (a + (1 - tau) * model.pol.action_field(a, tau, cond, c)).ravel()
+
+    jacobian = jax.jit(jax.jacfwd(endpoint))
     for i, tau in enumerate(taus):
         if arch == "joint":
             x = np.concatenate([((1 - tau) * noise[0] + tau * x1.z).ravel(),
                                 ((1 - tau) * noise[1] + tau * x1.a).ravel()])
-
-            def endpoint(flat, tau=tau):
-                z, a = flat[:n_z].reshape(mc.n_slots, mc.d_z), flat[n_z:].reshape(mc.horizon, mc.d_a)
-                v = model.pol.field(JointChunk(z, a), jnp.float32(tau), cond)
-                return jnp.concatenate([(z + (1 - tau) * v.z).ravel(), (a + (1 - tau) * v.a).ravel()])
-
-            full = np.asarray(jax.jacfwd(endpoint)(jnp.asarray(x, jnp.float32)))
+            full = np.asarray(jacobian(jnp.asarray(x, jnp.float32), jnp.float32(tau)))
             act = lambda j: n_z + j * mc.d_a  # noqa: E731 - flat index of action j's first coordinate
             rows = slice(act(4), act(10))
             slots, prefix = full[rows, : mc.d_z], full[rows, act(0) : act(4)]
@@ -56,12 +65,7 @@ def test_jacobian_blocks_are_the_spectral_norms_of_the_full_jacobian(ckpts, arch
         else:
             a = ((1 - tau) * noise[1] + tau * x1.a).ravel()
             ctx = np.asarray(x1.z).ravel()
-
-            def endpoint(flat, tau=tau):
-                c, a = flat[:n_z].reshape(mc.n_slots, mc.d_z), flat[n_z:].reshape(mc.horizon, mc.d_a)
-                return (a + (1 - tau) * model.pol.action_field(a, jnp.float32(tau), cond, c)).ravel()
-
-            full = np.asarray(jax.jacfwd(endpoint)(jnp.asarray(np.concatenate([ctx, a]), jnp.float32)))
+            full = np.asarray(jacobian(jnp.asarray(np.concatenate([ctx, a]), jnp.float32), jnp.float32(tau)))
             rows = slice(4 * mc.d_a, 10 * mc.d_a)
             slots, prefix = full[rows, : mc.d_z], full[rows, n_z : n_z + 4 * mc.d_a]
             pre_rows = full[: 4 * mc.d_a, n_z : n_z + 4 * mc.d_a]
@@ -87,21 +91,23 @@ def test_measured_input_block_is_the_spectral_norm_of_its_jacobian(tmp_path, ckp
     noise = model.noise(k[2])
     x1 = JointChunk(jax.random.normal(k[3], (mc.n_slots, mc.d_z)), jax.random.normal(k[4], (mc.horizon, mc.d_a)))
     taus = np.array([0.0, 0.5])
-    norms = jax.device_get(model.jacobian_norms(cond, x1, None, noise, taus))
+    norms = jax.device_get(jax.jit(model.jacobian_norms)(cond, x1, None, noise, taus))  # as the screen calls it
     w = jnp.zeros(mc.n_slots).at[0].set(1.0)  # slot 0 (offset 4) is realised within d = 4
+
+    def endpoint(flat, x, tau):
+        v = model.pol.field(x, tau, cond, (flat.reshape(mc.n_slots, mc.d_z), w))
+        return (x.a + (1 - tau) * v.a).ravel()
+
+    jacobian = jax.jit(jax.jacfwd(endpoint))  # one program for every tau (op by op: hundreds of small ones)
     for i, tau in enumerate(taus):
         x = JointChunk((1 - tau) * noise[0] + tau * x1.z, (1 - tau) * noise[1] + tau * x1.a)
-
-        def endpoint(flat, x=x, tau=tau):
-            v = model.pol.field(x, jnp.float32(tau), cond, (flat.reshape(mc.n_slots, mc.d_z), w))
-            return (x.a + (1 - tau) * v.a).ravel()
-
-        full = np.asarray(jax.jacfwd(endpoint)(x1.z.ravel()))
+        full = np.asarray(jacobian(x1.z.ravel(), x, jnp.float32(tau)))
         block = full[4 * mc.d_a : 10 * mc.d_a, : mc.d_z]
         np.testing.assert_allclose(norms["fresh_from_measured_slots"][i], np.linalg.norm(block, 2), rtol=1e-4)
     assert norms["fresh_from_measured_slots"].min() > 0
     plain = coupling._Model(cfg, checkpoint.load(wiring.checkpoint_path(ckpts, "push", "joint")))
-    assert "fresh_from_measured_slots" not in plain.jacobian_norms(cond, x1, None, noise, taus)
+    # the blocks it returns (their names are its output's structure: traced, not run)
+    assert "fresh_from_measured_slots" not in jax.eval_shape(plain.jacobian_norms, cond, x1, None, noise, taus)
 
 
 @pytest.mark.parametrize("arch", ["joint", "stagewise"])

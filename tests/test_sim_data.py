@@ -165,13 +165,24 @@ def test_forked_chunks_are_one_trajectory_and_leave_the_main_one_unchanged(push_
     key = jax.random.split(data.shard_key(cfg.seed, 0), cfg.shard_size)[0]
     state = env.reset(jax.random.split(key, 3)[0])
 
-    def run(state, actions):
-        return jax.lax.scan(lambda s, a: (env.step(s, a), env.step(s, a).obs), state, actions)
+    @jax.jit
+    def resimulate(executed, t, fork_actions):
+        """The observations of the fork at step t: the state after the first t executed actions (the later ones
+        leave it unchanged: one program for every t), then the fork's own actions from there."""
+        def commit(s, step):
+            i, a = step
+            return jax.tree.map(lambda new, old: jnp.where(i < t, new, old), env.step(s, a), s), None
+
+        def fork(s, a):
+            s = env.step(s, a)
+            return s, s.obs
+
+        at_t, _ = jax.lax.scan(commit, state, (jnp.arange(executed.shape[0]), executed))
+        return jax.lax.scan(fork, at_t, fork_actions)[1]
 
     kicked = int(loaded["disturb_time"][0])
     for f in (0, 3, 9) if kicked < 0 else (max(0, kicked // every - 1), kicked // every):
-        at_t, _ = run(state, jnp.asarray(loaded["action"][0, : every * f]))
-        _, fork_obs = run(at_t, jnp.asarray(loaded["fork_action"][0, f]))
+        fork_obs = resimulate(jnp.asarray(loaded["action"][0]), every * f, jnp.asarray(loaded["fork_action"][0, f]))
         np.testing.assert_allclose(fork_obs, loaded["fork_obs"][0, f, 1:], atol=1e-5)
     with pytest.raises(ValueError, match=r"stale_max must lie in \[1, fork_horizon - fork_every\] = \[1, 20\]"):
         data.DataConfig(task="push", episodes=1, out=cfg.out, stale_max=21)
@@ -261,8 +272,9 @@ def test_observed_windows_commit_the_earlier_plan_and_reveal_their_kick():
 
     (env, calm), (_, kicked) = forks(0.0), forks(1.0)
     state = env.reset(jax.random.PRNGKey(0))
+    step = jax.jit(env.step)  # one program for the three steps (eager, each step compiled its physics again)
     for _ in range(3):  # a fork at step > 0 has an earlier plan to commit
-        state = env.step(state, jnp.zeros(env.action_size))
+        state = step(state, jnp.zeros(env.action_size))
     plan = jax.random.uniform(jax.random.PRNGKey(1), calm.init.shape, minval=-0.5, maxval=0.5)
     keys = jax.random.split(jax.random.PRNGKey(2), 48)
     run = lambda f: jax.jit(jax.vmap(lambda k: f.run(state, plan, k)))(keys)  # noqa: E731
@@ -306,8 +318,9 @@ def test_calm_prefix_is_the_kick_free_expert_plan():
 
     (env, plain), (_, calm), (_, kicked) = forks(0.0, 0.0, "stale"), forks(1.0, 0.0), forks(1.0, 1.0)
     state = env.reset(jax.random.PRNGKey(0))
+    step = jax.jit(env.step)
     for _ in range(3):
-        state = env.step(state, jnp.zeros(env.action_size))
+        state = step(state, jnp.zeros(env.action_size))
     plan = jax.random.uniform(jax.random.PRNGKey(1), plain.init.shape, minval=-0.5, maxval=0.5)
     keys = jax.random.split(jax.random.PRNGKey(2), 32)
     run = lambda f: jax.jit(jax.vmap(lambda k: f.run(state, plan, k)))(keys)  # noqa: E731

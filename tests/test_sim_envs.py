@@ -53,6 +53,7 @@ class Compiled:
 
         self.episode = jax.jit(jax.vmap(episode))
         self._expert_runs = None
+        self._random_run = None
 
     def keys(self, seed: int = 0) -> jax.Array:
         return jax.random.split(jax.random.PRNGKey(seed), BATCH)
@@ -60,6 +61,16 @@ class Compiled:
     def run_expert(self, disturbed: bool):
         """Expert on the 64 seeded episodes, with or without their disturbances."""
         return tuple(map(np.asarray, self.episode(self.keys(), jnp.full((BATCH,), disturbed))))
+
+    def random_run(self):
+        """(reset states, actions, open-loop output) of the 64 seeded resets under random actions beyond [-1, 1]
+        (the step must clip them), computed once for the tests that read it."""
+        if self._random_run is None:
+            states = self.reset(self.keys())
+            shape = (OPEN_LOOP_STEPS, BATCH, self.env.action_size)
+            actions = jax.random.uniform(jax.random.PRNGKey(2), shape, minval=-1.5, maxval=1.5)
+            self._random_run = states, actions, self.open_loop(states, actions)
+        return self._random_run
 
     def expert_runs(self):
         """(obs, success, kick): undisturbed runs followed by the disturbed ones, [2 * 64, ...].
@@ -95,7 +106,7 @@ def _states_with(task: Compiled, qpos: np.ndarray, qvel: np.ndarray):
 @pytest.mark.slow
 def test_reset_and_step_shapes_and_no_nan(task: Compiled):
     env = task.env
-    states = task.reset(task.keys())
+    states, actions, (final, (obs, done, success)) = task.random_run()
     assert states.obs.shape == (BATCH, env.observation_size) and states.obs.dtype == jnp.float32
     assert jax.vmap(env.condition)(states).shape == (BATCH, env.condition_size)
     assert states.reward.shape == (BATCH,) and states.done.shape == (BATCH,)
@@ -103,10 +114,7 @@ def test_reset_and_step_shapes_and_no_nan(task: Compiled):
     assert set(states.info) >= {"step", "rng", "disturb_time", "disturb_velocity"}
     assert states.info["disturb_time"].dtype == jnp.int32
     assert "success" in states.metrics and np.all(np.asarray(states.metrics["success"]) == 0.0)
-    actions = jax.random.uniform(
-        jax.random.PRNGKey(2), (OPEN_LOOP_STEPS, BATCH, env.action_size), minval=-1.5, maxval=1.5
-    )  # beyond [-1, 1]: step must clip
-    final, (obs, done, success) = task.open_loop(states, actions)
+    assert actions.shape == (OPEN_LOOP_STEPS, BATCH, env.action_size)  # in [-1.5, 1.5]: the step must clip
     obs = np.asarray(obs)
     assert obs.shape == (OPEN_LOOP_STEPS, BATCH, env.observation_size)
     assert np.all(np.isfinite(obs)), "NaN/inf in observations"
@@ -128,12 +136,12 @@ def test_reset_without_forward_changes_no_trajectory(task: Compiled):
     a trajectory from the reset state equals, bitwise, one from the state forwarded first."""
     from mujoco import mjx
 
-    states = task.reset(task.keys(3))
+    # The random open loop of the seeded resets (computed once: test_reset_and_step_shapes_and_no_nan reads it
+    # too), and the same actions from those states forwarded first, at the same batch positions.
+    states, actions, (end_a, (obs_a, _, succ_a)) = task.random_run()
     forwarded = states.replace(data=jax.jit(jax.vmap(lambda d: mjx.forward(task.env.mjx_model, d)))(states.data))
     assert not np.array_equal(np.asarray(forwarded.data.xpos), np.asarray(states.data.xpos))  # forward did work
-    shape = (OPEN_LOOP_STEPS, BATCH, task.env.action_size)
-    actions = jax.random.uniform(jax.random.PRNGKey(4), shape, minval=-1, maxval=1)
-    (end_a, (obs_a, _, succ_a)), (end_b, (obs_b, _, succ_b)) = (task.open_loop(s, actions) for s in (states, forwarded))
+    end_b, (obs_b, _, succ_b) = task.open_loop(forwarded, actions)
     np.testing.assert_array_equal(np.asarray(obs_a), np.asarray(obs_b))
     np.testing.assert_array_equal(np.asarray(succ_a), np.asarray(succ_b))
     for field in ("qpos", "qvel", "qacc", "xpos", "efc_force", "qacc_warmstart"):
@@ -184,20 +192,20 @@ def test_agent_contact_moves_object(task: Compiled):
     if env.action_size == 0:
         pytest.skip("no agent")
     states = _states_with(task, [-0.25, 0.0, 0.0, 0.0], np.zeros(4))
-    push = np.zeros((OPEN_LOOP_STEPS, BATCH, 2), np.float32)
-    push[:40, :, 0] = 0.6
-    _, (obs, _, _) = task.open_loop(states, jnp.asarray(push))
-    obs = np.asarray(obs)
+    # Every episode starts from this state, so the four action sequences take two calls of the compiled program:
+    # the first half of the batch pushes along +x at 0.6 (call a) or stays idle (call b); the second half pushes
+    # at 1 (a) or at 6 (b), the same episodes at the same batch positions in both calls.
+    half = BATCH // 2
+    actions_a, actions_b = np.zeros((2, OPEN_LOOP_STEPS, BATCH, 2), np.float32)
+    actions_a[:40, :half, 0], actions_a[:40, half:, 0], actions_b[:40, half:, 0] = 0.6, 1.0, 6.0
+    (_, (obs_a, _, _)), (_, (obs_b, _, _)) = (task.open_loop(states, jnp.asarray(x)) for x in (actions_a, actions_b))
+    obs, idle = np.asarray(obs_a)[:, :half], np.asarray(obs_b)[:, :half]
     assert obs[39, 0, 2] > 0.05, f"object did not move: x = {obs[39, 0, 2]:.4f}"
     assert abs(obs[39, 0, 3]) < 1e-3, "head-on push must not move the object sideways"
-    _, (idle, _, _) = task.open_loop(states, jnp.zeros_like(jnp.asarray(push)))
-    assert np.abs(np.asarray(idle)[:, 0, 2:4]).max() < 1e-6, "object moved without contact"
+    assert np.abs(idle[:, 0, 2:4]).max() < 1e-6, "object moved without contact"
     # Clipping: an action of 6 is executed as 1, so it matches an action of 1.
-    push_big = np.where(push > 0, 6.0, 0.0).astype(np.float32)
-    push_one = np.where(push > 0, 1.0, 0.0).astype(np.float32)
-    _, (big, _, _) = task.open_loop(states, jnp.asarray(push_big))
-    _, (one, _, _) = task.open_loop(states, jnp.asarray(push_one))
-    np.testing.assert_array_equal(np.asarray(big), np.asarray(one))
+    big, one = np.asarray(obs_b)[:, half:], np.asarray(obs_a)[:, half:]
+    np.testing.assert_array_equal(big, one)
 
 
 @pytest.mark.slow
