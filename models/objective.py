@@ -181,16 +181,23 @@ def revealed_action_weight(batch: Batch, offsets: jax.Array, w: jax.Array | None
     return (~(hidden[:, None] & after)).astype(jnp.float32)
 
 
+def check_revealed_actions(arch: str, context_splice: int) -> None:
+    """Refuses `revealed_actions` where no slot the action flow reads can hide a kick: it needs a joint flow, or a
+    stage-wise one with `context_splice` > 0 (without it the action context is the clean states)."""
+    if not (arch == "joint" or (arch == "stagewise" and context_splice)):
+        raise ValueError(f"revealed_actions needs arch 'joint', or 'stagewise' with context_splice > 0 (without it "
+                         f"the action flow reads clean states, which show every kick); got arch {arch!r}, "
+                         f"context_splice {context_splice}")
+
+
 def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "uniform",
          context_noise: float = 0.05, later_noise: float = 0.0, context_splice: int = 0,
          splice_fraction: float = 0.5, revealed_only: bool = False, revealed_actions: bool = False) -> jax.Array:
     """Mean-squared velocity error of `model` on `batch` (scalar)."""
     if revealed_only and arch == "world":
         raise ValueError("revealed_only needs an arch with actions (joint or stagewise); got arch 'world'")
-    if revealed_actions and not (arch == "joint" or (arch == "stagewise" and context_splice)):
-        raise ValueError(f"revealed_actions needs arch 'joint', or 'stagewise' with context_splice > 0 (without it "
-                         f"the action flow reads clean states, which show every kick); got arch {arch!r}, "
-                         f"context_splice {context_splice}")
+    if revealed_actions:
+        check_revealed_actions(arch, context_splice)
     k_tau, k_z, k_a, k_ctx = jax.random.split(key, 4)
     tau = sample_tau(k_tau, batch.z.shape[:1], tau_sampling)
     z_t, u_z = _path(k_z, batch.z, tau)

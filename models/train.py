@@ -114,10 +114,8 @@ class TrainConfig:
         for name in ("revealed_only", "action_only_data"):  # both shape the action and state losses together
             if getattr(self, name) and self.arch == "world":
                 raise ValueError(f"{name} needs an arch with actions (joint or stagewise); got arch 'world'")
-        if self.revealed_actions and not (self.arch == "joint" or (self.arch == "stagewise" and self.context_splice)):
-            raise ValueError(f"revealed_actions needs arch 'joint', or 'stagewise' with context_splice > 0 (without "
-                             f"it the action flow reads clean states, which show every kick); got arch "
-                             f"{self.arch!r}, context_splice {self.context_splice}")
+        if self.revealed_actions:
+            objective.check_revealed_actions(self.arch, self.context_splice)
         if self.action_only_data and not self.data:
             raise ValueError("action_only_data needs data named explicitly (the windows that train the states)")
         if self.mlp_ratio < 0:

@@ -814,6 +814,13 @@ def test_measured_slots_in_training_are_the_revealed_ones():
     np.testing.assert_allclose(np.std(np.asarray(y_noisy - z)), 0.1, rtol=0.02)
 
 
+def _stagewise_batch(cfg, n, rng):
+    """n random windows for a TINY stage-wise model: states z [n, n_slots, 4], history, task, zero actions."""
+    z = jnp.asarray(rng.normal(size=(n, cfg.n_slots, 4)), jnp.float32)
+    return dataset.Batch(history=jnp.asarray(rng.normal(size=(n, 2, 4)), jnp.float32),
+                         task=jnp.asarray(rng.normal(size=(n, 2)), jnp.float32), z=z, a=jnp.zeros((n, 8, 2)))
+
+
 def test_spliced_context_keeps_the_clean_slots_up_to_r_and_predicts_the_rest():
     """models.objective.spliced_context: about half the windows are spliced (a quarter at fraction 0.25); in a
     spliced window a prefix of the slots is the given context exactly and the rest is the state flow's prediction
@@ -825,9 +832,8 @@ def test_spliced_context_keeps_the_clean_slots_up_to_r_and_predicts_the_rest():
     model = _randomize_heads(wam.build(cfg, 0), seed=7)
     n = 4000
     rng = np.random.default_rng(2)
-    z = jnp.asarray(rng.normal(size=(n, cfg.n_slots, 4)), jnp.float32)
-    batch = dataset.Batch(history=jnp.asarray(rng.normal(size=(n, 2, 4)), jnp.float32),
-                          task=jnp.asarray(rng.normal(size=(n, 2)), jnp.float32), z=z, a=jnp.zeros((n, 8, 2)))
+    batch = _stagewise_batch(cfg, n, rng)
+    z = batch.z
     offsets = 4 * (1 + jnp.arange(cfg.n_slots))  # 4, 8
     key = jax.random.PRNGKey(9)
     ctx = objective.spliced_context(key, model.state, batch, offsets, z, splice=8)
@@ -912,11 +918,10 @@ def test_stagewise_revealed_actions_train_the_reactions_that_a_clean_slot_of_the
     model = _randomize_heads(wam.build(cfg, 0), seed=3)
     n = 64
     rng = np.random.default_rng(8)
-    z = jnp.asarray(rng.normal(size=(n, cfg.n_slots, 4)), jnp.float32)
-    batch = dataset.Batch(history=jnp.asarray(rng.normal(size=(n, 2, 4)), jnp.float32),
-                          task=jnp.asarray(rng.normal(size=(n, 2)), jnp.float32), z=z,
-                          a=jnp.asarray(rng.normal(size=(n, 8, 2)), jnp.float32),
-                          kick=jnp.asarray(rng.integers(-1, 8, size=n), jnp.int32))
+    batch = _stagewise_batch(cfg, n, rng)
+    batch = batch._replace(a=jnp.asarray(rng.normal(size=(n, 8, 2)), jnp.float32),
+                           kick=jnp.asarray(rng.integers(-1, 8, size=n), jnp.int32))
+    z = batch.z
     offsets = 4 * (1 + jnp.arange(cfg.n_slots))  # 4, 8
     key = jax.random.PRNGKey(11)
     later = np.asarray(objective.splice_mask(key, batch, offsets, 8))
