@@ -32,6 +32,15 @@ gradient). The others keep the clean states. Trained on clean contexts
 only, the action flow meets a measured slot beside predicted ones first at
 inference, and answers it with actions no chunk of the data holds.
 
+With ``history_noise`` S > 0 (a ``state_measured`` model), the flow that
+reads the measured slots (joint; stage-wise: the state flow) reads in each
+window shown at least one of them a noisier history, plus u S N(0, 1) with
+u ~ U(0, 1) per window (`measured_history`). In a calm training window the
+measured slots hold nothing the history and the committed prefix do not
+imply, so a flow is free to ignore them; in the closed loop they hold what
+the model's own prediction from the history got wrong. Made the surer source
+at some draws, the measured slots are what the flow learns to read.
+
 A batch may weight each window's state loss (``Batch.state_weight``): windows
 of weight 0 train the actions only, so chunks whose states the history cannot
 foresee (a kick inside the chunk) teach the actions to read those states
@@ -128,6 +137,16 @@ def measured_slots(key: jax.Array, batch: Batch, offsets: jax.Array, context_noi
     return batch.z + context_noise * jax.random.normal(k_y, batch.z.shape), w
 
 
+def measured_history(key: jax.Array, batch: Batch, w: jax.Array, history_noise: float) -> jax.Array:
+    """The history [B, n_hist, d_z] a measured-slot flow reads with `history_noise`: in each window shown at least
+    one measured slot (w [B, n_slots] of `measured_slots`) the history plus u * history_noise * N(0, 1), u ~ U(0, 1)
+    per window; the other windows' history unchanged."""
+    k_n, k_u = jax.random.split(key)
+    u = jax.random.uniform(k_u, batch.history.shape[:1] + (1, 1))
+    shown = (jnp.max(w, axis=1) > 0)[:, None, None]
+    return batch.history + jnp.where(shown, u * history_noise * jax.random.normal(k_n, batch.history.shape), 0.0)
+
+
 def splice_mask(key: jax.Array, batch: Batch, offsets: jax.Array, splice: int, fraction: float = 0.5) -> jax.Array:
     """[B, n_slots] True at the slots `spliced_context` (same key) replaces by the state flow's prediction: in a
     `fraction` of the windows, the slots at offsets > r, r ~ U{0, ..., splice} per window."""
@@ -192,8 +211,11 @@ def check_revealed_actions(arch: str, context_splice: int) -> None:
 
 def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "uniform",
          context_noise: float = 0.05, later_noise: float = 0.0, context_splice: int = 0,
-         splice_fraction: float = 0.5, revealed_only: bool = False, revealed_actions: bool = False) -> jax.Array:
+         splice_fraction: float = 0.5, revealed_only: bool = False, revealed_actions: bool = False,
+         history_noise: float = 0.0) -> jax.Array:
     """Mean-squared velocity error of `model` on `batch` (scalar)."""
+    if history_noise and not (arch in ("joint", "stagewise") and model.cfg.state_measured):
+        raise ValueError(f"history_noise needs a state_measured model (arch 'joint' or 'stagewise'); got arch {arch!r}")
     if revealed_only and arch == "world":
         raise ValueError("revealed_only needs an arch with actions (joint or stagewise); got arch 'world'")
     if revealed_actions:
@@ -208,7 +230,9 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
         offsets = slot_offsets(model.cfg.n_slots, model.cfg.state_stride)
         measured = (measured_slots(jax.random.fold_in(k_ctx, 2), batch, offsets, context_noise)
                     if model.cfg.state_measured else None)
-        v_z, v_a = model(z_t, a_t, tau, batch.history, batch.task, measured)
+        history = (measured_history(jax.random.fold_in(k_ctx, 4), batch, measured[1], history_noise)
+                   if history_noise else batch.history)
+        v_z, v_a = model(z_t, a_t, tau, history, batch.task, measured)
         n_z, n_a = u_z[0].size, u_a[0].size
         weight = (revealed_weight(batch, offsets, None if measured is None else measured[1])
                   if revealed_only else batch.state_weight)
@@ -231,7 +255,9 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
         a_t, u_a = _path(k_a, batch.a, tau_a)
         measured = (measured_slots(jax.random.fold_in(k_ctx, 2), batch, offsets, context_noise)
                     if model.cfg.state_measured else None)
-        v_z = model.state(z_t, tau, batch.history, batch.task, measured)
+        history = (measured_history(jax.random.fold_in(k_ctx, 4), batch, measured[1], history_noise)
+                   if history_noise else batch.history)
+        v_z = model.state(z_t, tau, history, batch.task, measured)
         weight = (revealed_weight(batch, offsets, None if measured is None else measured[1])
                   if revealed_only else batch.state_weight)
         return _weighted_mse(v_z, u_z, weight) + _weighted_mse(

@@ -70,6 +70,10 @@ class TrainConfig:
     # reads as data reveals the kick: a measured slot (joint), a spliced context's clean slot (stage-wise, with
     # context_splice; models.objective.revealed_action_weight); needs data that records each fork's kick
     revealed_actions: bool = False
+    # with state_measured: the flow that reads the measured slots (joint; stage-wise: the state flow) reads a
+    # history plus u * history_noise * N(0, 1), u ~ U(0, 1), in the windows shown a measured slot
+    # (models.objective.measured_history): >= 0, 0 = off
+    history_noise: float = 0.0
     exclude_kick_futures: bool = True  # leave out windows whose future holds the episode's kick
     init: str = ""  # warm start from this checkpoint (same task, arch and config)
     val_fraction: float = 0.1  # fraction of episodes held out for the validation loss
@@ -105,6 +109,9 @@ class TrainConfig:
         if self.state_measured and (self.arch not in ("joint", "stagewise") or self.token_layout != "flat"):
             raise ValueError(f"state_measured needs arch 'joint' or 'stagewise' and token_layout 'flat'; got arch "
                              f"{self.arch!r}, token_layout {self.token_layout!r}")
+        if self.history_noise < 0 or (self.history_noise and not self.state_measured):
+            raise ValueError(f"history_noise must be >= 0, and 0 unless state_measured is set; got "
+                             f"{self.history_noise} with state_measured {self.state_measured}")
         if self.context_splice < 0 or (self.context_splice and self.arch != "stagewise"):
             raise ValueError(f"context_splice must be >= 0, and 0 unless arch is 'stagewise'; got "
                              f"{self.context_splice} for arch {self.arch!r}")
@@ -212,7 +219,7 @@ def make_step_fn(cfg: TrainConfig, mcfg: WAMConfig, graphdef, tx, demos: dataset
     def loss_fn(params, batch, key):
         return objective.loss(nnx.merge(graphdef, params), mcfg.arch, batch, key, cfg.tau_sampling, cfg.context_noise,
                               cfg.later_noise, cfg.context_splice, cfg.splice_fraction, cfg.revealed_only,
-                              cfg.revealed_actions)
+                              cfg.revealed_actions, cfg.history_noise)
 
     def one(carry, key):
         (params, ema, opt_state), step, total = carry

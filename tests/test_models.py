@@ -821,6 +821,41 @@ def _stagewise_batch(cfg, n, rng):
                          task=jnp.asarray(rng.normal(size=(n, 2)), jnp.float32), z=z, a=jnp.zeros((n, 8, 2)))
 
 
+@pytest.mark.parametrize("arch", ["joint", "stagewise"])
+def test_history_noise_reaches_only_the_windows_shown_a_measured_slot(arch):
+    """models.objective.measured_history: windows shown no measured slot keep their history bitwise, the others
+    get noise of RMS S / sqrt(3) (u ~ U(0, 1) per window); so on windows with o = 0 (no slot can be measured)
+    the loss with history_noise is the loss without it, bitwise, and with o = 8 it differs; a model without
+    the measured input, or a TrainConfig without state_measured, refuses the option."""
+    from models import objective
+
+    rng = np.random.default_rng(4)
+    batch = _observed_batch(4000, 4, seed=1)
+    w = ((4 * (1 + jnp.arange(4)))[None, :] <= batch.observed[:, None]).astype(jnp.float32)  # up to offset o
+    noisy = objective.measured_history(jax.random.PRNGKey(0), batch, w, 0.9)
+    shown = np.asarray(w.max(1) > 0)
+    assert 0.3 < shown.mean() < 0.7
+    np.testing.assert_array_equal(np.asarray(noisy)[~shown], np.asarray(batch.history)[~shown])
+    added = (np.asarray(noisy) - np.asarray(batch.history))[shown]
+    np.testing.assert_allclose(np.sqrt(np.mean(added**2)), 0.9 / np.sqrt(3), rtol=0.05)
+
+    cfg = WAMConfig(arch=arch, token_layout="flat", state_measured=True, **TINY)
+    model = _randomize_heads(wam.build(cfg, 0), seed=7)
+    calm = _stagewise_batch(cfg, 64, rng)._replace(observed=jnp.zeros(64, jnp.int32))
+    key = jax.random.PRNGKey(5)
+    base = objective.loss(model, arch, calm, key)
+    assert objective.loss(model, arch, calm, key, history_noise=2.0) == base
+    told = calm._replace(observed=jnp.full(64, 8, jnp.int32))
+    assert objective.loss(model, arch, told, key, history_noise=2.0) != objective.loss(model, arch, told, key)
+    plain = _randomize_heads(wam.build(WAMConfig(arch=arch, token_layout="flat", **TINY), 0), seed=7)
+    with pytest.raises(ValueError, match="history_noise needs a state_measured model"):
+        objective.loss(plain, arch, calm, key, history_noise=1.0)
+    with pytest.raises(ValueError, match="history_noise must be >= 0, and 0 unless state_measured"):
+        train.TrainConfig(arch=arch, token_layout="flat", history_noise=1.0)
+    with pytest.raises(ValueError, match="history_noise must be >= 0"):
+        train.TrainConfig(arch=arch, token_layout="flat", state_measured=True, history_noise=-0.1)
+
+
 def test_spliced_context_keeps_the_clean_slots_up_to_r_and_predicts_the_rest():
     """models.objective.spliced_context: about half the windows are spliced (a quarter at fraction 0.25); in a
     spliced window a prefix of the slots is the given context exactly and the rest is the state flow's prediction
