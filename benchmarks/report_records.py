@@ -339,9 +339,19 @@ def split_table(camp: Campaign, run: str) -> list[str]:
                 "|---" * (2 + len(methods)) + "|"]
         out += [f"| {r['kick']} | {r['episodes']} | " + " | ".join(f"{100 * r[m]['success']:.1f}" for m in methods)
                 + " |" for r in cell["rows"]] + [""]
+        if "state_error_slots" in cell:  # records written before the per-slot split have none
+            offsets = cell["slot_offsets"]
+            out += [f"{cell['task']} / {cell['arch']}, predicted-state MSE per slot offset (steps after launch):", "",
+                    "| episodes | method | " + " | ".join(str(o) for o in offsets) + " |",
+                    "|---" * (2 + len(offsets)) + "|"]
+            out += [f"| {group} | {METHOD_NAMES.get(m, m)} | " + " | ".join(f"{e:.3f}" for e in errors) + " |"
+                    for group, per_method in cell["state_error_slots"].items() for m, errors in per_method.items()]
+            out += [""]
+    slots = any("state_error_slots" in c for c in record["cells"])
+    slot_plot = f" and per-slot error plot {link(camp.rel(run, '_slots.png'))}" if slots else ""
     return out + [f"Success % of the store {link(record['store'])}'s episodes, split by the step of each episode's "
-                  f"kick (bins of {record['bin']}). Record {link(camp.rel(run))}; plot {link(camp.rel(run, '.png'))}; "
-                  f"{provenance(record)}.", ""]
+                  f"kick (bins of {record['bin']}). Record {link(camp.rel(run))}; plot {link(camp.rel(run, '.png'))}"
+                  f"{slot_plot}; {provenance(record)}.", ""]
 
 
 def run_section(camp: Campaign, run: str) -> list[str]:

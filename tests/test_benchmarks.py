@@ -439,15 +439,17 @@ def test_revealed_summary_reads_each_arms_gap_and_its_coupling_ratios(tmp_path):
 def test_outcome_split_bins_paired_outcomes_by_the_episodes_kick_step(tmp_path):
     """benchmarks.outcome_split: chunks are read in episode order across method groups; episodes without a kick
     come first, each bin [lo, lo + w) holds exactly its kick steps, empty bins are left out; the kick steps are
-    the ones the evaluation's resets draw (none with disturbances off, all inside the task's window)."""
-    from benchmarks.outcome_split import kick_steps, outcomes, split
+    the ones the evaluation's resets draw (none with disturbances off, all inside the task's window); the per-slot
+    state errors average each group's episodes, slot by slot."""
+    from benchmarks.outcome_split import kick_steps, outcomes, slot_errors, split
     from fbfm_jax.apps import store as S
     from sim import registry
 
     methods = ("rtc", "fbfm", "bid")  # bid is a group of its own
     rng = np.random.default_rng(0)
     full = {m: {"success": rng.random(6) < 0.5, "clipped_fraction": rng.random(6).astype(np.float32),
-                "max_action_norm": rng.random(6).astype(np.float32)} for m in methods}
+                "max_action_norm": rng.random(6).astype(np.float32),
+                "state_error_slots": rng.random((6, 3)).astype(np.float32)} for m in methods}
     for group in S.groups(methods):
         for start, size in S.chunks(6, 4):
             np.savez(S.chunk_path(tmp_path, "push", "joint", group, start),
@@ -463,6 +465,12 @@ def test_outcome_split_bins_paired_outcomes_by_the_episodes_kick_step(tmp_path):
     assert rows[0]["rtc"]["max_action_norm"] == pytest.approx(full["rtc"]["max_action_norm"][[0, 4]].max())
     with pytest.raises(ValueError, match="--bin"):
         split(kick, read, 0)
+    slots = slot_errors(kick, read)
+    assert list(slots) == ["no kick", "kicked"]
+    np.testing.assert_allclose(slots["no kick"]["rtc"], full["rtc"]["state_error_slots"][[0, 4]].mean(0), rtol=1e-6)
+    np.testing.assert_allclose(slots["kicked"]["bid"], full["bid"]["state_error_slots"][[1, 2, 3, 5]].mean(0),
+                               rtol=1e-6)
+    assert list(slot_errors(np.full(6, -1), read)) == ["no kick"]
 
     lo, hi = registry.default_config("ball_stop").disturb_window
     steps = kick_steps("ball_stop", 0, 64, "default")
