@@ -186,3 +186,21 @@ def test_paired_rows_count_discordant_episodes():
     row = report_records.paired_rows(ROOT / "results", [pair])[2]
     assert f"| +{int(np.sum(b & ~a))}/-{int(np.sum(a & ~b))} |" in row
     assert f"| {100 * a.mean():.1f} | {100 * b.mean():.1f} |" in row
+
+
+def test_slot_error_tables_hold_their_records_numbers():
+    """docs/findings.md: every outcome split that carries per-slot state errors renders, per cell, one row per
+    (kick group, method) whose entries are the record's numbers at 3 decimals, under the record's slot offsets."""
+    camp = report_records.Campaign(ROOT / "results", "slot_errors")
+    assert camp.runs, "results/slot_errors holds no records"
+    for run, record in camp.runs.items():
+        text = "\n".join(report_records.split_table(camp, run))
+        for cell in record["cells"]:
+            header = "| episodes | method | " + " | ".join(str(o) for o in cell["slot_offsets"]) + " |"
+            assert header in text, run
+            for group, per_method in cell["state_error_slots"].items():
+                for m, errors in per_method.items():
+                    row = (f"| {group} | {report_records.METHOD_NAMES.get(m, m)} | "
+                           + " | ".join(f"{e:.3f}" for e in errors) + " |")
+                    assert row in text, (run, group, m)
+                    assert len(errors) == len(cell["slot_offsets"])
