@@ -726,8 +726,16 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "0.217 and 0.169 against 0.176 and 0.124) while its calm success is higher (37.2% against 27.3%): what the "
      "action flow reads from the measured slots, not the far predicted states, carries its gain. In a calm "
      "training window the measured slots hold nothing that the history and the committed prefix do not imply, so "
-     "a flow is free to ignore them; `fbfm train --history-noise S` gives the flow that reads them a noisier "
-     "history in the windows shown one, so that at some draws they are the surer source."),
+     "a flow is free to ignore them. `fbfm train --history-noise S` gives the flow that reads them a noisier "
+     "history in the windows shown one, so that at some draws they are the surer source; on the shipped push joint "
+     "model's recipe trained on one CPU core (`cpu_jpma`, 97k steps in 38 minutes: FBFM 44.1% against RTC's 24.7%) "
+     "it removes FBFM's whole gain: with S = 0.5 and 1 (`revealed/cpu_jpmah05`, `cpu_jpmah1`, 89k steps in the "
+     "same 38 minutes, two at a time) FBFM solves 23.8% and 24.3% against RTC's 24.1% and 25.2% and NONE's 24.2% "
+     "and 24.0%, 24.6% and 24.0% of the calm episodes (`cpu_jpma`: 44.6%), with the synchronous chunk kept "
+     "(100.0%, 99.9%). The measured slots stay corrected (offset 4: 0.007 and 0.004; `cpu_jpma` 0.003) and the "
+     "later ones get worse (offset 16: 0.079 and 0.078 against 0.056): a flow taught to distrust its history "
+     "where measurements come loses what the history told it, so the measured slots help these models beside the "
+     "history, not instead of it. The option stays for experiments; no shipped model uses it."),
     ("grid", "The grid on the earlier checkpoints (the A/B baseline)",
      "Every method on the checkpoints shipped before the push models were retrained (the push ones are kept in "
      "`results/grid/checkpoints/`, trained on windows of the noisy trajectory), delay 8, execution horizon 8, "
