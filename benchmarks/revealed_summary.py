@@ -69,6 +69,7 @@ ARMS = {
     "gpu_jsqm": ("push_sequence", "gpu_jpm's recipe on push_sequence (H200-trained)", "results/revealed",
                  "rv_gpu_jsqm"),
     "gpu_jsqm_seed2": ("push_sequence", "gpu_jsqm on fresh episodes (seed 2)", "results/revealed", "none"),
+    "cpu_jsqm": ("push_sequence", "gpu_jsqm's recipe on both CPU cores, 100k steps", "results/revealed", "none"),
     "gpu_ssqm": ("push_sequence", "cpu_po's stage-wise recipe on gpu_jsqm's sets (H200-trained)", "results/revealed",
                  "none"),
     "gpu_ssqa": ("push_sequence", "gpu_ssqm with --revealed-actions (H100-trained)", "results/revealed",
