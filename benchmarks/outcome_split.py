@@ -154,7 +154,7 @@ def main(argv=None) -> int:
             results = outcomes(store, task, arch, cfg["methods"], cfg["episodes"], cfg["batch"])
             rows = split(kick, results, args.bin)
             slots = slot_errors(kick, results)
-            n_slots = len(next(iter(next(iter(slots.values())).values())))
+            n_slots = next(iter(results.values()))["state_error_slots"].shape[1]
             offsets = [args.state_stride * (i + 1) for i in range(n_slots)]
             cells.append({"task": task, "arch": arch, "rows": rows, "slot_offsets": offsets,
                           "state_error_slots": slots})

@@ -225,42 +225,36 @@ def loss(model, arch: str, batch: Batch, key: jax.Array, tau_sampling: str = "un
     z_t, u_z = _path(k_z, batch.z, tau)
     if arch == "world":
         return _mse(model(z_t, tau, batch.history, batch.task), u_z)
-    a_t, u_a = _path(k_a, batch.a, tau)
+    if arch not in ("joint", "stagewise"):
+        raise ValueError(f"arch must be one of ('joint', 'stagewise', 'world'); got {arch!r}")
+    # What the flow over the states reads besides its history (joint: the one flow; stage-wise: the state flow),
+    # and the state loss's window weights: the same for both architectures.
+    offsets = slot_offsets(model.cfg.n_slots, model.cfg.state_stride)
+    measured = (measured_slots(jax.random.fold_in(k_ctx, 2), batch, offsets, context_noise)
+                if model.cfg.state_measured else None)
+    shown = None if measured is None else measured[1]
+    history = (measured_history(jax.random.fold_in(k_ctx, 4), batch, shown, history_noise)
+               if history_noise else batch.history)
+    weight = revealed_weight(batch, offsets, shown) if revealed_only else batch.state_weight
     if arch == "joint":
-        offsets = slot_offsets(model.cfg.n_slots, model.cfg.state_stride)
-        measured = (measured_slots(jax.random.fold_in(k_ctx, 2), batch, offsets, context_noise)
-                    if model.cfg.state_measured else None)
-        history = (measured_history(jax.random.fold_in(k_ctx, 4), batch, measured[1], history_noise)
-                   if history_noise else batch.history)
+        a_t, u_a = _path(k_a, batch.a, tau)
         v_z, v_a = model(z_t, a_t, tau, history, batch.task, measured)
         n_z, n_a = u_z[0].size, u_a[0].size
-        weight = (revealed_weight(batch, offsets, None if measured is None else measured[1])
-                  if revealed_only else batch.state_weight)
-        a_weight = (revealed_action_weight(batch, offsets, None if measured is None else measured[1],
-                                           batch.a.shape[1]) if revealed_actions else None)
+        a_weight = revealed_action_weight(batch, offsets, shown, batch.a.shape[1]) if revealed_actions else None
         # Per-coordinate mean over the whole joint chunk.
         return (_weighted_mse(v_z, u_z, weight) * n_z + _weighted_mse(v_a, u_a, a_weight) * n_a) / (n_z + n_a)
-    if arch == "stagewise":
-        offsets = slot_offsets(model.cfg.n_slots, model.cfg.state_stride)
-        ctx = action_context(k_ctx, batch, offsets, context_noise, later_noise)
-        a_weight = None
-        if context_splice:
-            k_splice = jax.random.fold_in(k_ctx, 3)
-            ctx = spliced_context(k_splice, model.state, batch, offsets, ctx, context_splice, splice_fraction)
-            if revealed_actions:  # the slots the action flow reads as data are the ones left clean
-                clean = ~splice_mask(k_splice, batch, offsets, context_splice, splice_fraction)
-                a_weight = revealed_action_weight(batch, offsets, clean.astype(jnp.float32), batch.a.shape[1])
-        # Independent flow times for the two flows: they are separate models.
-        tau_a = sample_tau(jax.random.fold_in(k_tau, 1), batch.z.shape[:1], tau_sampling)
-        a_t, u_a = _path(k_a, batch.a, tau_a)
-        measured = (measured_slots(jax.random.fold_in(k_ctx, 2), batch, offsets, context_noise)
-                    if model.cfg.state_measured else None)
-        history = (measured_history(jax.random.fold_in(k_ctx, 4), batch, measured[1], history_noise)
-                   if history_noise else batch.history)
-        v_z = model.state(z_t, tau, history, batch.task, measured)
-        weight = (revealed_weight(batch, offsets, None if measured is None else measured[1])
-                  if revealed_only else batch.state_weight)
-        return _weighted_mse(v_z, u_z, weight) + _weighted_mse(
-            model.action(a_t, tau_a, batch.history, batch.task, ctx), u_a, a_weight
-        )
-    raise ValueError(f"arch must be one of ('joint', 'stagewise', 'world'); got {arch!r}")
+    ctx = action_context(k_ctx, batch, offsets, context_noise, later_noise)
+    a_weight = None
+    if context_splice:
+        k_splice = jax.random.fold_in(k_ctx, 3)
+        ctx = spliced_context(k_splice, model.state, batch, offsets, ctx, context_splice, splice_fraction)
+        if revealed_actions:  # the slots the action flow reads as data are the ones left clean
+            clean = ~splice_mask(k_splice, batch, offsets, context_splice, splice_fraction)
+            a_weight = revealed_action_weight(batch, offsets, clean.astype(jnp.float32), batch.a.shape[1])
+    # Independent flow times for the two flows: they are separate models.
+    tau_a = sample_tau(jax.random.fold_in(k_tau, 1), batch.z.shape[:1], tau_sampling)
+    a_t, u_a = _path(k_a, batch.a, tau_a)
+    v_z = model.state(z_t, tau, history, batch.task, measured)
+    return _weighted_mse(v_z, u_z, weight) + _weighted_mse(
+        model.action(a_t, tau_a, batch.history, batch.task, ctx), u_a, a_weight
+    )
