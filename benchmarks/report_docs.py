@@ -420,7 +420,7 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "episode, 16 actions open loop about half: what the delayed methods lose at d = 8 is the model's open-loop "
      "accuracy deep into its chunk (their fresh actions are its actions 8 to 15) and a committed prefix that the "
      "new chunk's own plan disagrees with (the prefix error), which neither RTC's nor FBFM's guidance repairs "
-     "here. RTC beats NONE at d = 2 by 21.5 points and at d = 4 by 2.3, and is level with it at d = 8: the prefix "
+     "here (at d = 8 the first matters: the beta sweep below halves the prefix error and moves no episode). RTC beats NONE at d = 2 by 21.5 points and at d = 4 by 2.3, and is level with it at d = 8: the prefix "
      "it commits is the previous chunk's far half, the least accurate part of it, and the longer the delay the "
      "more of it there is.\n\n"
      "The push models whose flows read the measured slots, at d = 1, 2 and 4 (`push_d*`, the joint `gpu_jpm` and "
@@ -439,7 +439,16 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "success_vs_delay_push_joint.png)) every method solves 100.0% at d = 1 and 2, RTC leads NONE at d = 4 (91.4% "
      "against 89.1%, exact McNemar p 0.033; FBFM 94.4%), and at d = 8 RTC is 0.4 points under NONE (25.8% against "
      "26.2%, 34 episodes only RTC solved against 38, p 0.72; `fbfm compare` on the headline store) while FBFM "
-     "solves 49.8%."),
+     "solves 49.8%.\n\n"
+     "How hard the prefix is held does not matter on ball_stop at d = 8. `ball_stop_joint_beta_rtc` and "
+     "`_fbfm` sweep the guidance cap beta of App. B (one compile each, 500 paired disturbed episodes, kp 1) on "
+     "the shipped joint model: RTC solves 32.0% to 33.8% and FBFM 32.4% to 33.4% over beta 1 to 100 (NONE: "
+     "32.6%), and from beta 1000 the guided field diverges (clipped fraction 59%). `ball_stop_joint_beta1` and "
+     "`_beta100` are the two ends on the same episodes: beta 100 halves RTC's prefix error (0.477 to 0.236; NONE "
+     "0.546) and FBFM's (0.466 to 0.203) and RTC's state error (0.076 to 0.038), and success stays at 32.8% and "
+     "32.0% (FBFM 32.6%, 32.4%). The prefix error does not fall under 0.2 at any stable cap, but halving it "
+     "moves no episode: what the delayed methods lose on ball_stop is the accuracy of the fresh actions 8 to 15 "
+     "themselves (the 16-action open-loop control above), not their disagreement with the committed prefix."),
     ("push_sequence_calm", "push_sequence: the calm recipe",
      "A flat joint push_sequence model trained from scratch on one CPU core (42 minutes, batch 256) on calm "
      "self-consistent chunks (forks without kicks or stale prefixes, the recipe of the shipped ball_stop joint "
