@@ -26,6 +26,11 @@
 # Every step runs in its own process under a time limit (LIMIT_SCALE multiplies them) with its log in
 # OUTDIR/log_STEP.txt and saves its rows as it measures them, so a stopped step keeps what it measured.
 # SIZE=tiny shrinks every step for a dry run on a CPU. Without mujoco on the machine: benchmarks/pack_mujoco_site.sh.
+# An image with JAX but not this package's other dependencies needs their py3.12 wheels beside mujoco's, e.g.
+#   pip download --no-deps --only-binary=:all: --python-version 3.12 --platform manylinux2014_x86_64 -d .whl \
+#     tyro docstring-parser typeguard typing-extensions shtab tqdm matplotlib contourpy cycler fonttools \
+#     kiwisolver pillow pyparsing python-dateutil six packaging imageio
+# (`fbfm` imports tyro at start: without it every command there fails at once).
 # The records are rendered by `python -m benchmarks.report`. The device copy has no .git: pass the commit in,
 # FBFM_COMMIT=$(git rev-parse --short HEAD).
 set -u

@@ -267,7 +267,9 @@ def _fused_section(gpu: pathlib.Path, cpu: pathlib.Path, breakdowns: list) -> li
     stopped = _stopped_runs(gpu)
     if not (blocks or guided or chunks or stopped):
         return []
-    out = ["## 10. Fused Pallas blocks (`models.fused`, `--kernels pallas`)", "",
+    out = ["## 10. Fused Pallas blocks (`models.fused`, `--kernels pallas`, since removed)", "",
+           "Measured before the fused path was removed for being slower than XLA at every batch (the "
+           "module, its flag and `benchmarks.fused_blocks` no longer exist; the records keep the numbers). "
            "Each DiT block one Triton kernel (one program per sample, or with `_rows16` one per 16 query rows) "
            "and its token pullback another, against the same block as XLA compiles it.", ""]
     for r in blocks:

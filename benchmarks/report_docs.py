@@ -298,13 +298,13 @@ def steps_reading(root: pathlib.Path) -> list[str]:
 
 _FINDINGS = [  # (campaign, heading, narrative before the tables)
     ("headline", "The grid: every method on every shipped model",
-     "Every method on every shipped agent checkpoint (`bash benchmarks/gpu.sh OUT evidence`: the push models are "
+     "Every method on every shipped agent checkpoint (`fbfm eval`, one record per cell: the push models are "
      "the flat ones of section 'push and ball_stop: a state flow trained on the kicks...', the stage-wise one's "
      "state flow and the joint one's flow reading the measured slots (the joint one `gpu_jpma`, its reactions to "
      "kicks trained only where a measured slot reveals them), the push_sequence joint one `gpu_jsqm` of the same "
      "section, the ball_stop joint one the flat model trained on the CPU on calm chunks, section 'ball_stop: which "
-     "variance...'; the ball_stop and push_sequence stage-wise ones keep their step-layout models; `cpu_eval_*` ran "
-     "on the CPU), "
+     "variance...'; the push_sequence stage-wise one the flat `gpu_ssqa` of that section; the ball_stop stage-wise "
+     "one keeps its step-layout model; `cpu_eval_*` ran on the CPU, `gpu_eval_*` on a GPU), "
      "delay 8, execution horizon 8, chunks of 24 "
      "actions, 10 Euler steps, DreamZero's lockstep clock, task-default disturbances, kp 1, 1000 paired "
      "episodes per cell. Paired comparisons count the episodes only one of two methods solved, with the exact "
@@ -420,7 +420,8 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "episode, 16 actions open loop about half: what the delayed methods lose at d = 8 is the model's open-loop "
      "accuracy deep into its chunk (their fresh actions are its actions 8 to 15) and a committed prefix that the "
      "new chunk's own plan disagrees with (the prefix error), which neither RTC's nor FBFM's guidance repairs "
-     "here (at d = 8 the first matters: the beta sweep below halves the prefix error and moves no episode). RTC beats NONE at d = 2 by 21.5 points and at d = 4 by 2.3, and is level with it at d = 8: the prefix "
+     "here (at d = 8 the first matters: the beta sweep below halves the prefix error and moves no episode). "
+     "RTC beats NONE at d = 2 by 21.5 points and at d = 4 by 2.3, and is level with it at d = 8: the prefix "
      "it commits is the previous chunk's far half, the least accurate part of it, and the longer the delay the "
      "more of it there is.\n\n"
      "The push models whose flows read the measured slots, at d = 1, 2 and 4 (`push_d*`, the joint `gpu_jpm` and "
