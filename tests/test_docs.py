@@ -111,6 +111,26 @@ def test_readme_example_runs():
     assert shape == "(3, 24, 2)"
 
 
+@pytest.mark.slow
+def test_readme_closed_loop_example_runs():
+    """The second example: FBFM on the shipped push model at three gains, the same episodes for each, one jit."""
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    assert len(blocks) >= 2, "README.md has no closed-loop example"
+    code = blocks[1]
+    assert "kps, n = [0.1, 1.0, 10.0], 16" in code
+    code = code.replace("kps, n = [0.1, 1.0, 10.0], 16", "kps, n = [0.1, 1.0, 10.0], 2")  # two episodes per gain
+    out = io.StringIO()
+    namespace: dict = {}
+    with contextlib.redirect_stdout(out):
+        exec(compile(code, "README.md", "exec"), namespace)
+    rates = [float(v) for v in out.getvalue().strip().strip("[]").split()]
+    assert len(rates) == 3 and all(r in (0.0, 0.5, 1.0) for r in rates)
+    # Each gain ran the same two episodes (paired): the keys of every block of n are identical.
+    keys = namespace["keys"].reshape(3, 2, -1)
+    assert bool((keys == keys[:1]).all())
+    assert namespace["m"].success.shape == (6,)
+
+
 @pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
 def test_links_resolve(page):
     text = page.read_text()
