@@ -303,8 +303,9 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "state flow and the joint one's flow reading the measured slots (the joint one `gpu_jpma`, its reactions to "
      "kicks trained only where a measured slot reveals them), the push_sequence joint one `gpu_jsqm` of the same "
      "section, the ball_stop joint one the flat model trained on the CPU on calm chunks, section 'ball_stop: which "
-     "variance...'; the push_sequence stage-wise one the flat `gpu_ssqa` of that section; the ball_stop stage-wise "
-     "one keeps its step-layout model; `cpu_eval_*` ran on the CPU, `gpu_eval_*` on a GPU), "
+     "variance...', and the ball_stop stage-wise one the flat model trained on the CPU on the same recipe "
+     "(`calm0_stagewise384` there); the push_sequence stage-wise one the flat `gpu_ssqa` of section 'push and "
+     "ball_stop: a state flow...'; `cpu_eval_*` ran on the CPU), "
      "delay 8, execution horizon 8, chunks of 24 "
      "actions, 10 Euler steps, DreamZero's lockstep clock, task-default disturbances, kp 1, 1000 paired "
      "episodes per cell. Paired comparisons count the episodes only one of two methods solved, with the exact "
@@ -356,8 +357,19 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "the step-layout joint model undisturbed. The `calm0` joint model is now the shipped "
      "`checkpoints/ball_stop_joint.ckpt`; the step-layout one it replaced is in `results/grid/checkpoints/`. "
      "`calm0_stagewise` is the stage-wise model on `calm0`'s chunks (width 256, one core, 48 minutes): its delayed "
-     "methods beat the shipped step-layout stage-wise model's, its synchronous chunk does not (at temperature 0, "
-     "section 'Low-temperature sampling', it comes close), so that model stays shipped."),
+     "methods beat the step-layout stage-wise model then shipped, its synchronous chunk does not (63.7% against "
+     "80.4%; at temperature 0, section 'Low-temperature sampling', it comes close). `calm0_stagewise384` is the "
+     "same recipe at width 384 (5.2M parameters) on 3000 episodes, one background job on both cores of the 2-core "
+     "machine: the demonstrations in 152 s, then 81k steps in 3705 s (65 minutes in all; validation loss 0.066, "
+     "the GPU-trained `recipe_ab_gpu/ab_calm0` at width 256: 0.074). It keeps 77.8% synchronous (undisturbed, "
+     "200 episodes: 92.0%, `competence/ball_stop_stagewise_flat`; the step-layout model: 84.0%) and every delayed "
+     "method gains about 10 points over the step-layout model (NONE 32.9%, RTC 31.6%, BID 32.6% against 21.9%, "
+     "21.8%, 24.9%), FBFM less (26.3% against 20.6%), so FBFM trails RTC by 5.3 points (exact McNemar p 1.3e-8; "
+     "the step-layout model: 1.2, p 0.073), clipping 1.9% of action coordinates against RTC's 1.0%. It is now the "
+     "shipped `checkpoints/ball_stop_stagewise.ckpt` (headline cell `headline/cpu_eval_ball_stop_stagewise`): "
+     "the step-layout model, trained in four stages on GPUs on the older trajectory windows, has no CPU recipe "
+     "(its 38.7M training windows would take 11.8 h here, `training_cost/cpu_ball_stop_stagewise_step`) and "
+     "stays in `results/step_gpu/` as the A/B baseline."),
     ("observed", "ball_stop: observed windows, a model told what the sampler will observe",
      "The calm recipe (`calm0` of the section before) buys open-loop competence and no coupling: nothing in a calm "
      "chunk depends on its states beyond the history. Observed windows (`fbfm data --observe-fraction 0.5`, "
@@ -395,17 +407,18 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "shipped ball_stop joint model (1000 paired disturbed episodes, delay 8, kp 1); `ball_stop_joint_t0*` are "
      "its grid, its delay curve and the 16-action open-loop control of section 'ball_stop: success against the "
      "delay' at T = 0 (BID's candidates are then one chunk, so BID is NONE); "
-     "`calm0_stagewise_t0` the CPU-trained calm stage-wise model and `ball_stop_stagewise_t0` the shipped one at "
+     "`calm0_stagewise_t0` the CPU-trained calm stage-wise model and `ball_stop_stagewise_t0` the step-layout one "
+     "then shipped at "
      "T = 0; `push_t0` and `kp_trust_region_push_*_t0` the push models shipped then. The reading on ball_stop: the "
      "synchronous chunk's failures at T = 1 are mostly sampled variance (success up and the clipped fraction "
-     "below 1% as T falls: 84.9% to 94.2% joint, 80.4% to 96.0% for the shipped stage-wise model), and every "
+     "below 1% as T falls: 84.9% to 94.2% joint, 80.4% to 96.0% for the step-layout stage-wise model), and every "
      "delayed method gains with it, all alike (5 to 6 points joint, 16 stage-wise): the noise is not "
      "what keeps FBFM from beating RTC there, at any trust-region gain. Against the delay (the curve beside its "
      "T = 1 twin in section 'ball_stop: success against the delay'), RTC's committed prefix is worth 20 points "
      "over NONE at d = 2 and 11 at d = 4, nothing at d = 8. On push T = 0 is no free gain: NONE rises (joint "
      "33.0% to 40.4%), RTC falls (33.7% to 30.2%), and FBFM's trust-region gain no longer helps (the best of its "
      "grid is 37.2% against 46.6% at T = 1): FBFM's advantage at large gains there comes with sampling at T = 1 "
-     "(why is not measured here). On the shipped stage-wise ball_stop model without a safeguard "
+     "(why is not measured here). On the step-layout stage-wise ball_stop model without a safeguard "
      "(`kp_none_ball_stop_stagewise_t0`) kp 316 and 1000 solve more, with the state flow driven off its range "
      "(state error 2e7 and 2e9) and the executed actions shrunk: the broken-context regime of section 'Gains', "
      "not the guided field tracking the observations; the trust region keeps it out, and gains nothing. On "
@@ -480,7 +493,7 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "data, 1.47 and 1.33 with the state flow kept calm. The closed loop follows the calm launches: FBFM trails RTC "
      "in every model (-4.5, -2.3 and -5.7 points; split -5.7 and -5.7; at temperature 0 split_ln3 is level, -0.7), "
      "and the observed windows' stale prefixes cost these models the synchronous chunk (25% to 42% at T = 1, "
-     "against 80% for the shipped stage-wise model), so none is shipped."),
+     "against 80% for the stage-wise model then shipped), so none is shipped."),
     ("measured", "ball_stop: a state flow that reads the measured slots, and the cost of the context refresh",
      "The later-noise models left FBFM's shortfall in the state flow: it does not carry what the measured slots "
      "reveal into the later ones, guided or inpainted. `fbfm train --state-measured` gives the flat stage-wise state "
@@ -492,7 +505,8 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "the data). Their screens are `ball_stop_stagewise_sm_*` in section 'Coupling' (`_state_clock`: "
      "`--clock-stages state`, the clock spread over the state flow alone). `fbfm_own_context` is an ablation: FBFM's "
      "state flow, and the action flow on its endpoint as generated, without the refresh of eq. "
-     "state-context-refresh; it is also run on `recipe_ab/calm0_stagewise` and on the shipped stage-wise model, "
+     "state-context-refresh; it is also run on `recipe_ab/calm0_stagewise` and on the step-layout stage-wise model "
+     "then shipped, "
      "beside FBFM at kp 0.001 (the refresh with next to no state guidance). Disturbed, delay 8, 1000 paired "
      "episodes. The reading: the input works where the observations reach the state flow in time: with every "
      "transition released before the first evaluation, FBFM's oracle distance is 0.51 and 0.62 times RTC's on "
@@ -505,7 +519,7 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "a state error at RTC's, and FBFM without the refresh ties RTC (27.8 and, with the state clock, 29.0 against "
      "28.8), while with it FBFM's actions are larger and clipped more often (max norm 2.22 against 1.73). A context "
      "that splices measured slots into slots predicted without them is one the action flow never saw in training, "
-     "so it answers with actions no chunk of the data holds (on the shipped step-layout model, whose actions stay "
+     "so it answers with actions no chunk of the data holds (on the step-layout model shipped then, whose actions stay "
      "small, it costs 1.1 points: 20.6 against 21.7 without it). On the push stage-wise model shipped then the refresh "
      "is all of FBFM's gain: +2.8 points over RTC (p 0.005) with 5.5% of the action coordinates clipped against "
      "2.2%, and +0.2 without it. Neither measured model is shipped: the observed windows cost them the synchronous "
@@ -549,7 +563,7 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "of RTC under lockstep; 0.91, 0.70, 0.60 at once), while FBFM's closed-loop gain over RTC stays within its "
      "interval (+2.3 p 0.011, +0.9 p 0.40, +1.8 p 0.092; clipped 5.0%, 4.0%, 3.8% against RTC's 2.4% to 3.3%) and "
      "without the refresh it is none (-0.3, -0.2, -1.2). None of these is shipped: none meets the issue's bars, and "
-     "the shipped step-layout ball_stop model keeps a better synchronous chunk."),
+     "the step-layout ball_stop model shipped then kept a better synchronous chunk."),
     ("revealed", "push and ball_stop: a state flow trained on the kicks its measured slots reveal",
      "Section 'splice' left FBFM's shortfall in the state flow: a calm one does not carry a measured kick into the"
      " later slots, and the one that reads the measured slots (`--state-measured`, trained on observed windows) "
@@ -717,7 +731,8 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "the actions past their range there."),
     ("slot_errors", "Where the states FBFM corrects go: the predicted-state error per slot, calm and kicked",
      "`benchmarks.outcome_split` on the headline stores (its records here, `--out`, so that the headline campaign "
-     "stays the grid) splits each method's predicted-state error by slot, the MSE of a chunk's i-th state slot "
+     "stays the grid; the stage-wise ball_stop store is of the step-layout model shipped then, now in "
+     "`results/step_gpu/`) splits each method's predicted-state error by slot, the MSE of a chunk's i-th state slot "
      "against the latent realized 4(i + 1) steps after the chunk's launch, over the episodes without a kick and "
      "the kicked ones. Without a kick the world is deterministic given the committed actions, yet delay 8 costs "
      "every delayed method most of the synchronous success: over ball_stop's 496 calm episodes the joint model "
@@ -818,10 +833,12 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "state flow, so FBFM acts through the action flow's refreshed context (eq. state-context-refresh) and kp "
      "changes nothing. `sync` waits for every chunk and executes s = 8 of it. The two push models are now the "
      "shipped `checkpoints/push_*.ckpt`; the ball_stop ones stay in `results/flat_gpu/checkpoints/`."),
-    ("step_gpu", "The step-layout push_sequence joint model that gpu_jsqm replaced",
-     "The grid's cell of the step-layout joint push_sequence model shipped before `gpu_jsqm` (section 'push and "
-     "ball_stop: a state flow trained on the kicks...'), kept with its manifest entry and training logs in "
-     "`results/step_gpu/checkpoints/`: the A/B baseline of the retrain."),
+    ("step_gpu", "The step-layout models that the flat ones replaced",
+     "The grid's cells of the step-layout models shipped before the flat ones: push_sequence joint and stage-wise "
+     "(replaced by `gpu_jsqm` and `gpu_ssqa`, section 'push and ball_stop: a state flow trained on the kicks...') "
+     "and ball_stop stage-wise (replaced by `calm0_stagewise384`, section 'ball_stop: which variance...'), kept "
+     "with their manifest entries and training logs in `results/step_gpu/checkpoints/`: the A/B baseline of the "
+     "retrain."),
     ("world_cpu", "A world model that trains on the CPU",
      "The ball_collision world model in the flat layout (`fbfm train --arch world --token-layout flat`, 1.4M "
      "parameters) trained from scratch on one core of the 2-core machine in 47 minutes on the shipped model's "
@@ -1036,7 +1053,7 @@ TRAINING_PAIRS = [
     ("competence_stage1/push_ball_stop", "competence/push_ball_stop", "ball_stop/stagewise", "sync",
      "stage 1 -> stage 3"),
     ("competence/push_ball_stop", "competence/ball_stop_stagewise", "ball_stop/stagewise", "sync",
-     "stage 3 -> stage 4 (shipped)"),
+     "stage 3 -> stage 4 (shipped until the flat model)"),
     ("competence/push_ball_stop", "stage_checks/ball_stop_stagewise_cpu_finetune", "ball_stop/stagewise", "sync",
      "stage 3 -> a CPU fine-tune (not shipped)"),
     ("competence_stage1/push_ball_stop", "stage_checks/push_joint_cpu_finetune", "push/joint", "sync",
