@@ -369,7 +369,12 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "shipped `checkpoints/ball_stop_stagewise.ckpt` (headline cell `headline/cpu_eval_ball_stop_stagewise`): "
      "the step-layout model, trained in four stages on GPUs on the older trajectory windows, has no CPU recipe "
      "(its 38.7M training windows would take 11.8 h here, `training_cost/cpu_ball_stop_stagewise_step`) and "
-     "stays in `results/step_gpu/` as the A/B baseline."),
+     "stays in `results/step_gpu/` as the A/B baseline. At temperature 0 (`temperature/"
+     "ball_stop_stagewise_flat_t0`) the new model's synchronous chunk solves 89.3%, and FBFM 26.4% against RTC's "
+     "33.0% and NONE's 35.4%. Its kicked screen (`coupling/ball_stop_stagewise_calm0_384_kicked`) puts FBFM's "
+     "oracle distance at 0.98 of RTC's (0.97 with every observation at once), while the native action flow on a "
+     "context right in every slot is at 0.155 against RTC's 0.544: the action flow acts on a right context, and "
+     "what FBFM's state flow does not do is carry the measured slots into the later ones."),
     ("observed", "ball_stop: observed windows, a model told what the sampler will observe",
      "The calm recipe (`calm0` of the section before) buys open-loop competence and no coupling: nothing in a calm "
      "chunk depends on its states beyond the history. Observed windows (`fbfm data --observe-fraction 0.5`, "
@@ -408,7 +413,8 @@ _FINDINGS = [  # (campaign, heading, narrative before the tables)
      "its grid, its delay curve and the 16-action open-loop control of section 'ball_stop: success against the "
      "delay' at T = 0 (BID's candidates are then one chunk, so BID is NONE); "
      "`calm0_stagewise_t0` the CPU-trained calm stage-wise model and `ball_stop_stagewise_t0` the step-layout one "
-     "then shipped at "
+     "then shipped (`ball_stop_stagewise_flat_t0`: the flat one shipped since, section 'ball_stop: which "
+     "variance...') at "
      "T = 0; `push_t0` and `kp_trust_region_push_*_t0` the push models shipped then. The reading on ball_stop: the "
      "synchronous chunk's failures at T = 1 are mostly sampled variance (success up and the clipped fraction "
      "below 1% as T falls: 84.9% to 94.2% joint, 80.4% to 96.0% for the step-layout stage-wise model), and every "
