@@ -940,9 +940,13 @@ def training_page(root: pathlib.Path, manifest_path: pathlib.Path) -> str:
         out += [""] + [f"- {link(diag.rel(run), run)}: {provenance(r)}" for run, r in diag.runs.items()] + [""]
     cost = Campaign(root, "training_cost")
     for run, r in cost.runs.items():
+        batch = r["train_config"]["batch_size"]
+        # Records from before the layout field hold the step layout (models.config.WAMConfig's default).
+        derived = {"token_layout": r["model_config"].get("token_layout", "step"), "batch_size": batch,
+                   "windows_per_s": round(r["steps_per_s"] * batch, 1)}
         out += [f"## Training cost: {run}", ""] + ([r["purpose"], ""] if r.get("purpose") else []) + scalar_table(
-            r, ["task", "arch", "token_layout", "batch_size", "steps", "params", "compile_and_first_call_s",
-                "steps_per_s", "windows_per_s"])
+            r | derived, ["task", "arch", "token_layout", "batch_size", "steps", "params",
+                          "compile_and_first_call_s", "steps_per_s", "windows_per_s"])
         out += [f"Record {link(cost.rel(run))}; {provenance(r)}.", ""]
     return "\n".join(out)
 

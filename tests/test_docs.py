@@ -98,8 +98,12 @@ def test_readme_is_at_most_250_lines():
     assert n <= 250, f"README.md has {n} lines; the limit is 250"
 
 
+def _readme_python_blocks() -> list[str]:
+    return re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+
+
 def test_readme_example_runs():
-    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    blocks = _readme_python_blocks()
     assert blocks, "README.md has no python example"
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
@@ -114,7 +118,7 @@ def test_readme_example_runs():
 @pytest.mark.slow
 def test_readme_closed_loop_example_runs():
     """The second example: FBFM on the shipped push model at three gains, the same episodes for each, one jit."""
-    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    blocks = _readme_python_blocks()
     assert len(blocks) >= 2, "README.md has no closed-loop example"
     code = blocks[1]
     assert "kps, n = [0.1, 1.0, 10.0], 16" in code
